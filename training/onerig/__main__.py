@@ -1,0 +1,3 @@
+from onerig.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,75 @@
+"""`python -m onerig <command>`: one entry point for every pipeline stage.
+
+Each command lives in the module that owns the concept; this file only parses arguments.
+Expected failures (bad files, bad arguments) print one line to stderr and exit 2.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from onerig.rigs import RigError
+
+
+def cmd_rigs(args: argparse.Namespace) -> int:
+    from onerig.rigs import BUILTIN, load_rig
+
+    names = args.rig or list(BUILTIN)
+    rigs = [load_rig(n) for n in names]  # raises RigError on the first malformed rig
+    print(f"{'rig':<6}{'joints':>7}{'DOF':>6}{'avg bone (m)':>14}{'height (m)':>12}  description")
+    for r in rigs:
+        print(f"{r.name:<6}{r.num_joints:>7}{r.num_dof:>6}{r.avg_bone_length:>14.3f}{r.height:>12.3f}  {r.description}")
+    return 0
+
+
+def cmd_import_rig(args: argparse.Namespace) -> int:
+    from onerig.rigs.importers import import_rig
+
+    rig = import_rig(args.file, roles_file=args.roles, name=args.name)
+    rig.save(args.out)
+    print(f"{args.out}: {rig.name}, {rig.num_joints} joints, {rig.num_dof} DOF, "
+          f"avg bone {rig.avg_bone_length:.3f} m")
+    return 0
+
+
+def cmd_data(args: argparse.Namespace) -> int:
+    from onerig.data.dataset import generate_cli
+
+    return generate_cli(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m onerig", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("rigs", help="validate rigs and print their table")
+    s.add_argument("rig", nargs="*", help="rig names or rig JSON files (default: R1..R5)")
+    s.set_defaults(func=cmd_rigs)
+
+    s = sub.add_parser("import-rig", help="import a BVH or glTF/GLB skeleton as a rig file")
+    s.add_argument("file")
+    s.add_argument("--out", required=True, help="rig JSON to write")
+    s.add_argument("--roles", help="JSON file mapping role names to joint names (overrides detection)")
+    s.add_argument("--name", help="rig name (default: the file's stem)")
+    s.set_defaults(func=cmd_import_rig)
+
+    s = sub.add_parser("data", help="generate the IK reaching dataset and its quality report")
+    g = s.add_mutually_exclusive_group(required=True)
+    g.add_argument("--rig", action="append", help="rig name or rig JSON path (repeatable)")
+    g.add_argument("--all", action="store_true", help="all built-in rigs R1..R5")
+    s.add_argument("--clips", type=int, default=960, help="clips per rig (default 960)")
+    s.add_argument("--seed", type=int, default=2021)
+    s.add_argument("--out", default="data", help="output folder (default: data/)")
+    s.add_argument("--no-report", action="store_true", help="skip the quality report and plots")
+    s.add_argument("--workers", type=int, default=0, help="parallel rig processes (default: CPU count)")
+    s.set_defaults(func=cmd_data)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except RigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
