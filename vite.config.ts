@@ -1,0 +1,96 @@
+import { readdirSync, readFileSync } from 'node:fs';
+import { join } from 'node:path';
+import { fileURLToPath } from 'node:url';
+import type { Plugin } from 'vite';
+import { defineConfig } from 'vitest/config';
+import { parseRigText } from './web/rig';
+
+const ROOT = fileURLToPath(new URL('.', import.meta.url));
+/** The one source of truth for rig files: the Python package's data directory. */
+const RIG_DIR = join(ROOT, 'training', 'onerig', 'rigs');
+
+const CROSS_ORIGIN_ISOLATION = {
+  // onnxruntime-web's threaded WASM needs SharedArrayBuffer, which needs isolation.
+  'Cross-Origin-Opener-Policy': 'same-origin',
+  'Cross-Origin-Embedder-Policy': 'require-corp',
+};
+
+function rigFiles(): Map<string, string> {
+  const names = readdirSync(RIG_DIR)
+    .filter((f) => /^R\d+\.json$/.test(f)) // the bundled rigs R1.json, R2.json, ...
+    .map((f) => f.slice(0, -'.json'.length))
+    .sort((a, b) => a.localeCompare(b, 'en', { numeric: true }));
+  const files = new Map<string, string>();
+  for (const name of names) {
+    const where = `training/onerig/rigs/${name}.json`;
+    const text = readFileSync(join(RIG_DIR, `${name}.json`), 'utf8');
+    parseRigText(text, where); // a malformed rig fails the build with its one-line message
+    files.set(`rigs/${name}.json`, text);
+  }
+  files.set('rigs/index.json', JSON.stringify(names) + '\n');
+  return files;
+}
+
+/**
+ * Serves training/onerig/rigs/*.json as rigs/NAME.json plus rigs/index.json (the list of
+ * names) in dev, and emits the same files into the build, so no copy lives in public/.
+ */
+function rigsPlugin(): Plugin {
+  return {
+    name: 'onerig-rigs',
+    configureServer(server) {
+      server.watcher.add(RIG_DIR);
+      server.watcher.on('change', (file) => {
+        if (file.startsWith(RIG_DIR) && file.endsWith('.json')) server.ws.send({ type: 'full-reload' });
+      });
+      server.middlewares.use((req, res, next) => {
+        const path = (req.url ?? '').split('?')[0].replace(/^\//, '');
+        if (!/^rigs\/[^/]+\.json$/.test(path)) return next();
+        let body: string | undefined;
+        try {
+          body = rigFiles().get(path);
+        } catch (e) {
+          res.statusCode = 500;
+          res.end(String(e instanceof Error ? e.message : e));
+          return;
+        }
+        if (body === undefined) {
+          res.statusCode = 404; // not the SPA fallback: a missing rig is an error
+          res.end(`${path}: no such rig`);
+          return;
+        }
+        res.setHeader('Content-Type', 'application/json');
+        res.setHeader('Cache-Control', 'no-cache');
+        res.end(body);
+      });
+    },
+    generateBundle() {
+      for (const [fileName, source] of rigFiles()) this.emitFile({ type: 'asset', fileName, source });
+    },
+  };
+}
+
+export default defineConfig({
+  root: ROOT,
+  base: './',
+  publicDir: 'public',
+  plugins: [rigsPlugin()],
+  optimizeDeps: {
+    entries: ['index.html'],
+    exclude: ['onnxruntime-web'],
+  },
+  server: {
+    headers: CROSS_ORIGIN_ISOLATION,
+    // Generated training outputs can be large; the page never imports them.
+    watch: {
+      ignored: [...['.venv', 'data', 'runs', 'artifacts', 'dist'].map((d) => join(ROOT, d, '**')),
+        '**/__pycache__/**'],
+    },
+  },
+  preview: { headers: CROSS_ORIGIN_ISOLATION },
+  build: { outDir: 'dist', emptyOutDir: true, target: 'es2022' },
+  test: {
+    include: ['tests/**/*.test.ts'],
+    environment: 'node',
+  },
+});
