@@ -1,0 +1,385 @@
+/**
+ * The rig format in the browser: a mirror of training/onerig/rigs/__init__.py.
+ *
+ * Same validation rules, checked in the same order, with the same one-line error messages
+ * ("WHERE: problem", thrown as RigError), and the same names in camelCase. No DOM here, so
+ * this module runs in Node (tests, vite.config.ts) as well as in the page.
+ *
+ * Rest local rotations are identity, so at rest every joint frame is aligned with the world
+ * axes (Y up, character facing +Z, character's left is +X) and rest offsets simply add up.
+ *
+ * Differences from the Python parser, all on inputs no valid rig contains: booleans are never
+ * numbers here (Python's isinstance(True, int) holds), and a "dof" that is not a list or a
+ * "source" that is not an object is a RigError (Python iterates or crashes). JSON cannot tell
+ * 1 from 1.0, so a parent written 1.0 passes here, and the "limits inverted" message prints
+ * limits as floats ("min 30.0"), as Python does for the files it writes.
+ */
+
+export const FORMAT = 'onerig.rig';
+export const VERSION = 1;
+export const BUILTIN = ['R1', 'R2', 'R3', 'R4', 'R5'] as const;
+
+export const SIDES = ['left', 'right'] as const;
+/** Single-joint roles per side; "shoulder" (clavicle) and "toe" are optional. */
+export const SIDE_ROLES = [
+  'shoulder', 'upper_arm', 'forearm', 'hand', 'thigh', 'shin', 'foot', 'toe',
+] as const;
+export const OPTIONAL_ROLES: ReadonlySet<string> = new Set([
+  'neck', 'left_shoulder', 'right_shoulder', 'left_toe', 'right_toe',
+]);
+export const CENTRE_ROLES = ['hips', 'chest', 'neck', 'head'] as const;
+export const ROLE_NAMES: readonly string[] = [
+  ...CENTRE_ROLES,
+  ...SIDES.flatMap((s) => SIDE_ROLES.map((r) => `${s}_${r}`)),
+];
+/** Order of the K = 4 key joints in every feature block (hands, then feet). */
+export const KEY_ROLES = ['left_hand', 'right_hand', 'left_foot', 'right_foot'] as const;
+/** Feature selection: the key joints, then chest and head. */
+export const SELECTED_ROLES = [...KEY_ROLES, 'chest', 'head'] as const;
+/** Chains that must have non-zero length: [ancestor role, descendant role]. */
+export const CHAINS: readonly (readonly [string, string])[] = [
+  ['hips', 'head'],
+  ...SIDES.flatMap((s) => [
+    [`${s}_upper_arm`, `${s}_hand`] as const,
+    [`${s}_thigh`, `${s}_foot`] as const,
+  ]),
+];
+export const ROT_AXES = ['x', 'y', 'z'] as const;
+export const TRANS_AXES = ['tx', 'ty', 'tz'] as const;
+
+export type RotAxis = (typeof ROT_AXES)[number];
+export type TransAxis = (typeof TRANS_AXES)[number];
+export type Axis = RotAxis | TransAxis;
+const AXES: readonly string[] = [...ROT_AXES, ...TRANS_AXES];
+
+/** A rig file is malformed; the message is one line naming the file and the problem. */
+export class RigError extends Error {
+  constructor(message: string) {
+    super(message);
+    this.name = 'RigError';
+  }
+}
+
+export class Dof {
+  constructor(
+    readonly joint: number,
+    /** "x" | "y" | "z" (rotation, radians) | "tx" | "ty" | "tz" (root translation, m) */
+    readonly axis: Axis,
+    readonly lo: number,
+    readonly hi: number,
+  ) {}
+
+  get isRotation(): boolean {
+    return (ROT_AXES as readonly string[]).includes(this.axis);
+  }
+}
+
+/** role -> joint name; "spine" -> list of joint names (hips to chest). */
+export interface Roles {
+  spine: string[];
+  [role: string]: string | string[];
+}
+
+export class Rig {
+  constructor(
+    readonly name: string,
+    readonly jointNames: string[],
+    /** [J] parent index, -1 for the root, parent index < own index */
+    readonly parents: Int32Array,
+    /** [J*3] rest offset in the parent's frame (m), row-major */
+    readonly offsets: Float64Array,
+    /** every DOF of the rig, in joint order, then in per-joint order */
+    readonly dofs: Dof[],
+    public roles: Roles,
+    readonly description: string = '',
+    readonly source: Record<string, unknown> = {},
+  ) {}
+
+  // ---- derived, read-only views -------------------------------------------------------
+  get numJoints(): number {
+    return this.jointNames.length;
+  }
+
+  get numDof(): number {
+    return this.dofs.length;
+  }
+
+  index(jointName: string): number {
+    const i = this.jointNames.indexOf(jointName);
+    if (i < 0) throw new Error(`${this.name}: no joint named ${pyRepr(jointName)}`);
+    return i;
+  }
+
+  /** Joint index of a single-joint role (throws if the rig lacks it). */
+  role(role: string): number {
+    const jn = this.roles[role];
+    if (typeof jn !== 'string') throw new Error(`${this.name}: no single-joint role ${pyRepr(role)}`);
+    return this.index(jn);
+  }
+
+  hasRole(role: string): boolean {
+    return Object.hasOwn(this.roles, role);
+  }
+
+  get spine(): number[] {
+    return this.roles.spine.map((n) => this.index(n));
+  }
+
+  get keyJoints(): number[] {
+    return KEY_ROLES.map((r) => this.role(r));
+  }
+
+  get selectedJoints(): number[] {
+    return SELECTED_ROLES.map((r) => this.role(r));
+  }
+
+  /** [J-1] length of every non-root joint's offset (m), in joint order. */
+  get boneLengths(): Float64Array {
+    const out: number[] = [];
+    for (let j = 0; j < this.numJoints; j++) {
+      if (this.parents[j] >= 0) out.push(norm3(this.offsets, j));
+    }
+    return Float64Array.from(out);
+  }
+
+  get avgBoneLength(): number {
+    const b = this.boneLengths;
+    let s = 0;
+    for (const v of b) s += v;
+    return s / b.length;
+  }
+
+  /** [J*3] world positions at rest (rest rotations are identity, so offsets add up). */
+  restPositions(): Float64Array {
+    const pos = new Float64Array(this.numJoints * 3);
+    for (let j = 0; j < this.numJoints; j++) {
+      const p = this.parents[j];
+      for (let c = 0; c < 3; c++) {
+        pos[3 * j + c] = this.offsets[3 * j + c] + (p >= 0 ? pos[3 * p + c] : 0);
+      }
+    }
+    return pos;
+  }
+
+  get height(): number {
+    const pos = this.restPositions();
+    let h = -Infinity;
+    for (let j = 0; j < this.numJoints; j++) h = Math.max(h, pos[3 * j + 1]);
+    return h;
+  }
+
+  /** True if joint a is b or an ancestor of b. */
+  isAncestor(a: number, b: number): boolean {
+    while (b >= 0) {
+      if (b === a) return true;
+      b = this.parents[b];
+    }
+    return false;
+  }
+}
+
+function norm3(v: Float64Array, j: number): number {
+  const x = v[3 * j], y = v[3 * j + 1], z = v[3 * j + 2];
+  return Math.sqrt(x * x + y * y + z * z);
+}
+
+function fail(where: string, problem: string): RigError {
+  return new RigError(`${where}: ${problem}`);
+}
+
+type Obj = Record<string, unknown>;
+
+function isObject(v: unknown): v is Obj {
+  return typeof v === 'object' && v !== null && !Array.isArray(v);
+}
+
+function isFiniteNumber(v: unknown): v is number {
+  return typeof v === 'number' && Number.isFinite(v);
+}
+
+/** Python's repr() for JSON values, so messages read exactly like the Python parser's. */
+export function pyRepr(v: unknown): string {
+  if (v === null || v === undefined) return 'None';
+  if (v === true) return 'True';
+  if (v === false) return 'False';
+  if (typeof v === 'number') return Number.isInteger(v) ? String(v) : pyFloat(v); // int or float
+  if (typeof v === 'string') {
+    const q = v.includes("'") && !v.includes('"') ? '"' : "'";
+    const body = v
+      .replace(/\\/g, '\\\\')
+      .replace(/\n/g, '\\n')
+      .replace(/\r/g, '\\r')
+      .replace(/\t/g, '\\t')
+      .replaceAll(q, `\\${q}`);
+    return q + body + q;
+  }
+  if (Array.isArray(v)) return `[${Array.from(v, pyRepr).join(', ')}]`;
+  if (isObject(v)) {
+    return `{${Object.entries(v).map(([k, x]) => `${pyRepr(k)}: ${pyRepr(x)}`).join(', ')}}`;
+  }
+  return String(v);
+}
+
+/**
+ * Python's repr() of a float. Rig files are written by Python's json module, where limits are
+ * always floats ("min": 30.0), so whole numbers print as "30.0" exactly as Python prints them.
+ */
+export function pyFloat(x: number): string {
+  if (Number.isNaN(x)) return 'nan';
+  if (!Number.isFinite(x)) return x > 0 ? 'inf' : '-inf';
+  if (Object.is(x, -0)) return '-0.0';
+  const [mant, e] = x.toExponential().split('e'); // shortest round-trip digits, like Python
+  const exp = Number(e);
+  if (exp < -4 || exp >= 16) return `${mant}e${exp < 0 ? '-' : '+'}${String(Math.abs(exp)).padStart(2, '0')}`;
+  const s = String(x); // JS prints fixed notation throughout Python's fixed range
+  return s.includes('.') ? s : `${s}.0`;
+}
+
+/** Python's str(): strings as they are, everything else as repr(). */
+function pyStr(v: unknown): string {
+  return typeof v === 'string' ? v : pyRepr(v);
+}
+
+const DEG = Math.PI / 180; // CPython's math.radians multiplies by pi / 180
+
+/** Pure parse + validation of rig JSON data; throws RigError naming `where`. */
+export function parseRig(data: unknown, where = '<rig>'): Rig {
+  if (!isObject(data)) throw fail(where, 'not a JSON object');
+  if (data.format !== FORMAT) throw fail(where, `"format" must be "${FORMAT}"`);
+  if (data.version !== VERSION) {
+    throw fail(where, `unsupported version ${pyRepr(data.version)} (expected ${VERSION})`);
+  }
+  const name = data.name;
+  if (typeof name !== 'string' || !name) throw fail(where, '"name" must be a non-empty string');
+  const joints = data.joints;
+  if (!Array.isArray(joints) || joints.length === 0) {
+    throw fail(where, '"joints" must be a non-empty list');
+  }
+
+  const names: string[] = [];
+  const parents: number[] = [];
+  const offsets: number[] = [];
+  const dofs: Dof[] = [];
+  for (let j = 0; j < joints.length; j++) {
+    const jd: unknown = joints[j];
+    if (!isObject(jd) || typeof jd.name !== 'string' || !jd.name) {
+      throw fail(where, `joint ${j} has no name`);
+    }
+    const jn = jd.name;
+    if (names.includes(jn)) throw fail(where, `duplicate joint name ${pyRepr(jn)}`);
+    names.push(jn);
+    const p = jd.parent;
+    if (typeof p !== 'number' || !Number.isInteger(p) || p < -1 || p >= joints.length) {
+      throw fail(where, `joint ${pyRepr(jn)} has invalid parent ${pyRepr(p)}`);
+    }
+    parents.push(p);
+    const off = jd.offset;
+    if (!Array.isArray(off) || off.length !== 3 || !off.every(isFiniteNumber)) {
+      throw fail(where, `joint ${pyRepr(jn)} offset must be 3 finite numbers`);
+    }
+    offsets.push(...(off as number[]));
+    const dofList = jd.dof === undefined ? [] : jd.dof;
+    if (!Array.isArray(dofList)) throw fail(where, `joint ${pyRepr(jn)} "dof" must be a list`);
+    const seen = new Set<string>();
+    for (const dd of dofList as unknown[]) {
+      const axis = isObject(dd) ? dd.axis : undefined;
+      if (typeof axis !== 'string' || !AXES.includes(axis)) {
+        throw fail(where, `joint ${pyRepr(jn)} has unknown DOF axis ${pyRepr(axis)}`);
+      }
+      if (seen.has(axis)) throw fail(where, `joint ${pyRepr(jn)} repeats DOF axis ${pyRepr(axis)}`);
+      seen.add(axis);
+      const { min: lo, max: hi } = dd as Obj;
+      if (!isFiniteNumber(lo) || !isFiniteNumber(hi)) {
+        throw fail(where, `joint ${pyRepr(jn)} DOF ${axis} limits must be finite numbers`);
+      }
+      if (lo > hi) {
+        throw fail(where, `joint ${pyRepr(jn)} DOF ${axis} limits inverted (min ${pyFloat(lo)} > max ${pyFloat(hi)})`);
+      }
+      if ((TRANS_AXES as readonly string[]).includes(axis)) {
+        if (p !== -1) {
+          throw fail(where, `joint ${pyRepr(jn)}: translation DOF ${axis} only allowed on the root`);
+        }
+        dofs.push(new Dof(j, axis as Axis, lo, hi));
+      } else {
+        dofs.push(new Dof(j, axis as Axis, lo * DEG, hi * DEG));
+      }
+    }
+  }
+
+  const roots = names.filter((_, j) => parents[j] === -1);
+  if (roots.length !== 1) throw fail(where, `expected exactly one root joint, found ${roots.length}`);
+  for (let j = 0; j < parents.length; j++) { // cycle check by walking up at most J steps
+    let k = j, steps = 0;
+    while (k !== -1) {
+      k = parents[k];
+      steps += 1;
+      if (steps > parents.length) throw fail(where, `parent cycle through joint ${pyRepr(names[j])}`);
+    }
+  }
+  for (let j = 0; j < parents.length; j++) {
+    const p = parents[j];
+    if (p >= j) throw fail(where, `joint ${pyRepr(names[j])} listed before its parent ${pyRepr(names[p])}`);
+  }
+
+  const source = data.source === undefined ? {} : data.source;
+  if (!isObject(source)) throw fail(where, '"source" must be an object');
+  const description = data.description === undefined ? '' : pyStr(data.description);
+  const rig = new Rig(name, names, Int32Array.from(parents), Float64Array.from(offsets), dofs,
+    { spine: [] }, description, { ...source });
+  rig.roles = checkRoles(rig, data.roles, where);
+  for (const [a, b] of CHAINS) {
+    const ia = rig.role(a), ib = rig.role(b);
+    if (!rig.isAncestor(ia, ib)) {
+      throw fail(where, `role ${b} (${names[ib]}) does not descend from ${a} (${names[ia]})`);
+    }
+    let length = 0, k = ib;
+    while (k !== ia) {
+      length += norm3(rig.offsets, k);
+      k = rig.parents[k];
+    }
+    if (length < 1e-4) throw fail(where, `zero-length chain from ${a} to ${b}`);
+  }
+  return rig;
+}
+
+function checkRoles(rig: Rig, roles: unknown, where: string): Roles {
+  if (!isObject(roles)) throw fail(where, '"roles" must be an object');
+  const spine = roles.spine;
+  if (!Array.isArray(spine) || spine.length === 0 || !spine.every((s) => typeof s === 'string')) {
+    throw fail(where, 'missing role "spine" (a list of joint names, hips to chest)');
+  }
+  for (const s of spine as string[]) {
+    if (!rig.jointNames.includes(s)) throw fail(where, `role spine names unknown joint ${pyRepr(s)}`);
+  }
+  const out: Record<string, string | string[]> = { spine: [...(spine as string[])] };
+  const given: Obj = { ...roles };
+  if (!Object.hasOwn(given, 'chest')) given.chest = spine[spine.length - 1];
+  const missing = ROLE_NAMES.filter((r) => !Object.hasOwn(given, r) && !OPTIONAL_ROLES.has(r));
+  if (missing.length) {
+    throw fail(where, `missing role${missing.length > 1 ? 's' : ''} ${missing.join(', ')}`);
+  }
+  for (const [r, jn] of Object.entries(given)) {
+    if (r === 'spine') continue;
+    if (!ROLE_NAMES.includes(r)) throw fail(where, `unknown role ${pyRepr(r)}`);
+    if (typeof jn !== 'string' || !rig.jointNames.includes(jn)) {
+      throw fail(where, `role ${r} names unknown joint ${pyRepr(jn)}`);
+    }
+    out[r] = jn;
+  }
+  // keep roles in canonical order for stable files
+  const ordered: Roles = { spine: out.spine as string[] };
+  for (const k of ROLE_NAMES) if (Object.hasOwn(out, k)) ordered[k] = out[k];
+  return ordered;
+}
+
+/** Parse rig JSON text (a file's contents); unreadable JSON is a RigError too. */
+export function parseRigText(text: string, where = '<rig>'): Rig {
+  let data: unknown;
+  try {
+    data = JSON.parse(text);
+  } catch (e) {
+    const msg = e instanceof Error ? e.message.split('\n')[0] : String(e);
+    throw new RigError(`${where}: not readable JSON (${msg})`);
+  }
+  return parseRig(data, where);
+}
