@@ -40,9 +40,10 @@ function rigsPlugin(): Plugin {
     name: 'onerig-rigs',
     configureServer(server) {
       server.watcher.add(RIG_DIR);
-      server.watcher.on('change', (file) => {
+      const reload = (file: string) => {
         if (file.startsWith(RIG_DIR) && file.endsWith('.json')) server.ws.send({ type: 'full-reload' });
-      });
+      };
+      for (const event of ['add', 'change', 'unlink']) server.watcher.on(event, reload);
       server.middlewares.use((req, res, next) => {
         const path = (req.url ?? '').split('?')[0].replace(/^\//, '');
         if (!/^rigs\/[^/]+\.json$/.test(path)) return next();

@@ -3,7 +3,10 @@ import { parseRig, type Rig, RigError } from './rig';
 
 async function fetchJson(url: string): Promise<unknown> {
   const res = await fetch(url);
-  if (!res.ok) throw new Error(`${url}: HTTP ${res.status}`);
+  if (!res.ok) {
+    const detail = (await res.text()).split('\n')[0].slice(0, 300); // the dev server's one-line reason
+    throw new Error(`${url}: HTTP ${res.status}${detail ? ` (${detail})` : ''}`);
+  }
   try {
     return await res.json();
   } catch (e) {
