@@ -1,0 +1,246 @@
+"""The per-rig dataset file: generation, schema, split, normalisation statistics.
+
+One compressed file per rig, `<out>/<rig>.npz`, schema "onerig.dataset" version 1 (documented in
+docs/data.md). Arrays:
+  X             float32 [N, T, F]   features, layout in schema["features"] (see features.py)
+  q             float32 [N, T, D]   raw DOF values (joint rotations, root translation)
+  target_pos    float32 [N, T, 2, 3] hand targets, world
+  target_quat   float32 [N, T, 2, 4] hand target rotations (x, y, z, w), world
+  contacts      uint8   [N, T, K]   contact block function G per key joint
+  split         int8    [N]         0 train, 1 val, 2 test (clip level, seed 2021, 80/10/10)
+  subset16      bool    [N]         the thesis's 16% limited-data subset (20% of train)
+  mean, std     float32 [F]         normalisation statistics of the train split
+  events        int32   [E, 8]      per spawned target: see EVENT_COLUMNS
+  clip_reps, clip_random_rotation, clip_radius, clip_mode   per-clip settings
+  schema        str                 JSON: version, rig (full rig file), fps, feature layout
+                                    and column names, generator config, key/selected joints
+Files are written to a temporary name and renamed, so a file that exists is complete; an
+existing file generated with the same settings is kept (generation resumes rig by rig).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from onerig.data.features import BLOCKS, K, compute_features, layout
+from onerig.data.reaching import ReachConfig, ReachingGenerator
+from onerig.kinematics import matrix_to_quat
+from onerig.rigs import KEY_ROLES, SELECTED_ROLES, Rig, RigError, load_rig
+
+SCHEMA = "onerig.dataset"
+SCHEMA_VERSION = 1
+SPLIT_SEED = 2021
+EVENT_COLUMNS = ("clip", "hand", "rep", "spawn_frame", "contact_frame", "reachable", "point", "outcome")
+OUTCOMES = ("contacted", "missed", "cut_off", "not_spawned")  # outcome column codes 0..3
+
+
+class DatasetError(ValueError):
+    pass
+
+
+def column_names(rig: Rig) -> list[str]:
+    """One name per feature column, e.g. "pos/LeftHand/x", "phase/left_hand/dsin"."""
+    comps = {2: ("dsin", "dcos"), 3: ("x", "y", "z"), 6: ("fx", "fy", "fz", "ux", "uy", "uz")}
+    names = []
+    for name, _, width, per in BLOCKS:
+        items = rig.joint_names if per == "joint" else KEY_ROLES
+        if name == "cost_rot":
+            cs = ("right", "up", "forward")
+        else:
+            cs = comps[width]
+        names += [f"{name}/{it}/{c}" for it in items for c in cs]
+    return names
+
+
+def split_clips(n: int, seed: int = SPLIT_SEED):
+    """Clip-level split: [N] int8 (0 train, 1 val, 2 test) and the 16% subset mask."""
+    perm = np.random.default_rng(seed).permutation(n)
+    n_train, n_val = int(round(0.8 * n)), int(round(0.1 * n))
+    split = np.full(n, 2, dtype=np.int8)
+    split[perm[:n_train]] = 0
+    split[perm[n_train:n_train + n_val]] = 1
+    subset = np.zeros(n, dtype=bool)
+    subset[perm[:int(round(0.2 * n_train))]] = True
+    return split, subset
+
+
+def train_stats(x: np.ndarray, split: np.ndarray):
+    """Mean and std [F] over all frames of the train clips; near-constant columns get std 1."""
+    tr = x[split == 0].reshape(-1, x.shape[-1]).astype(np.float64)
+    mean, std = tr.mean(0), tr.std(0)
+    std = np.where(std < 1e-5, 1.0, std)
+    return mean.astype(np.float32), std.astype(np.float32)
+
+
+def config_hash(rig: Rig, cfg: ReachConfig) -> str:
+    blob = json.dumps([rig.to_json(), dataclasses.asdict(cfg), SCHEMA_VERSION], sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def event_outcomes(events: np.ndarray, frames: int, fps: float, cfg: ReachConfig) -> np.ndarray:
+    """Outcome code per event: contacted, missed (gave up), cut off by the clip end, not spawned."""
+    spawn, contact = events[:, 3], events[:, 4]
+    out = np.full(len(events), 1)
+    out[contact >= 0] = 0
+    # an uncontacted target spawned too late to give up before the clip ended was cut off
+    late = spawn + (cfg.reach_time_max + cfg.give_up_after) * fps >= frames
+    out[(contact < 0) & late] = 2
+    out[spawn < 0] = 3
+    return out
+
+
+def generate_rig(rig: Rig, cfg: ReachConfig, progress=None) -> dict:
+    """Generate one rig's clips and features; returns the arrays of the dataset file."""
+    t0 = time.time()
+    gen = ReachingGenerator(rig, cfg)
+    clips = gen.generate(progress)
+    gen_seconds = time.time() - t0
+    # round raw values to their stored precision first, so stored features are reproducible
+    q = clips.q.astype(np.float32)
+    tpos = clips.target_pos.astype(np.float32)
+    tquat = matrix_to_quat(torch.tensor(clips.target_rot)).numpy().astype(np.float32)
+    contacts = np.concatenate([clips.hand_contact, np.ones(clips.hand_contact.shape[:2] + (2,), bool)], -1)
+    contacts = contacts.astype(np.uint8)  # feet: always on their (rest) targets
+    x = np.concatenate([compute_features(rig, q[i:i + 64], tpos[i:i + 64], tquat[i:i + 64], contacts[i:i + 64],
+                                         cfg.fps, gen.kin) for i in range(0, len(q), 64)])
+    split, subset = split_clips(len(q))
+    mean, std = train_stats(x, split)
+    ev = clips.events
+    events = np.concatenate([ev, event_outcomes(ev, cfg.frames, cfg.fps, cfg)[:, None]], 1).astype(np.int32)
+    # a target the dynamic run touched is reachable whatever the static check said
+    events[events[:, 7] == 0, 5] = 1
+    lay = layout(rig)
+    schema = {
+        "schema": SCHEMA, "version": SCHEMA_VERSION, "rig": rig.to_json(), "fps": cfg.fps,
+        "frames": cfg.frames, "clips": cfg.clips, "seed": cfg.seed, "split_seed": SPLIT_SEED,
+        "features": {k: list(v) for k, v in lay.items()},
+        "feature_order": [b[0] for b in BLOCKS],
+        "columns": column_names(rig),
+        "key_roles": list(KEY_ROLES), "key_joints": rig.key_joints,
+        "selected_roles": list(SELECTED_ROLES), "selected_joints": rig.selected_joints,
+        "dof_names": [f"{rig.joint_names[d.joint]}/{d.axis}" for d in rig.dofs],
+        "event_columns": list(EVENT_COLUMNS), "outcomes": list(OUTCOMES),
+        "generator": dataclasses.asdict(cfg), "config_hash": config_hash(rig, cfg),
+        "generation_seconds": round(gen_seconds, 2),
+    }
+    specs = clips.specs
+    return {
+        "X": x, "q": q, "target_pos": tpos, "target_quat": tquat, "contacts": contacts,
+        "split": split, "subset16": subset, "mean": mean, "std": std, "events": events,
+        "clip_reps": np.array([s.reps for s in specs], np.int8),
+        "clip_random_rotation": np.array([s.random_rotation for s in specs]),
+        "clip_radius": np.array([s.radius for s in specs], np.float32),
+        "clip_mode": np.array([s.mode for s in specs]),
+        "schema": np.array(json.dumps(schema)),
+    }
+
+
+def save_dataset(path: Path, arrays: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    os.replace(tmp, path)
+
+
+def load_dataset(path: str | Path) -> dict:
+    """Load a dataset file; raises DatasetError (one line, naming the file) if it is not one."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as e:
+        raise DatasetError(f"{path}: not a readable dataset file ({str(e).splitlines()[0]})") from None
+    if "schema" not in data:
+        raise DatasetError(f"{path}: no schema (not a {SCHEMA} file)")
+    schema = json.loads(str(data["schema"]))
+    if schema.get("schema") != SCHEMA or schema.get("version") != SCHEMA_VERSION:
+        raise DatasetError(f"{path}: schema {schema.get('schema')} v{schema.get('version')}, "
+                           f"expected {SCHEMA} v{SCHEMA_VERSION}")
+    data["schema"] = schema
+    return data
+
+
+def existing_hash(path: Path) -> str | None:
+    try:
+        return load_dataset(path)["schema"].get("config_hash")
+    except DatasetError:
+        return None
+
+
+def _run_one(job):
+    """Worker: generate, save, report one rig. job = (rig name/path, cfg, out dir, report, queue)."""
+    name, cfg, out, report, queue = job
+    torch.set_num_threads(1)  # one core per rig process
+    rig = load_rig(name)
+    path = out / f"{rig.name}.npz"
+    if path.exists() and existing_hash(path) == config_hash(rig, cfg):
+        queue.put((rig.name, cfg.frames, "kept"))
+        return rig.name, "kept", 0.0
+    t0 = time.time()
+    last = [0]
+
+    def progress(done, total):
+        queue.put((rig.name, done - last[0], None))
+        last[0] = done
+
+    arrays = generate_rig(rig, cfg, progress)
+    save_dataset(path, arrays)
+    if report:
+        from onerig.data.report import write_report
+        write_report(path, arrays)
+    return rig.name, "generated", time.time() - t0
+
+
+def generate_cli(args) -> int:
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    from onerig.rigs import BUILTIN
+
+    names = list(BUILTIN) if args.all else args.rig
+    for n in names:
+        load_rig(n)  # fail fast, one line, before any work
+    if args.clips < 1:
+        raise RigError(f"--clips: must be at least 1 (got {args.clips})")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = ReachConfig(clips=args.clips, seed=args.seed)
+    workers = args.workers or min(len(names), os.cpu_count() or 1)
+    t0 = time.time()
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as mgr:
+        queue = mgr.Queue()
+        jobs = [(n, cfg, out, not args.no_report, queue) for n in names]
+        bar = tqdm(total=len(names) * cfg.frames, unit="frame-steps", desc="generating", file=sys.stderr)
+        with ctx.Pool(workers) as pool:
+            res = pool.map_async(_run_one, jobs)
+            while not res.ready() or not queue.empty():
+                try:
+                    rig, n, _ = queue.get(timeout=0.2)
+                    bar.update(n)
+                    bar.set_postfix_str(rig)
+                except Exception:
+                    pass
+            results = res.get()
+        bar.close()
+    total = time.time() - t0
+    frames = 0
+    for name, status, secs in results:
+        path = out / f"{name}.npz"
+        d = load_dataset(path)
+        x = d["X"]
+        frames += x.shape[0] * x.shape[1]
+        print(f"{path}: {status}, {x.shape[0]} clips x {x.shape[1]} frames x {x.shape[2]} features"
+              + (f" in {secs:.1f} s" if status == "generated" else ""))
+    print(f"total {total:.1f} s for {frames} frames: {frames / total:.0f} frames/s "
+          f"({frames / 60.0 / total:.0f}x real time at 60 fps)")
+    return 0

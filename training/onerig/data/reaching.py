@@ -1,0 +1,323 @@
+"""The reaching generator (thesis 3.4.2 / 4.1): target schedules, hand paths, IK tracking.
+
+Per clip: 300 frames at 60 fps. Both hands reach for targets spawned on a cylinder around the
+root; on contact (wrist within 0.1 m) the hand stays 5 frames, the target despawns and respawns
+at the hand's rest position to guide it home; 1, 2 or 3 repetitions per clip. The 960 default
+clips are the thesis's 24 settings (repetitions 1/2/3 x random rotation off/on x radius
+0.7/0.35 x spawn mode adjacent/opposite) x 40 spawn choices (every spawn point for one
+repetition, random points for more).
+
+Hands follow minimum-jerk (quintic) paths from their current position and velocity to the
+target, so speed profiles are bell-shaped and durations grow with distance; the IK tracks the
+path each frame, warm-started from the last frame, within joint limits and a joint speed limit.
+
+Scaling: the thesis's cylinder (height 0.7 m, radii 0.35/0.7 m) is for a human whose hips are
+REFERENCE_HIPS_HEIGHT above the ground; for another rig every length of the cylinder is scaled
+by hips height / REFERENCE_HIPS_HEIGHT and the cylinder is centred on the hips.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from onerig.data.ik import IKConfig, ReachIK
+from onerig.kinematics import axis_angle_to_matrix, matrix_to_axis_angle, rotation_between
+from onerig.rigs import Rig
+
+REFERENCE_HIPS_HEIGHT = 1.0  # m
+SETTINGS = [(reps, rot, radius, mode)
+            for reps in (1, 2, 3) for rot in (False, True) for radius in (0.7, 0.35) for mode in ("adjacent", "opposite")]
+# hand state machine
+WAIT, REACH, HOLD, RETURN, HOME, DONE = range(6)
+
+
+@dataclass
+class ReachConfig:
+    clips: int = 960
+    frames: int = 300
+    fps: float = 60.0
+    seed: int = 2021
+    cylinder_height: float = 0.7
+    radii: tuple = (0.7, 0.35)
+    levels: int = 5
+    points_per_level: int = 8
+    contact_radius: float = 0.1
+    hold_frames: int = 5
+    start_delay_frames: int = 15  # each hand starts after a random 0..N frame delay
+    reach_time: tuple = (0.40, 0.60)  # T = a + b * distance / scale (s), Fitts-like
+    reach_time_max: float = 1.3
+    give_up_after: float = 1.2  # s past the path's end without contact: count as missed
+    random_rotation_deg: float = 50.0  # random target rotations: uniform axis, angle <= this
+    reachability_iterations: int = 60
+    prior_relaxed: float = 0.1  # posture prior scale when reaching as far as possible
+    relax_time: float = 0.3  # s after the path's end to relax fully
+    ik: IKConfig = field(default_factory=IKConfig)
+
+
+@dataclass
+class ClipSpec:
+    reps: int
+    random_rotation: bool
+    radius: float
+    mode: str
+    points: list  # per repetition: (left point index, right point index), index = level*8 + k
+
+
+def clip_specs(cfg: ReachConfig) -> list[ClipSpec]:
+    """Deterministic clip settings. Clip c uses setting c % 24 and spawn choice (c // 24) % 40,
+    so any prefix of clips covers all settings evenly."""
+    rng = np.random.default_rng(cfg.seed)
+    n_pts = cfg.levels * cfg.points_per_level
+    specs = []
+    for c in range(cfg.clips):
+        reps, rot, radius, mode = SETTINGS[c % len(SETTINGS)]
+        choice = (c // len(SETTINGS)) % n_pts
+        shift = 1 if mode == "adjacent" else cfg.points_per_level // 2
+        firsts = [choice] if reps == 1 else list(rng.integers(0, n_pts, reps))
+        pts = []
+        for p in firsts:
+            level, k = divmod(int(p), cfg.points_per_level)
+            other = level * cfg.points_per_level + (k + shift) % cfg.points_per_level
+            pts.append((int(p), other))
+        specs.append(ClipSpec(reps, rot, radius, mode, pts))
+    return specs
+
+
+def spawn_point(cfg: ReachConfig, index: int, radius: float, centre: np.ndarray, scale: float) -> np.ndarray:
+    level, k = divmod(index, cfg.points_per_level)
+    phi = 2 * math.pi * k / cfg.points_per_level  # from +Z (forward) toward +X (left)
+    y = centre[1] + scale * cfg.cylinder_height * (level / (cfg.levels - 1) - 0.5)
+    r = scale * radius
+    return np.array([centre[0] + r * math.sin(phi), y, centre[2] + r * math.cos(phi)])
+
+
+def random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    ang = math.radians(max_deg) * rng.uniform(0, 1)
+    return axis * ang
+
+
+def rig_scale(rig: Rig) -> float:
+    return float(rig.rest_positions()[rig.role("hips"), 1]) / REFERENCE_HIPS_HEIGHT
+
+
+def min_jerk(tau: torch.Tensor) -> torch.Tensor:
+    return tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
+
+
+@dataclass
+class Clips:
+    """Generator output for one rig (world space; the root is fixed at the origin)."""
+    q: np.ndarray  # [N, T, D] DOF values (the raw joint rotations)
+    target_pos: np.ndarray  # [N, T, 2, 3] current hand targets (spawned or home)
+    target_rot: np.ndarray  # [N, T, 2, 3, 3]
+    hand_contact: np.ndarray  # [N, T, 2] bool: wrist within contact radius of its target
+    events: np.ndarray  # [E, 7] int: clip, hand, rep, spawn frame, contact frame (-1), reachable, point
+    specs: list
+
+
+class ReachingGenerator:
+    def __init__(self, rig: Rig, cfg: ReachConfig):
+        self.rig, self.cfg = rig, cfg
+        self.ik = ReachIK(rig, cfg.ik)
+        self.kin = self.ik.kin
+        self.scale = rig_scale(rig)
+        rest_pos = rig.rest_positions()
+        self.centre = rest_pos[rig.role("hips")]
+        self.home = torch.tensor(rest_pos[self.ik.hands])  # [2, 3] wrist rest positions
+        # gaze when no target is out: ahead and a little down
+        self.idle_look = torch.tensor(self.centre + self.scale * np.array([0.0, 0.3, 1.5]))
+
+    def _targets(self, specs: list[ClipSpec]):
+        """Spawned targets per clip, repetition and hand: positions [N, R, 2, 3], rotations."""
+        cfg = self.cfg
+        rng = np.random.default_rng(cfg.seed + 1)
+        n, rmax = len(specs), max(s.reps for s in specs)
+        pos = np.zeros((n, rmax, 2, 3))
+        rot = np.tile(np.eye(3), (n, rmax, 2, 1, 1))
+        point = np.zeros((n, rmax, 2), dtype=np.int64)
+        for c, s in enumerate(specs):
+            for r, (a, b) in enumerate(s.points):
+                pa = spawn_point(cfg, a, s.radius, self.centre, self.scale)
+                pb = spawn_point(cfg, b, s.radius, self.centre, self.scale)
+                # the point further to the character's left (+X) goes to the left hand
+                (pl, il), (pr, ir) = ((pa, a), (pb, b)) if pa[0] >= pb[0] else ((pb, b), (pa, a))
+                pos[c, r] = pl, pr
+                point[c, r] = il, ir
+                if s.random_rotation:
+                    for h in range(2):
+                        rot[c, r, h] = axis_angle_to_matrix(
+                            *_axis_angle(random_rotation(rng, cfg.random_rotation_deg))).numpy()
+        # Orientation: the hand as if the arm pointed straight at the target with a neutral
+        # wrist (the minimal rotation of the rest arm direction onto shoulder -> target), then,
+        # for random-rotation clips, a random rotation of up to random_rotation_deg on top.
+        rest = self.rig.rest_positions()
+        sh = rest[[self.rig.role("left_upper_arm"), self.rig.role("right_upper_arm")]]
+        arm0 = torch.tensor(rest[self.ik.hands] - sh)  # [2, 3]
+        natural = rotation_between(arm0.expand(n, rmax, 2, 3), torch.tensor(pos - sh))
+        rot = (natural @ torch.tensor(rot)).numpy()
+        return pos, rot, point
+
+    def reachable(self, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+        """Static check: can both hands reach these targets at once, given unlimited time?
+
+        pos [M, 2, 3], rot [M, 2, 3, 3] -> [M, 2] bool. Solved from rest with many iterations,
+        no speed limit and no path: the best the rig can do, used as the denominator of the
+        reach-success metric.
+        """
+        m = len(pos)
+        q = self.kin.rest_dofs(m)
+        p, r = torch.tensor(pos), torch.tensor(rot)
+        look = p.mean(1)
+        for _ in range(self.cfg.reachability_iterations // self.cfg.ik.iterations):
+            q = self.ik.solve(q, q, p, r, look, self.cfg.fps, speed_limit=False,
+                              prior_scale=self.cfg.prior_relaxed)
+        wp, _ = self.kin(q)
+        d = (wp[:, self.ik.hands] - p).norm(dim=-1)
+        return (d < self.cfg.contact_radius).numpy()
+
+    def generate(self, progress=None) -> Clips:
+        cfg, kin = self.cfg, self.kin
+        specs = clip_specs(cfg)
+        n, t_len, fps = len(specs), cfg.frames, cfg.fps
+        tgt_pos, tgt_rot, point = self._targets(specs)
+        reps = torch.tensor([s.reps for s in specs])
+        rng = np.random.default_rng(cfg.seed + 2)
+        delay = torch.tensor(rng.integers(0, cfg.start_delay_frames + 1, (n, 2)))
+        tgt_pos_t, tgt_rot_t = torch.tensor(tgt_pos), torch.tensor(tgt_rot)
+        home_rot = torch.eye(3, dtype=torch.float64).expand(n, 2, 3, 3)
+        home_pos = self.home.expand(n, 2, 3)
+        b_idx = torch.arange(n)[:, None].expand(n, 2)
+        h_idx = torch.arange(2)[None, :].expand(n, 2)
+
+        q = kin.rest_dofs(n)
+        prior = torch.ones((n, 1), dtype=torch.float64)
+        state = torch.full((n, 2), WAIT)
+        rep = torch.zeros((n, 2), dtype=torch.long)
+        counter = torch.zeros((n, 2), dtype=torch.long)
+        cur_pos, cur_rot = home_pos.clone(), home_rot.clone()  # current target
+        # path: start pos/vel, end, start frame, duration (frames); rotation start/end
+        p0, v0, p1 = home_pos.clone(), torch.zeros(n, 2, 3, dtype=torch.float64), home_pos.clone()
+        f0, dur = torch.zeros((n, 2)), torch.ones((n, 2))
+        r0, r1 = home_rot.clone(), home_rot.clone()
+        deadline = torch.full((n, 2), 1e9)
+        spawn_frame = torch.full((n, point.shape[1], 2), -1, dtype=torch.long)
+        contact_frame = torch.full((n, point.shape[1], 2), -1, dtype=torch.long)
+
+        out_q = np.zeros((n, t_len, kin.rig.num_dof), dtype=np.float64)
+        out_tp = np.zeros((n, t_len, 2, 3))
+        out_tr = np.zeros((n, t_len, 2, 3, 3))
+        out_c = np.zeros((n, t_len, 2), dtype=bool)
+        hand_prev = home_pos.clone()
+        hand_now = home_pos.clone()
+
+        # the desired wrist pose of the last frame: new paths start from it (position, velocity,
+        # rotation), so the IK objective stays continuous and the pose never jumps
+        des_pos, des_prev, des_rot = home_pos.clone(), home_pos.clone(), home_rot.clone()
+
+        def start_path(mask, goal_pos, goal_rot, frame):
+            nonlocal p0, v0, p1, f0, dur, r0, r1, deadline
+            m3 = mask[..., None]
+            vel = (des_pos - des_prev) * fps
+            dist = (goal_pos - hand_now).norm(dim=-1)
+            secs = (cfg.reach_time[0] + cfg.reach_time[1] * dist / self.scale).clamp(max=cfg.reach_time_max)
+            p0 = torch.where(m3, des_pos, p0)
+            v0 = torch.where(m3, vel, v0)
+            p1 = torch.where(m3, goal_pos, p1)
+            f0 = torch.where(mask, torch.full_like(f0, frame), f0)
+            dur = torch.where(mask, secs * fps, dur)
+            deadline = torch.where(mask, frame + (secs + cfg.give_up_after) * fps, deadline)
+            r0 = torch.where(m3[..., None], des_rot, r0)
+            r1 = torch.where(m3[..., None], goal_rot, r1)
+
+        for t in range(t_len):
+            # ---- events decided on the state at the start of this frame ----------------
+            spawn = (state == WAIT) & (t >= delay)
+            spawn |= (state == HOME) & (counter >= cfg.hold_frames) & (rep < reps[:, None])
+            if spawn.any():
+                r_i = rep.clamp(max=point.shape[1] - 1)
+                gp, gr = tgt_pos_t[b_idx, r_i, h_idx], tgt_rot_t[b_idx, r_i, h_idx]
+                cur_pos = torch.where(spawn[..., None], gp, cur_pos)
+                cur_rot = torch.where(spawn[..., None, None], gr, cur_rot)
+                start_path(spawn, gp, gr, t)
+                spawn_frame[b_idx[spawn], r_i[spawn], torch.nonzero(spawn)[:, 1]] = t
+                state = torch.where(spawn, REACH, state)
+            done_home = (state == HOME) & (counter >= cfg.hold_frames) & (rep >= reps[:, None])
+            state = torch.where(done_home, DONE, state)
+            despawn = ((state == HOLD) & (counter >= cfg.hold_frames)) | ((state == REACH) & (t > deadline))
+            if despawn.any():
+                cur_pos = torch.where(despawn[..., None], home_pos, cur_pos)
+                cur_rot = torch.where(despawn[..., None, None], home_rot, cur_rot)
+                start_path(despawn, home_pos, home_rot, t)
+                rep = rep + despawn.long()
+                state = torch.where(despawn, RETURN, state)
+            stuck = (state == RETURN) & (t > deadline)  # could not get home: rest there anyway
+            state = torch.where(stuck, HOME, state)
+            counter = torch.where(stuck, 0, counter)
+
+            # ---- desired hand pose on the paths, then IK ---------------------------------
+            tau = ((t - f0) / dur).clamp(0, 1)
+            s = min_jerk(tau)
+            hp = p0 + (p1 - p0) * s[..., None]
+            # velocity carried into the path: + v0 * T * (tau - 6 tau^3 + 8 tau^4 - 3 tau^5)
+            hp = hp + v0 * (dur / fps)[..., None] * (tau - 6 * tau ** 3 + 8 * tau ** 4 - 3 * tau ** 5)[..., None]
+            rel = matrix_to_axis_angle(r0.transpose(-1, -2) @ r1)
+            hr = r0 @ _rotvec_matrix(rel * s[..., None])
+            des_prev, des_pos, des_rot = des_pos, hp, hr
+            active = (state == REACH) | (state == HOLD)
+            look = torch.where(active[..., None], cur_pos, self.idle_look).mean(1)
+            # a hand still short of its target after its path ended relaxes the posture prior
+            # (to prior_relaxed within relax_time): it reaches as far as the rig can
+            # (rate-limited both ways, so the posture never snaps when the target changes)
+            late = ((t > f0 + dur) & (state == REACH)).any(1, keepdim=True)
+            rate = (1 - cfg.prior_relaxed) / (cfg.relax_time * fps)
+            prior = torch.where(late, prior - rate, prior + rate).clamp(cfg.prior_relaxed, 1.0)
+            q = self.ik.solve(q, q, hp, hr, look, fps, prior_scale=prior)
+            pos, _ = kin(q)
+            hand_prev, hand_now = hand_now, pos[:, self.ik.hands]
+
+            # ---- contacts and state updates after this frame's pose ----------------------
+            contact = (hand_now - cur_pos).norm(dim=-1) < cfg.contact_radius
+            new_hold = (state == REACH) & contact
+            if new_hold.any():
+                r_i = rep.clamp(max=point.shape[1] - 1)
+                contact_frame[b_idx[new_hold], r_i[new_hold], torch.nonzero(new_hold)[:, 1]] = t
+            arrive = (state == RETURN) & contact
+            state = torch.where(new_hold, HOLD, torch.where(arrive, HOME, state))
+            counter = torch.where(new_hold | arrive, 0, counter + 1)
+
+            out_q[:, t] = q.numpy()
+            out_tp[:, t] = cur_pos.numpy()
+            out_tr[:, t] = cur_rot.numpy()
+            out_c[:, t] = contact.numpy()
+            if progress is not None:
+                progress(t + 1, t_len)
+
+        # ---- per-target events and reachability --------------------------------------------
+        ev = [(c, h, r, int(spawn_frame[c, r, h]), int(contact_frame[c, r, h]), int(point[c, r, h]))
+              for c in range(n) for r in range(specs[c].reps) for h in range(2)]
+        # reachability is judged per spawn (both hands' targets of that repetition together)
+        pairs = [(c, r) for c in range(n) for r in range(specs[c].reps)]
+        ci, ri = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+        ok = self.reachable(tgt_pos[ci, ri], tgt_rot[ci, ri])
+        reach_of = {(c, r): ok[i] for i, (c, r) in enumerate(pairs)}
+        events = np.array([[c, h, r, sf, cf, int(reach_of[(c, r)][h]), pt] for c, h, r, sf, cf, pt in ev],
+                          dtype=np.int64).reshape(-1, 7)
+        return Clips(out_q, out_tp, out_tr, out_c, events, specs)
+
+
+def _axis_angle(v: np.ndarray):
+    t = torch.tensor(v)
+    ang = t.norm()
+    return (t / ang if ang > 0 else torch.tensor([1.0, 0, 0], dtype=torch.float64)), ang
+
+
+def _rotvec_matrix(v: torch.Tensor) -> torch.Tensor:
+    ang = v.norm(dim=-1)
+    axis = v / ang.clamp_min(1e-12)[..., None]
+    axis = torch.where((ang > 1e-12)[..., None], axis, torch.tensor([1.0, 0, 0], dtype=v.dtype))
+    return axis_angle_to_matrix(axis, ang)

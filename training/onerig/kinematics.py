@@ -1,0 +1,241 @@
+"""Rotations, forward kinematics and root space, batched in torch.
+
+The same names exist in the browser runtime (web/core/kinematics.ts), so a function here and its
+TypeScript twin can be checked against each other by fixtures.
+
+Conventions (shared with the rig format):
+- Y up, character faces +Z, the character's left is +X; right-handed.
+- Rotation matrices act on column vectors; a joint's world rotation's columns are its local
+  axes in world space: column 0 = "right" axis (+X, the character's left at rest), column 1 =
+  "up" (+Y), column 2 = "forward" (+Z).
+- Quaternions are (x, y, z, w), as in three.js.
+- 6D rotation = (forward, up) = (column 2, column 1), the thesis's "pair of Cartesian forward
+  and up vectors".
+- A joint's local rotation is the product of its DOF rotations in file order (intrinsic):
+  R_local = R_a1(t1) @ R_a2(t2) @ R_a3(t3); the root's translation DOFs add to its offset.
+"""
+from __future__ import annotations
+
+import torch
+
+from onerig.rigs import ROT_AXES, TRANS_AXES, Rig
+
+AXIS_INDEX = {"x": 0, "y": 1, "z": 2, "tx": 0, "ty": 1, "tz": 2}
+
+
+def skew(v: torch.Tensor) -> torch.Tensor:
+    """[..., 3] -> [..., 3, 3] cross-product matrix."""
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(v.shape + (3,))
+
+
+def axis_angle_to_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rodrigues. axis [..., 3] unit, angle [...] radians -> [..., 3, 3]."""
+    k = skew(axis)
+    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
+    eye = torch.eye(3, dtype=axis.dtype, device=axis.device)
+    return eye + s * k + (1 - c) * (k @ k)
+
+
+def matrix_to_axis_angle(r: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] -> rotation vector [..., 3] (axis * angle), via quaternions for stability."""
+    q = matrix_to_quat(r)
+    xyz, w = q[..., :3], q[..., 3:]
+    sin_half = xyz.norm(dim=-1, keepdim=True)
+    angle = 2 * torch.atan2(sin_half, w)
+    scale = torch.where(sin_half > 1e-9, angle / sin_half.clamp_min(1e-12), 2.0 / w.clamp_min(1e-12))
+    return xyz * scale
+
+
+def rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Minimal rotation [..., 3, 3] taking direction a [..., 3] to direction b [..., 3]."""
+    a = torch.nn.functional.normalize(a, dim=-1)
+    b = torch.nn.functional.normalize(b, dim=-1)
+    axis = torch.cross(a, b, dim=-1)
+    s = axis.norm(dim=-1)
+    c = (a * b).sum(-1)
+    # antiparallel: any axis perpendicular to a
+    perp = torch.cross(a, torch.tensor([1.0, 0.0, 0.0], dtype=a.dtype).expand_as(a), dim=-1)
+    perp = torch.where(perp.norm(dim=-1, keepdim=True) > 1e-6, perp,
+                       torch.cross(a, torch.tensor([0.0, 1.0, 0.0], dtype=a.dtype).expand_as(a), dim=-1))
+    axis = torch.where((s > 1e-9)[..., None], axis / s.clamp_min(1e-12)[..., None],
+                       torch.nn.functional.normalize(perp, dim=-1))
+    return axis_angle_to_matrix(axis, torch.atan2(s, c))
+
+
+def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """(x, y, z, w) [..., 4] -> [..., 3, 3] (normalises q)."""
+    q = q / q.norm(dim=-1, keepdim=True)
+    x, y, z, w = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], -1).reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(r: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] -> (x, y, z, w) [..., 4] with w >= 0 (Shepperd's method, branch-free)."""
+    m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
+    # four candidate |components|, pick the largest for a well-conditioned division
+    cand = torch.stack([1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22, 1 + m00 + m11 + m22], -1)
+    i = cand.argmax(-1, keepdim=True)
+    big = torch.sqrt(cand.gather(-1, i).clamp_min(1e-12)) * 0.5  # [..., 1]
+    d21, d12 = r[..., 2, 1], r[..., 1, 2]
+    d02, d20 = r[..., 0, 2], r[..., 2, 0]
+    d10, d01 = r[..., 1, 0], r[..., 0, 1]
+    rows = torch.stack([
+        torch.stack([cand[..., 0], d01 + d10, d02 + d20, d21 - d12], -1),
+        torch.stack([d01 + d10, cand[..., 1], d12 + d21, d02 - d20], -1),
+        torch.stack([d02 + d20, d12 + d21, cand[..., 2], d10 - d01], -1),
+        torch.stack([d21 - d12, d02 - d20, d10 - d01, cand[..., 3]], -1),
+    ], -2)  # [..., 4(case), 4(xyzw)]
+    q = rows.gather(-2, i[..., None].expand(i.shape[:-1] + (1, 4))).squeeze(-2) / (4 * big)
+    return q * torch.where(q[..., 3:] < 0, -1.0, 1.0)
+
+
+def matrix_to_6d(r: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] -> (forward, up) [..., 6]."""
+    return torch.cat([r[..., :, 2], r[..., :, 1]], -1)
+
+
+def sixd_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+    """(forward, up) [..., 6] -> [..., 3, 3], Gram-Schmidt keeping forward exact."""
+    f = torch.nn.functional.normalize(d6[..., :3], dim=-1)
+    u = d6[..., 3:] - (d6[..., 3:] * f).sum(-1, keepdim=True) * f
+    u = torch.nn.functional.normalize(u, dim=-1)
+    x = torch.cross(u, f, dim=-1)  # right-handed: x = y cross z
+    return torch.stack([x, u, f], -1)
+
+
+class Kinematics:
+    """A rig's FK, precomputed for batched use.
+
+    q: DOF values [..., D] in the rig's DOF order (radians / metres).
+    """
+
+    def __init__(self, rig: Rig, dtype: torch.dtype = torch.float64):
+        self.rig = rig
+        self.dtype = dtype
+        self.parents = [int(p) for p in rig.parents]
+        self.offsets = torch.tensor(rig.offsets, dtype=dtype)  # [J, 3]
+        eye = torch.eye(3, dtype=dtype)
+        # Rotation DOFs grouped by slot (position inside their joint's DOF list), so local
+        # rotations build in at most 3 vectorised steps instead of one per DOF.
+        self.slots: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        per_joint: dict[int, list[int]] = {}
+        for i, d in enumerate(rig.dofs):
+            if d.axis in ROT_AXES:
+                per_joint.setdefault(d.joint, []).append(i)
+        self.dof_slot = torch.full((rig.num_dof,), -1, dtype=torch.long)
+        for s in range(max((len(v) for v in per_joint.values()), default=0)):
+            joints = [j for j, v in per_joint.items() if len(v) > s]
+            dof_idx = [per_joint[j][s] for j in joints]
+            axes = eye[[AXIS_INDEX[rig.dofs[i].axis] for i in dof_idx]]  # [n, 3]
+            k = skew(axes)
+            self.slots.append((torch.tensor(joints), torch.tensor(dof_idx), k, k @ k))
+            self.dof_slot[dof_idx] = s
+        self.trans_dofs = [(i, AXIS_INDEX[d.axis]) for i, d in enumerate(rig.dofs) if d.axis in TRANS_AXES]
+        self.dof_joint = torch.tensor([d.joint for d in rig.dofs])
+        self.dof_axis = eye[[AXIS_INDEX[d.axis] for d in rig.dofs]]  # [D, 3] local axis
+        self.is_rotation = torch.tensor([d.axis in ROT_AXES for d in rig.dofs])
+        self.lo = torch.tensor([d.lo for d in rig.dofs], dtype=dtype)
+        self.hi = torch.tensor([d.hi for d in rig.dofs], dtype=dtype)
+
+    def rest_dofs(self, *batch: int) -> torch.Tensor:
+        return torch.zeros(batch + (self.rig.num_dof,), dtype=self.dtype)
+
+    def local_rotations(self, q: torch.Tensor, keep_partials: bool = False):
+        """q [..., D] -> local rotations [..., J, 3, 3].
+
+        With keep_partials, also returns per-slot partial products P_s [..., J, 3, 3] =
+        R_a1 @ ... @ R_a(s) (the frame in which slot s's axis lives), for Jacobians.
+        """
+        batch = q.shape[:-1]
+        eye = torch.eye(3, dtype=q.dtype)
+        r = eye.expand(batch + (self.rig.num_joints, 3, 3)).clone()
+        partials = []
+        for joints, dof_idx, k, k2 in self.slots:
+            if keep_partials:
+                partials.append(r.clone())
+            t = q[..., dof_idx]
+            m = eye + torch.sin(t)[..., None, None] * k + (1 - torch.cos(t))[..., None, None] * k2
+            r[..., joints, :, :] = r[..., joints, :, :] @ m
+        return (r, partials) if keep_partials else r
+
+    def root_offset(self, q: torch.Tensor) -> torch.Tensor:
+        """[..., 3] root position: its offset plus translation DOFs."""
+        o = self.offsets[0].expand(q.shape[:-1] + (3,)).clone()
+        for i, a in self.trans_dofs:
+            o[..., a] = o[..., a] + q[..., i]
+        return o
+
+    def forward(self, q: torch.Tensor, local: torch.Tensor | None = None):
+        """q [..., D] -> world positions [..., J, 3], world rotations [..., J, 3, 3]."""
+        if local is None:
+            local = self.local_rotations(q)
+        return forward_kinematics(self.parents, self.offsets, local, self.root_offset(q))
+
+    __call__ = forward
+
+    def dof_axes_world(self, world_rot: torch.Tensor, partials: list[torch.Tensor], dofs: torch.Tensor):
+        """World axes [..., n, 3] of rotation DOFs `dofs` [n] (indices into the rig's DOFs)."""
+        joints = self.dof_joint[dofs]
+        parent = torch.tensor([self.parents[j] for j in joints.tolist()])
+        eye = torch.eye(3, dtype=world_rot.dtype)
+        pr = torch.where((parent >= 0)[:, None, None], world_rot[..., parent.clamp_min(0), :, :], eye)
+        slot = self.dof_slot[dofs]
+        frames = torch.stack([partials[s][..., j, :, :] for s, j in zip(slot.tolist(), joints.tolist())], -3)
+        return ((pr @ frames) @ self.dof_axis[dofs][:, :, None].to(world_rot.dtype))[..., 0]
+
+
+def forward_kinematics(parents: list[int], offsets: torch.Tensor, local_rot: torch.Tensor,
+                       root_pos: torch.Tensor):
+    """Generic FK. local_rot [..., J, 3, 3], offsets [J, 3], root_pos [..., 3].
+
+    Returns world positions [..., J, 3] and rotations [..., J, 3, 3].
+    """
+    pos, rot = [], []
+    for j, p in enumerate(parents):
+        if p < 0:
+            pos.append(root_pos)
+            rot.append(local_rot[..., j, :, :])
+        else:
+            pos.append(pos[p] + (rot[p] @ offsets[j].to(local_rot.dtype)[:, None])[..., 0])
+            rot.append(rot[p] @ local_rot[..., j, :, :])
+    return torch.stack(pos, -2), torch.stack(rot, -3)
+
+
+def root_frame(left_hip: torch.Tensor, right_hip: torch.Tensor):
+    """Root space: origin on the ground under the midpoint of the hip joints (the thighs'
+    roots), +X toward the left hip, Y up, +Z forward.
+
+    Built from the two hip joints rather than the pelvis so a pelvis that bows forward (the
+    generator's hip hinge, or any pitch) neither moves nor turns the root.
+    left_hip, right_hip [..., 3] -> root position [..., 3], root rotation [..., 3, 3] (a yaw).
+    """
+    x = left_hip - right_hip
+    x = torch.stack([x[..., 0], torch.zeros_like(x[..., 0]), x[..., 2]], -1)
+    x = torch.nn.functional.normalize(x, dim=-1)
+    up = torch.zeros_like(x)
+    up[..., 1] = 1
+    root_rot = torch.stack([x, up, torch.cross(x, up, dim=-1)], -1)
+    mid = (left_hip + right_hip) / 2
+    root_pos = torch.stack([mid[..., 0], torch.zeros_like(mid[..., 0]), mid[..., 2]], -1)
+    return root_pos, root_rot
+
+
+def to_root_space(pos: torch.Tensor, rot: torch.Tensor | None, root_pos: torch.Tensor, root_rot: torch.Tensor):
+    """World -> root space. pos [..., N, 3], rot [..., N, 3, 3] (or None); root [..., 3], [..., 3, 3]."""
+    # row-vector form: (R^T d)^T = d^T R
+    p = ((pos - root_pos[..., None, :])[..., None, :] @ root_rot[..., None, :, :])[..., 0, :]
+    r = None if rot is None else root_rot.transpose(-1, -2)[..., None, :, :] @ rot
+    return p, r
+
+
+def from_root_space(pos: torch.Tensor, rot: torch.Tensor | None, root_pos: torch.Tensor, root_rot: torch.Tensor):
+    """Root space -> world; inverse of to_root_space."""
+    p = (root_rot[..., None, :, :] @ pos[..., None])[..., 0] + root_pos[..., None, :]
+    r = None if rot is None else root_rot[..., None, :, :] @ rot
+    return p, r
