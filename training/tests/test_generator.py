@@ -1,0 +1,88 @@
+"""The reaching generator: schedules, natural motion, limits, planted feet, determinism."""
+import numpy as np
+import pytest
+import torch
+
+from onerig.data.reaching import SETTINGS, ReachConfig, ReachingGenerator, clip_specs, spawn_point
+from onerig.rigs import load_rig
+
+
+@pytest.fixture(scope="module")
+def run():
+    rig = load_rig("R1")
+    cfg = ReachConfig(clips=6, frames=300)
+    gen = ReachingGenerator(rig, cfg)
+    return rig, cfg, gen, gen.generate()
+
+
+def test_960_clips_cover_the_thesis_settings():
+    specs = clip_specs(ReachConfig())
+    assert len(specs) == 960 and len(SETTINGS) == 24
+    for reps, rot, radius, mode in SETTINGS:
+        group = [s for s in specs if (s.reps, s.random_rotation, s.radius, s.mode) == (reps, rot, radius, mode)]
+        assert len(group) == 40
+        if reps == 1:  # one repetition: every spawn point once
+            assert sorted(s.points[0][0] for s in group) == list(range(40))
+        for s in group:
+            assert len(s.points) == reps
+            for a, b in s.points:
+                assert a // 8 == b // 8  # same level
+                assert (b - a) % 8 == (1 if mode == "adjacent" else 4)
+
+
+def test_spawn_points_on_scaled_cylinder():
+    cfg = ReachConfig()
+    centre = np.array([0.0, 1.0, 0.0])
+    pts = np.array([spawn_point(cfg, i, 0.7, centre, 0.5) for i in range(40)])
+    np.testing.assert_allclose(np.linalg.norm(pts[:, [0, 2]], axis=1), 0.35)
+    np.testing.assert_allclose(sorted(set(np.round(pts[:, 1], 6))), 1.0 + 0.5 * np.linspace(-0.35, 0.35, 5))
+    np.testing.assert_allclose(pts[0], [0, 1.0 - 0.175, 0.35], atol=1e-12)  # k = 0 is in front (+Z)
+    assert pts[2, 0] > 0.34  # k = 2 is on the character's left (+X)
+
+
+def test_deterministic_by_seed(run):
+    rig, cfg, gen, clips = run
+    again = ReachingGenerator(rig, ReachConfig(clips=2, frames=300)).generate()
+    assert np.array_equal(again.q, clips.q[:2])
+
+
+def test_joint_limits_and_planted_feet(run):
+    rig, cfg, gen, clips = run
+    lo = np.array([d.lo for d in rig.dofs])
+    hi = np.array([d.hi for d in rig.dofs])
+    assert ((clips.q >= lo - 1e-12) & (clips.q <= hi + 1e-12)).all()
+    pos, _ = gen.kin(torch.tensor(clips.q))
+    feet = [rig.role("left_foot"), rig.role("right_foot"), rig.role("left_toe"), rig.role("right_toe")]
+    drift = (pos[:, :, feet] - torch.tensor(rig.rest_positions()[feet])).abs().max()
+    assert drift < 1e-9
+
+
+def test_reaches_with_bell_shaped_speed_and_no_pops(run):
+    rig, cfg, gen, clips = run
+    pos, _ = gen.kin(torch.tensor(clips.q))
+    hands = pos[:, :, gen.ik.hands].numpy()
+    ev = clips.events
+    assert (ev[:, 4] >= 0).sum() >= len(ev) // 2  # most targets of these clips get touched
+    # clip 0: one repetition, radius 0.7 in front: the first reach's speed rises then falls
+    c, h, _, spawn, contact = ev[0][:5]
+    assert contact > spawn
+    speed = np.linalg.norm(np.diff(hands[c, spawn:contact + 1, h], axis=0), axis=-1) * cfg.fps
+    peak = speed.argmax()
+    assert 0.2 * len(speed) < peak < 0.9 * len(speed)
+    assert speed[0] < 0.3 * speed[peak] and speed.max() < 3.0
+    # no pops: hand speed never exceeds a human 3 m/s; joints move < max_speed per frame
+    allspeed = np.linalg.norm(np.diff(hands, axis=1), axis=-1) * cfg.fps
+    assert allspeed.max() < 3.0
+    rot = [i for i, d in enumerate(rig.dofs) if d.is_rotation]
+    assert np.abs(np.diff(clips.q[..., rot], axis=1)).max() <= cfg.ik.max_speed / cfg.fps + 1e-9
+
+
+def test_contact_holds_then_target_returns_home(run):
+    rig, cfg, gen, clips = run
+    c, h, _, spawn, contact = clips.events[0][:5]
+    home = gen.home.numpy()[h]
+    tp = clips.target_pos[c, :, h]
+    assert not np.allclose(tp[contact], home)
+    # the target stays for the 5-frame hold, then respawns at the hand's rest position
+    assert np.allclose(tp[contact:contact + cfg.hold_frames], tp[contact])
+    assert np.allclose(tp[contact + cfg.hold_frames + 1], home)
