@@ -38,6 +38,12 @@ def cmd_data(args: argparse.Namespace) -> int:
     return generate_cli(args)
 
 
+def cmd_figures(args: argparse.Namespace) -> int:
+    from onerig.data.figures import figures_cli
+
+    return figures_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m onerig", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -62,7 +68,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="data", help="output folder (default: data/)")
     s.add_argument("--no-report", action="store_true", help="skip the quality report and plots")
     s.add_argument("--workers", type=int, default=0, help="parallel rig processes (default: CPU count)")
+    s.add_argument("--force", action="store_true", help="regenerate rigs whose file already exists")
     s.set_defaults(func=cmd_data)
+
+    s = sub.add_parser("figures", help="render the doc pictures (rigs at rest, a reaching strip) from the data")
+    s.add_argument("--data", default="data", help="dataset folder (default: data/)")
+    s.add_argument("--rig", default="R1", help="rig whose clip to show (default: R1)")
+    s.add_argument("--clip", type=int, help="clip index (default: the first 2-repetition test clip)")
+    s.add_argument("--out", default="docs/img")
+    s.set_defaults(func=cmd_figures)
     return p
 
 

@@ -25,6 +25,7 @@ import json
 import os
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,7 @@ from onerig.rigs import KEY_ROLES, SELECTED_ROLES, Rig, RigError, load_rig
 SCHEMA = "onerig.dataset"
 SCHEMA_VERSION = 1
 SPLIT_SEED = 2021
+GENERATOR_VERSION = 1  # bump when the generator's output changes, so old files are regenerated
 EVENT_COLUMNS = ("clip", "hand", "rep", "spawn_frame", "contact_frame", "reachable", "point", "outcome")
 OUTCOMES = ("contacted", "missed", "cut_off", "not_spawned")  # outcome column codes 0..3
 
@@ -81,7 +83,8 @@ def train_stats(x: np.ndarray, split: np.ndarray):
 
 
 def config_hash(rig: Rig, cfg: ReachConfig) -> str:
-    blob = json.dumps([rig.to_json(), dataclasses.asdict(cfg), SCHEMA_VERSION], sort_keys=True, default=str)
+    blob = json.dumps([rig.to_json(), dataclasses.asdict(cfg), SCHEMA_VERSION, GENERATOR_VERSION],
+                      sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -144,9 +147,13 @@ def generate_rig(rig: Rig, cfg: ReachConfig, progress=None) -> dict:
 
 
 def save_dataset(path: Path, arrays: dict) -> None:
+    """An .npz (np.load reads it) written with fast deflate: np.savez_compressed's fixed level
+    spends ~4x longer for ~10% smaller files on this data."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, arr in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
     os.replace(tmp, path)
 
 
@@ -177,11 +184,11 @@ def existing_hash(path: Path) -> str | None:
 
 def _run_one(job):
     """Worker: generate, save, report one rig. job = (rig name/path, cfg, out dir, report, queue)."""
-    name, cfg, out, report, queue = job
+    name, cfg, out, report, force, queue = job
     torch.set_num_threads(1)  # one core per rig process
     rig = load_rig(name)
     path = out / f"{rig.name}.npz"
-    if path.exists() and existing_hash(path) == config_hash(rig, cfg):
+    if not force and path.exists() and existing_hash(path) == config_hash(rig, cfg):
         queue.put((rig.name, cfg.frames, "kept"))
         return rig.name, "kept", 0.0
     t0 = time.time()
@@ -219,7 +226,7 @@ def generate_cli(args) -> int:
     ctx = mp.get_context("spawn")
     with ctx.Manager() as mgr:
         queue = mgr.Queue()
-        jobs = [(n, cfg, out, not args.no_report, queue) for n in names]
+        jobs = [(n, cfg, out, not args.no_report, args.force, queue) for n in names]
         bar = tqdm(total=len(names) * cfg.frames, unit="frame-steps", desc="generating", file=sys.stderr)
         with ctx.Pool(workers) as pool:
             res = pool.map_async(_run_one, jobs)

@@ -1,0 +1,107 @@
+"""Doc pictures rendered from the data itself: the rigs side by side at rest, and one reaching
+clip as a strip of frames. `python -m onerig figures --data data --out docs/img`.
+
+matplotlib draws the skeletons in a fixed three-quarter orthographic view: bones as thick
+lines, key joints as dots, the hand targets as coloured markers.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from onerig.rigs import BUILTIN, Rig, load_rig
+
+LEFT, RIGHT, BONE = "#e4572e", "#2e86ab", "#3b3b3b"
+YAW = np.radians(-30.0)  # view from the character's front-left
+
+
+def _project(p: np.ndarray) -> np.ndarray:
+    """[..., 3] world -> [..., 2] screen (x right, y up), seen from in front of the character
+    (a camera on +Z looking back, turned by YAW): the character's left (+X) is screen right."""
+    c, s = np.cos(YAW), np.sin(YAW)
+    return np.stack([c * p[..., 0] + s * p[..., 2], p[..., 1]], -1)
+
+
+def _draw(ax, rig: Rig, pos: np.ndarray, dx: float = 0.0, targets=None, alpha=1.0):
+    sp = _project(pos)
+    sp[:, 0] += dx
+    for j, p in enumerate(rig.parents):
+        if p >= 0:
+            ax.plot(sp[[p, j], 0], sp[[p, j], 1], color=BONE, lw=3, solid_capstyle="round", alpha=alpha)
+    for role, col in (("left_hand", LEFT), ("right_hand", RIGHT)):
+        j = rig.role(role)
+        ax.plot(*sp[j], "o", color=col, ms=5, alpha=alpha)
+    if targets is not None:
+        ts = _project(targets)
+        ts[:, 0] += dx
+        for t, col in zip(ts, (LEFT, RIGHT)):
+            ax.plot(*t, marker="*", color=col, ms=11, mec="k", mew=0.5)
+    ax.plot([dx - 0.35, dx + 0.35], [0, 0], color="#999", lw=1)
+
+
+def rigs_figure(path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rigs = [load_rig(n) for n in BUILTIN]
+    fig, ax = plt.subplots(figsize=(10, 3.6))
+    for i, rig in enumerate(rigs):
+        dx = i * 0.75
+        _draw(ax, rig, rig.rest_positions(), dx)
+        ax.text(dx, -0.12, f"{rig.name}: {rig.num_joints} joints, {rig.num_dof} DOF\navg bone "
+                f"{rig.avg_bone_length:.3f} m", ha="center", va="top", fontsize=8)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    ax.set_ylim(-0.3, 2.0)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def clip_figure(data_file: Path, path: Path, clip: int | None = None, frames: int = 8) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from onerig.data.dataset import load_dataset
+    from onerig.rigs import parse_rig
+
+    d = load_dataset(data_file)
+    s = d["schema"]
+    rig = parse_rig(s["rig"], str(data_file))
+    a, b = s["features"]["pos"]
+    ta, tb = s["features"]["target_pos"]
+    if clip is None:  # the first test clip with two repetitions, for a lively strip
+        cands = np.nonzero((d["split"] == 2) & (d["clip_reps"] == 2))[0]
+        clip = int(cands[0]) if len(cands) else 0
+    x = d["X"][clip]
+    pos = x[:, a:b].reshape(len(x), -1, 3)
+    tgt = x[:, ta:tb].reshape(len(x), -1, 3)[:, :2]
+    ev = d["events"][d["events"][:, 0] == clip]
+    end = int(min(len(x) - 1, max(ev[:, 4].max() + 40, 60))) if len(ev) else len(x) - 1
+    picks = np.linspace(0, end, frames).astype(int)
+    fig, axes = plt.subplots(1, frames, figsize=(1.5 * frames, 3.2))
+    for ax, t in zip(axes, picks):
+        _draw(ax, rig, pos[t], 0.0, targets=tgt[t])
+        ax.set_title(f"{t / s['fps']:.2f} s", fontsize=8)
+        ax.set_aspect("equal")
+        ax.set_xlim(-0.9, 0.9)
+        ax.set_ylim(-0.05, 2.0)
+        ax.axis("off")
+    fig.suptitle(f"{rig.name}, clip {clip}: {int(d['clip_reps'][clip])} repetitions, radius "
+                 f"{float(d['clip_radius'][clip]):.2f}, {d['clip_mode'][clip]} (stars: targets)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def figures_cli(args) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rigs_figure(out / "rigs-rest.png")
+    data_file = Path(args.data) / f"{args.rig}.npz"
+    clip_figure(data_file, out / f"reach-strip-{args.rig}.png", args.clip)
+    print(f"wrote {out / 'rigs-rest.png'} and {out / f'reach-strip-{args.rig}.png'}")
+    return 0
