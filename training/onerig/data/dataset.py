@@ -39,7 +39,7 @@ from onerig.rigs import KEY_ROLES, SELECTED_ROLES, Rig, RigError, load_rig
 SCHEMA = "onerig.dataset"
 SCHEMA_VERSION = 1
 SPLIT_SEED = 2021
-GENERATOR_VERSION = 1  # bump when the generator's output changes, so old files are regenerated
+GENERATOR_VERSION = 5  # bump when the generator's output changes, so old files are regenerated
 EVENT_COLUMNS = ("clip", "hand", "rep", "spawn_frame", "contact_frame", "reachable", "point", "outcome")
 OUTCOMES = ("contacted", "missed", "cut_off", "not_spawned")  # outcome column codes 0..3
 
@@ -176,9 +176,11 @@ def load_dataset(path: str | Path) -> dict:
 
 
 def existing_hash(path: Path) -> str | None:
+    """The config hash of an existing dataset file, reading only its schema member."""
     try:
-        return load_dataset(path)["schema"].get("config_hash")
-    except DatasetError:
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(str(z["schema"])).get("config_hash")
+    except (OSError, ValueError, KeyError, EOFError):
         return None
 
 
@@ -188,9 +190,10 @@ def _run_one(job):
     torch.set_num_threads(1)  # one core per rig process
     rig = load_rig(name)
     path = out / f"{rig.name}.npz"
+    shape = (cfg.clips, cfg.frames, layout(rig)["V"][1])
     if not force and path.exists() and existing_hash(path) == config_hash(rig, cfg):
         queue.put((rig.name, cfg.frames, "kept"))
-        return rig.name, "kept", 0.0
+        return rig.name, "kept", 0.0, shape
     t0 = time.time()
     last = [0]
 
@@ -203,7 +206,7 @@ def _run_one(job):
     if report:
         from onerig.data.report import write_report
         write_report(path, arrays)
-    return rig.name, "generated", time.time() - t0
+    return rig.name, "generated", time.time() - t0, shape
 
 
 def generate_cli(args) -> int:
@@ -241,12 +244,9 @@ def generate_cli(args) -> int:
         bar.close()
     total = time.time() - t0
     frames = 0
-    for name, status, secs in results:
-        path = out / f"{name}.npz"
-        d = load_dataset(path)
-        x = d["X"]
-        frames += x.shape[0] * x.shape[1]
-        print(f"{path}: {status}, {x.shape[0]} clips x {x.shape[1]} frames x {x.shape[2]} features"
+    for name, status, secs, (n, t, f) in results:
+        frames += n * t
+        print(f"{out / name}.npz: {status}, {n} clips x {t} frames x {f} features"
               + (f" in {secs:.1f} s" if status == "generated" else ""))
     print(f"total {total:.1f} s for {frames} frames: {frames / total:.0f} frames/s "
           f"({frames / 60.0 / total:.0f}x real time at 60 fps)")

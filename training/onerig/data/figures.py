@@ -2,7 +2,7 @@
 clip as a strip of frames. `python -m onerig figures --data data --out docs/img`.
 
 matplotlib draws the skeletons in a fixed three-quarter orthographic view: bones as thick
-lines, key joints as dots, the hand targets as coloured markers.
+lines, the hands as dots, the hand targets as stars (orange: left, blue: right).
 """
 from __future__ import annotations
 
@@ -13,18 +13,15 @@ import numpy as np
 from onerig.rigs import BUILTIN, Rig, load_rig
 
 LEFT, RIGHT, BONE = "#e4572e", "#2e86ab", "#3b3b3b"
-YAW = np.radians(-30.0)  # view from the character's front-left
-
-
-def _project(p: np.ndarray) -> np.ndarray:
+def _project(p: np.ndarray, yaw_deg: float = -25.0) -> np.ndarray:
     """[..., 3] world -> [..., 2] screen (x right, y up), seen from in front of the character
     (a camera on +Z looking back, turned by YAW): the character's left (+X) is screen right."""
-    c, s = np.cos(YAW), np.sin(YAW)
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
     return np.stack([c * p[..., 0] + s * p[..., 2], p[..., 1]], -1)
 
 
-def _draw(ax, rig: Rig, pos: np.ndarray, dx: float = 0.0, targets=None, alpha=1.0):
-    sp = _project(pos)
+def _draw(ax, rig: Rig, pos: np.ndarray, dx: float = 0.0, targets=None, alpha=1.0, yaw=-25.0):
+    sp = _project(pos, yaw)
     sp[:, 0] += dx
     for j, p in enumerate(rig.parents):
         if p >= 0:
@@ -33,7 +30,7 @@ def _draw(ax, rig: Rig, pos: np.ndarray, dx: float = 0.0, targets=None, alpha=1.
         j = rig.role(role)
         ax.plot(*sp[j], "o", color=col, ms=5, alpha=alpha)
     if targets is not None:
-        ts = _project(targets)
+        ts = _project(targets, yaw)
         ts[:, 0] += dx
         for t, col in zip(ts, (LEFT, RIGHT)):
             ax.plot(*t, marker="*", color=col, ms=11, mec="k", mew=0.5)
@@ -46,9 +43,9 @@ def rigs_figure(path: Path) -> None:
     import matplotlib.pyplot as plt
 
     rigs = [load_rig(n) for n in BUILTIN]
-    fig, ax = plt.subplots(figsize=(10, 3.6))
+    fig, ax = plt.subplots(figsize=(11, 3.8))
     for i, rig in enumerate(rigs):
-        dx = i * 0.75
+        dx = i * 1.0
         _draw(ax, rig, rig.rest_positions(), dx)
         ax.text(dx, -0.12, f"{rig.name}: {rig.num_joints} joints, {rig.num_dof} DOF\navg bone "
                 f"{rig.avg_bone_length:.3f} m", ha="center", va="top", fontsize=8)
@@ -73,22 +70,25 @@ def clip_figure(data_file: Path, path: Path, clip: int | None = None, frames: in
     rig = parse_rig(s["rig"], str(data_file))
     a, b = s["features"]["pos"]
     ta, tb = s["features"]["target_pos"]
-    if clip is None:  # the first test clip with two repetitions, for a lively strip
-        cands = np.nonzero((d["split"] == 2) & (d["clip_reps"] == 2))[0]
-        clip = int(cands[0]) if len(cands) else 0
+    ev_all = d["events"]
+    if clip is None:  # a test clip with one far, low reach in front: it shows leaning and bowing
+        first = ev_all[(ev_all[:, 2] == 0) & (ev_all[:, 1] == 0) & (ev_all[:, 7] == 0)]
+        good = [int(e[0]) for e in first if d["split"][e[0]] == 2 and d["clip_reps"][e[0]] == 1
+                and abs(float(d["clip_radius"][e[0]]) - 0.7) < 1e-6 and e[6] // 8 <= 1 and e[6] % 8 in (0, 1, 7)]
+        clip = good[0] if good else 0
     x = d["X"][clip]
     pos = x[:, a:b].reshape(len(x), -1, 3)
     tgt = x[:, ta:tb].reshape(len(x), -1, 3)[:, :2]
-    ev = d["events"][d["events"][:, 0] == clip]
+    ev = ev_all[ev_all[:, 0] == clip]
     end = int(min(len(x) - 1, max(ev[:, 4].max() + 40, 60))) if len(ev) else len(x) - 1
     picks = np.linspace(0, end, frames).astype(int)
-    fig, axes = plt.subplots(1, frames, figsize=(1.5 * frames, 3.2))
+    fig, axes = plt.subplots(1, frames, figsize=(1.6 * frames, 3.4))
     for ax, t in zip(axes, picks):
-        _draw(ax, rig, pos[t], 0.0, targets=tgt[t])
+        _draw(ax, rig, pos[t], 0.0, targets=tgt[t], yaw=-65.0)
         ax.set_title(f"{t / s['fps']:.2f} s", fontsize=8)
         ax.set_aspect("equal")
-        ax.set_xlim(-0.9, 0.9)
-        ax.set_ylim(-0.05, 2.0)
+        ax.set_xlim(-0.7, 0.9)
+        ax.set_ylim(-0.05, 1.9)
         ax.axis("off")
     fig.suptitle(f"{rig.name}, clip {clip}: {int(d['clip_reps'][clip])} repetitions, radius "
                  f"{float(d['clip_radius'][clip]):.2f}, {d['clip_mode'][clip]} (stars: targets)", fontsize=9)

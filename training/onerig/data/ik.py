@@ -14,6 +14,7 @@ planted while the character bows toward low targets.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -31,6 +32,8 @@ class IKConfig:
     look_weight: float = 0.03
     max_step: float = 0.12  # m: clamp the position error seen by one step
     max_speed: float = 6.0  # rad/s: joint speed limit per DOF (Bio-IK's "maximum velocity")
+    max_accel: float = 60.0  # rad/s^2: a joint cannot reverse in one frame, so no chatter
+    max_hand_speed: float = 2.5  # m/s: a hand far behind its path catches up no faster
     # posture prior stiffness per joint group (pulls toward rest); the spine is stiffer than
     # the arms so it only leans and twists when the arms alone fall short
     k_spine: float = 0.06
@@ -41,6 +44,7 @@ class IKConfig:
     k_hand: float = 0.02
     k_pelvis: float = 0.08
     hip_hinge: bool = True
+    elbow_bend_deg: float = 20.0  # the preferred (home) pose relaxes the elbows by this much
 
 
 class ReachIK:
@@ -74,7 +78,28 @@ class ReachIK:
         self.moves = torch.tensor(anc, dtype=dtype)
         neck_head = {rig.role("head")} | ({rig.role("neck")} if rig.has_role("neck") else set())
         self.moves[2] *= torch.tensor([float(j in neck_head) for j in joints], dtype=dtype)
-        self.stiff = torch.tensor([self._stiffness(j, i) for j, i in zip(joints, act)], dtype=dtype)
+        self.q_pref = self._preferred_pose()
+        # [2] DOF index lists (into the rig's DOFs) that move only the left / only the right hand
+        only = [(self.moves[h] > 0) & (self.moves[1 - h] == 0) for h in range(2)]
+        self.arm_dofs = [self.active[o] for o in only]
+        # the prior competes with J^T J, which grows with limb length squared: scale it with the
+        # rig so a small rig bends like a big one (scale = hips height / 1 m)
+        self.scale = float(rig.rest_positions()[hips, 1])
+        self.stiff = torch.tensor([self._stiffness(j, i) for j, i in zip(joints, act)], dtype=dtype) * self.scale ** 2
+
+    def _preferred_pose(self) -> torch.Tensor:
+        """[D] the pose the prior pulls toward and clips start from: rest, with the elbows
+        (each forearm's first rotation DOF) bent by elbow_bend_deg within their limits.
+        A straight arm is a singular IK pose; a slightly bent one is also how people stand."""
+        q = self.kin.rest_dofs()
+        for s in ("left", "right"):
+            j = self.rig.role(f"{s}_forearm")
+            rot = [i for i, d in enumerate(self.rig.dofs) if d.joint == j and d.is_rotation]
+            if rot:
+                d = self.rig.dofs[rot[0]]
+                bend = math.radians(self.cfg.elbow_bend_deg)
+                q[rot[0]] = -bend if d.lo <= -bend else (bend if d.hi >= bend else 0.0)
+        return q
 
     def _hip_hinge(self, hips: int) -> dict | None:
         """DOF indices for the hip hinge, or None if this rig's DOF layout cannot do it exactly.
@@ -135,10 +160,13 @@ class ReachIK:
 
     def solve(self, q: torch.Tensor, q_prev: torch.Tensor, hand_pos: torch.Tensor, hand_rot: torch.Tensor,
               look_at: torch.Tensor, fps: float, iterations: int | None = None, speed_limit: bool = True,
-              prior_scale: float | torch.Tensor = 1.0):
+              prior_scale: float | torch.Tensor = 1.0, v_prev: torch.Tensor | None = None,
+              q_pref: torch.Tensor | None = None):
         """One frame of tracking.
 
-        q, q_prev [B, D] (q_prev: last frame, for the speed limit); hand_pos [B, 2, 3] desired
+        q, q_prev [B, D] (q_prev: last frame, for the speed limit; v_prev [B, D] its change from the
+        frame before, for the acceleration limit; q_pref [B, D] overrides the preferred pose);
+        hand_pos [B, 2, 3] desired
         wrist positions; hand_rot [B, 2, 3, 3] desired wrist orientations; look_at [B, 3].
         prior_scale (a float or [B, 1]) < 1 weakens the posture prior: the static reachability
         check uses it, and the generator relaxes it while a hand is still short of its target.
@@ -150,17 +178,29 @@ class ReachIK:
         lo, hi = self.lo, self.hi
         if speed_limit:
             dmax = c.max_speed / fps
-            lo = torch.maximum(lo, q_prev[:, act] - dmax)
-            hi = torch.minimum(hi, q_prev[:, act] + dmax)
+            step_lo, step_hi = torch.full_like(q_prev[:, act], -dmax), torch.full_like(q_prev[:, act], dmax)
+            if v_prev is not None:
+                amax = c.max_accel / fps ** 2
+                step_lo = torch.maximum(step_lo, v_prev[:, act] - amax)
+                step_hi = torch.minimum(step_hi, v_prev[:, act] + amax)
+            # joint limits always win over the motion limits
+            lo, hi = lo.expand_as(step_lo), hi.expand_as(step_hi)
+            lo, hi = (torch.clamp(q_prev[:, act] + step_lo, lo, hi), torch.clamp(q_prev[:, act] + step_hi, lo, hi))
         stiff = self.stiff * prior_scale
+        pref = (self.q_pref if q_pref is None else q_pref)[..., act]
         smooth = c.smooth if speed_limit else 0.0
         # row weights [B, 15]: hand positions, hand rotations (relaxed with the prior), look-at
         ps = torch.as_tensor(prior_scale, dtype=q.dtype).reshape(-1, 1).expand(len(q), 1)
         pw, rw = torch.ones(len(q), 3, dtype=q.dtype), (c.rot_weight ** 2) * ps.expand(len(q), 3)
-        w = torch.cat([pw, rw, pw, rw, torch.full((len(q), 3), c.look_weight ** 2, dtype=q.dtype)], 1)
-        for _ in range(c.iterations if iterations is None else iterations):
+        w = torch.cat([pw, rw, pw, rw, torch.full((len(q), 3), (c.look_weight * self.scale) ** 2, dtype=q.dtype)], 1)
+        for it in range(c.iterations if iterations is None else iterations):
             local, partials = kin.local_rotations(q, keep_partials=True)
             pos, rot = kin.forward(q, local)
+            if it == 0 and speed_limit:  # this frame's goal: at most max_hand_speed away
+                start = pos[:, self.hands]
+                step = hand_pos - start
+                n_ = step.norm(dim=-1, keepdim=True)
+                hand_pos = start + step * torch.clamp(c.max_hand_speed / fps / n_.clamp_min(1e-9), max=1.0)
             axes = kin.dof_axes_world(rot, partials, act)  # [B, n, 3]
             piv = pos[:, self.pivot_joint]  # [B, n, 3]
             if self.hinge is not None:
@@ -185,7 +225,8 @@ class ReachIK:
             err = torch.cat(errs, -1)  # [B, 15]
             jtw = jac.transpose(-1, -2) * w[:, None, :]  # [B, n, 15]
             a = jtw @ jac + torch.diag_embed(stiff + smooth + c.damping ** 2 + 0 * q[:, :1])
-            b = (jtw @ err[..., None])[..., 0] - stiff * q[:, act] + smooth * (q_prev[:, act] - q[:, act])
+            b = ((jtw @ err[..., None])[..., 0] - stiff * (q[:, act] - pref)
+                 + smooth * (q_prev[:, act] - q[:, act]))
             dq = torch.linalg.solve(a, b)
             qa = torch.clamp(q[:, act] + dq, lo, hi)
             q = q.clone()

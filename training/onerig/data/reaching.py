@@ -7,9 +7,13 @@ clips are the thesis's 24 settings (repetitions 1/2/3 x random rotation off/on x
 0.7/0.35 x spawn mode adjacent/opposite) x 40 spawn choices (every spawn point for one
 repetition, random points for more).
 
-Hands follow minimum-jerk (quintic) paths from their current position and velocity to the
-target, so speed profiles are bell-shaped and durations grow with distance; the IK tracks the
-path each frame, warm-started from the last frame, within joint limits and a joint speed limit.
+Hands follow minimum-jerk (quintic) paths from their current desired position and velocity to
+the target, so speed profiles are bell-shaped and durations grow with distance; the IK tracks
+the path each frame, warm-started from the last frame, within joint limits and speed and
+acceleration limits. A static solve per repetition gives a key pose in which both hands touch
+their targets; the posture prior's preferred pose blends toward it with the path's progress,
+so the body bows and twists with the reach (and the solve defines which targets are
+reachable at all).
 
 Scaling: the thesis's cylinder (height 0.7 m, radii 0.35/0.7 m) is for a human whose hips are
 REFERENCE_HIPS_HEIGHT above the ground; for another rig every length of the cylinder is scaled
@@ -49,10 +53,11 @@ class ReachConfig:
     start_delay_frames: int = 15  # each hand starts after a random 0..N frame delay
     reach_time: tuple = (0.40, 0.60)  # T = a + b * distance / scale (s), Fitts-like
     reach_time_max: float = 1.3
-    give_up_after: float = 1.2  # s past the path's end without contact: count as missed
+    give_up_after: float = 1.8  # s past the path's end without contact: count as missed
     random_rotation_deg: float = 50.0  # random target rotations: uniform axis, angle <= this
     reachability_iterations: int = 60
-    prior_relaxed: float = 0.1  # posture prior scale when reaching as far as possible
+    prior_relaxed: float = 0.3  # posture prior scale for a late hand (guided to the key pose)
+    static_prior: float = 0.1  # posture prior scale of the static reachability solve
     relax_time: float = 0.3  # s after the path's end to relax fully
     ik: IKConfig = field(default_factory=IKConfig)
 
@@ -128,7 +133,11 @@ class ReachingGenerator:
         self.scale = rig_scale(rig)
         rest_pos = rig.rest_positions()
         self.centre = rest_pos[rig.role("hips")]
-        self.home = torch.tensor(rest_pos[self.ik.hands])  # [2, 3] wrist rest positions
+        # home: the hands in the preferred pose, where clips start and targets respawn
+        pref_pos, pref_rot = self.kin(self.ik.q_pref)
+        self.pref_pos = pref_pos.numpy()
+        self.home = pref_pos[self.ik.hands]  # [2, 3]
+        self.home_rot = pref_rot[self.ik.hands]  # [2, 3, 3]
         # gaze when no target is out: ahead and a little down
         self.idle_look = torch.tensor(self.centre + self.scale * np.array([0.0, 0.3, 1.5]))
 
@@ -155,30 +164,31 @@ class ReachingGenerator:
         # Orientation: the hand as if the arm pointed straight at the target with a neutral
         # wrist (the minimal rotation of the rest arm direction onto shoulder -> target), then,
         # for random-rotation clips, a random rotation of up to random_rotation_deg on top.
-        rest = self.rig.rest_positions()
-        sh = rest[[self.rig.role("left_upper_arm"), self.rig.role("right_upper_arm")]]
-        arm0 = torch.tensor(rest[self.ik.hands] - sh)  # [2, 3]
+        home = self.pref_pos
+        sh = home[[self.rig.role("left_upper_arm"), self.rig.role("right_upper_arm")]]
+        arm0 = torch.tensor(home[self.ik.hands] - sh)  # [2, 3]
         natural = rotation_between(arm0.expand(n, rmax, 2, 3), torch.tensor(pos - sh))
-        rot = (natural @ torch.tensor(rot)).numpy()
+        rot = (natural @ self.home_rot @ torch.tensor(rot)).numpy()
         return pos, rot, point
 
-    def reachable(self, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    def reachable(self, pos: np.ndarray, rot: np.ndarray):
         """Static check: can both hands reach these targets at once, given unlimited time?
 
-        pos [M, 2, 3], rot [M, 2, 3, 3] -> [M, 2] bool. Solved from rest with many iterations,
-        no speed limit and no path: the best the rig can do, used as the denominator of the
-        reach-success metric.
+        pos [M, 2, 3], rot [M, 2, 3, 3] -> [M, 2] bool, and the solved poses [M, D]. Solved
+        from the preferred pose with many iterations, no speed limit and no path: the best the
+        rig can do, used as the denominator of the reach-success metric, and as the pose a hand
+        that is late is guided toward (an animator's key pose).
         """
         m = len(pos)
-        q = self.kin.rest_dofs(m)
+        q = self.ik.q_pref.expand(m, -1).clone()
         p, r = torch.tensor(pos), torch.tensor(rot)
         look = p.mean(1)
         for _ in range(self.cfg.reachability_iterations // self.cfg.ik.iterations):
             q = self.ik.solve(q, q, p, r, look, self.cfg.fps, speed_limit=False,
-                              prior_scale=self.cfg.prior_relaxed)
+                              prior_scale=self.cfg.static_prior)
         wp, _ = self.kin(q)
         d = (wp[:, self.ik.hands] - p).norm(dim=-1)
-        return (d < self.cfg.contact_radius).numpy()
+        return (d < self.cfg.contact_radius).numpy(), q
 
     def generate(self, progress=None) -> Clips:
         cfg, kin = self.cfg, self.kin
@@ -189,13 +199,19 @@ class ReachingGenerator:
         rng = np.random.default_rng(cfg.seed + 2)
         delay = torch.tensor(rng.integers(0, cfg.start_delay_frames + 1, (n, 2)))
         tgt_pos_t, tgt_rot_t = torch.tensor(tgt_pos), torch.tensor(tgt_rot)
-        home_rot = torch.eye(3, dtype=torch.float64).expand(n, 2, 3, 3)
+        home_rot = self.home_rot.expand(n, 2, 3, 3)
         home_pos = self.home.expand(n, 2, 3)
         b_idx = torch.arange(n)[:, None].expand(n, 2)
         h_idx = torch.arange(2)[None, :].expand(n, 2)
 
-        q = kin.rest_dofs(n)
-        prior = torch.ones((n, 1), dtype=torch.float64)
+        # static solutions for every repetition (both hands' targets together), up front
+        ok, q_star = self.reachable(tgt_pos.reshape(-1, 2, 3), tgt_rot.reshape(-1, 2, 3, 3))
+        ok = ok.reshape(n, -1, 2)
+        q_star = q_star.reshape(n, tgt_pos.shape[1], -1)
+        q = self.ik.q_pref.expand(n, -1).clone()
+        q_last = q.clone()
+        guide = torch.zeros((n, 1), dtype=torch.float64)
+        key = self.ik.q_pref.expand(n, 2, -1).clone()  # per hand: the key pose it moves toward
         state = torch.full((n, 2), WAIT)
         rep = torch.zeros((n, 2), dtype=torch.long)
         counter = torch.zeros((n, 2), dtype=torch.long)
@@ -244,6 +260,7 @@ class ReachingGenerator:
                 cur_pos = torch.where(spawn[..., None], gp, cur_pos)
                 cur_rot = torch.where(spawn[..., None, None], gr, cur_rot)
                 start_path(spawn, gp, gr, t)
+                key = torch.where(spawn[..., None], q_star[b_idx, r_i], key)
                 spawn_frame[b_idx[spawn], r_i[spawn], torch.nonzero(spawn)[:, 1]] = t
                 state = torch.where(spawn, REACH, state)
             done_home = (state == HOME) & (counter >= cfg.hold_frames) & (rep >= reps[:, None])
@@ -270,13 +287,25 @@ class ReachingGenerator:
             des_prev, des_pos, des_rot = des_pos, hp, hr
             active = (state == REACH) | (state == HOLD)
             look = torch.where(active[..., None], cur_pos, self.idle_look).mean(1)
-            # a hand still short of its target after its path ended relaxes the posture prior
-            # (to prior_relaxed within relax_time): it reaches as far as the rig can
-            # (rate-limited both ways, so the posture never snaps when the target changes)
+            # Posture: the prior's preferred pose follows each hand's key pose (the static
+            # solution of its repetition) with the hand path's own min-jerk weight: toward the
+            # key while reaching, back while returning, so the body bows and twists with the
+            # reach as keyframed animation would. Arm DOFs follow their hand; shared DOFs
+            # (spine, hip hinge, neck) follow the hands weighted by their progress.
+            w = torch.where((state == REACH) | (state == HOLD), s, torch.where(state == RETURN, 1 - s, 0.0))
+            dk = (key - self.ik.q_pref) * w[..., None]  # [n, 2, D]
+            shared = (dk * w[..., None]).sum(1) / w.sum(1, keepdim=True).clamp_min(1e-9)
+            pref = self.ik.q_pref + shared
+            for h, mask in enumerate(self.ik.arm_dofs):
+                pref[:, mask] = self.ik.q_pref[mask] + dk[:, h, mask]
+            # a hand still short of its target after its path ended relaxes the prior (within
+            # relax_time, rate-limited both ways so the posture never snaps)
             late = ((t > f0 + dur) & (state == REACH)).any(1, keepdim=True)
-            rate = (1 - cfg.prior_relaxed) / (cfg.relax_time * fps)
-            prior = torch.where(late, prior - rate, prior + rate).clamp(cfg.prior_relaxed, 1.0)
-            q = self.ik.solve(q, q, hp, hr, look, fps, prior_scale=prior)
+            rate = 1.0 / (cfg.relax_time * fps)
+            guide = torch.where(late, guide + rate, guide - rate).clamp(0.0, 1.0)
+            prior = 1 - (1 - cfg.prior_relaxed) * guide
+            q, q_last = self.ik.solve(q, q, hp, hr, look, fps, prior_scale=prior, v_prev=q - q_last,
+                                      q_pref=pref), q
             pos, _ = kin(q)
             hand_prev, hand_now = hand_now, pos[:, self.ik.hands]
 
@@ -297,15 +326,8 @@ class ReachingGenerator:
             if progress is not None:
                 progress(t + 1, t_len)
 
-        # ---- per-target events and reachability --------------------------------------------
-        ev = [(c, h, r, int(spawn_frame[c, r, h]), int(contact_frame[c, r, h]), int(point[c, r, h]))
-              for c in range(n) for r in range(specs[c].reps) for h in range(2)]
-        # reachability is judged per spawn (both hands' targets of that repetition together)
-        pairs = [(c, r) for c in range(n) for r in range(specs[c].reps)]
-        ci, ri = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
-        ok = self.reachable(tgt_pos[ci, ri], tgt_rot[ci, ri])
-        reach_of = {(c, r): ok[i] for i, (c, r) in enumerate(pairs)}
-        events = np.array([[c, h, r, sf, cf, int(reach_of[(c, r)][h]), pt] for c, h, r, sf, cf, pt in ev],
+        events = np.array([[c, h, r, int(spawn_frame[c, r, h]), int(contact_frame[c, r, h]), int(ok[c, r, h]),
+                            int(point[c, r, h])] for c in range(n) for r in range(specs[c].reps) for h in range(2)],
                           dtype=np.int64).reshape(-1, 7)
         return Clips(out_q, out_tp, out_tr, out_c, events, specs)
 
