@@ -122,20 +122,26 @@ class Kinematics:
         self.offsets = torch.tensor(rig.offsets, dtype=dtype)  # [J, 3]
         eye = torch.eye(3, dtype=dtype)
         # Rotation DOFs grouped by slot (position inside their joint's DOF list), so local
-        # rotations build in at most 3 vectorised steps instead of one per DOF.
-        self.slots: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+        # rotations build in at most 3 vectorised steps instead of one per DOF. Each slot holds
+        # every joint: a joint without a DOF in that slot gets a zero axis (identity rotation),
+        # which avoids scatter/gather per step.
         per_joint: dict[int, list[int]] = {}
         for i, d in enumerate(rig.dofs):
             if d.axis in ROT_AXES:
                 per_joint.setdefault(d.joint, []).append(i)
         self.dof_slot = torch.full((rig.num_dof,), -1, dtype=torch.long)
+        self.slots: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = []
         for s in range(max((len(v) for v in per_joint.values()), default=0)):
-            joints = [j for j, v in per_joint.items() if len(v) > s]
-            dof_idx = [per_joint[j][s] for j in joints]
-            axes = eye[[AXIS_INDEX[rig.dofs[i].axis] for i in dof_idx]]  # [n, 3]
+            idx = torch.zeros(rig.num_joints, dtype=torch.long)
+            axes = torch.zeros(rig.num_joints, 3, dtype=dtype)
+            mask = torch.zeros(rig.num_joints, dtype=dtype)
+            for j, v in per_joint.items():
+                if len(v) > s:
+                    idx[j], mask[j] = v[s], 1.0
+                    axes[j] = eye[AXIS_INDEX[rig.dofs[v[s]].axis]]
+                    self.dof_slot[v[s]] = s
             k = skew(axes)
-            self.slots.append((torch.tensor(joints), torch.tensor(dof_idx), k, k @ k))
-            self.dof_slot[dof_idx] = s
+            self.slots.append((idx, mask, k, k @ k))
         self.trans_dofs = [(i, AXIS_INDEX[d.axis]) for i, d in enumerate(rig.dofs) if d.axis in TRANS_AXES]
         self.dof_joint = torch.tensor([d.joint for d in rig.dofs])
         self.dof_axis = eye[[AXIS_INDEX[d.axis] for d in rig.dofs]]  # [D, 3] local axis
@@ -152,16 +158,13 @@ class Kinematics:
         With keep_partials, also returns per-slot partial products P_s [..., J, 3, 3] =
         R_a1 @ ... @ R_a(s) (the frame in which slot s's axis lives), for Jacobians.
         """
-        batch = q.shape[:-1]
         eye = torch.eye(3, dtype=q.dtype)
-        r = eye.expand(batch + (self.rig.num_joints, 3, 3)).clone()
+        r = eye.expand(q.shape[:-1] + (self.rig.num_joints, 3, 3))
         partials = []
-        for joints, dof_idx, k, k2 in self.slots:
-            if keep_partials:
-                partials.append(r.clone())
-            t = q[..., dof_idx]
-            m = eye + torch.sin(t)[..., None, None] * k + (1 - torch.cos(t))[..., None, None] * k2
-            r[..., joints, :, :] = r[..., joints, :, :] @ m
+        for idx, mask, k, k2 in self.slots:
+            partials.append(r)
+            t = q[..., idx] * mask  # [..., J]
+            r = r @ (eye + torch.sin(t)[..., None, None] * k + (1 - torch.cos(t))[..., None, None] * k2)
         return (r, partials) if keep_partials else r
 
     def root_offset(self, q: torch.Tensor) -> torch.Tensor:

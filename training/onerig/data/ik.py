@@ -227,7 +227,7 @@ class ReachIK:
             a = jtw @ jac + torch.diag_embed(stiff + smooth + c.damping ** 2 + 0 * q[:, :1])
             b = ((jtw @ err[..., None])[..., 0] - stiff * (q[:, act] - pref)
                  + smooth * (q_prev[:, act] - q[:, act]))
-            dq = torch.linalg.solve(a, b)
+            dq = torch.cholesky_solve(b[..., None], torch.linalg.cholesky(a))[..., 0]  # a is SPD
             qa = torch.clamp(q[:, act] + dq, lo, hi)
             q = q.clone()
             q[:, act] = qa
