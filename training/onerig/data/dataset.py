@@ -39,7 +39,7 @@ from onerig.rigs import KEY_ROLES, SELECTED_ROLES, Rig, RigError, load_rig
 SCHEMA = "onerig.dataset"
 SCHEMA_VERSION = 1
 SPLIT_SEED = 2021
-GENERATOR_VERSION = 5  # bump when the generator's output changes, so old files are regenerated
+GENERATOR_VERSION = 6  # bump when the generator's output changes, so old files are regenerated
 EVENT_COLUMNS = ("clip", "hand", "rep", "spawn_frame", "contact_frame", "reachable", "point", "outcome")
 OUTCOMES = ("contacted", "missed", "cut_off", "not_spawned")  # outcome column codes 0..3
 
