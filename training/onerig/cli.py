@@ -16,9 +16,10 @@ def cmd_rigs(args: argparse.Namespace) -> int:
 
     names = args.rig or list(BUILTIN)
     rigs = [load_rig(n) for n in names]  # raises RigError on the first malformed rig
-    print(f"{'rig':<6}{'joints':>7}{'DOF':>6}{'avg bone (m)':>14}{'height (m)':>12}  description")
+    w = max(6, *(len(r.name) + 2 for r in rigs))
+    print(f"{'rig':<{w}}{'joints':>7}{'DOF':>6}{'avg bone (m)':>14}{'height (m)':>12}  description")
     for r in rigs:
-        print(f"{r.name:<6}{r.num_joints:>7}{r.num_dof:>6}{r.avg_bone_length:>14.3f}{r.height:>12.3f}  {r.description}")
+        print(f"{r.name:<{w}}{r.num_joints:>7}{r.num_dof:>6}{r.avg_bone_length:>14.3f}{r.height:>12.3f}  {r.description}")
     return 0
 
 
