@@ -205,9 +205,12 @@ class ReachingGenerator:
         h_idx = torch.arange(2)[None, :].expand(n, 2)
 
         # static solutions for every repetition (both hands' targets together), up front
-        ok, q_star = self.reachable(tgt_pos.reshape(-1, 2, 3), tgt_rot.reshape(-1, 2, 3, 3))
-        ok = ok.reshape(n, -1, 2)
-        q_star = q_star.reshape(n, tgt_pos.shape[1], -1)
+        valid = np.arange(tgt_pos.shape[1])[None, :] < np.array([s.reps for s in specs])[:, None]  # [n, R]
+        ok_v, q_v = self.reachable(tgt_pos[valid], tgt_rot[valid])
+        ok = np.zeros(valid.shape + (2,), dtype=bool)
+        ok[valid] = ok_v
+        q_star = self.ik.q_pref.expand(valid.shape + (kin.rig.num_dof,)).clone()
+        q_star[torch.from_numpy(valid)] = q_v
         q = self.ik.q_pref.expand(n, -1).clone()
         q_last = q.clone()
         guide = torch.zeros((n, 1), dtype=torch.float64)
@@ -228,7 +231,6 @@ class ReachingGenerator:
         out_tp = np.zeros((n, t_len, 2, 3))
         out_tr = np.zeros((n, t_len, 2, 3, 3))
         out_c = np.zeros((n, t_len, 2), dtype=bool)
-        hand_prev = home_pos.clone()
         hand_now = home_pos.clone()
 
         # the desired wrist pose of the last frame: new paths start from it (position, velocity,
@@ -307,7 +309,7 @@ class ReachingGenerator:
             q, q_last = self.ik.solve(q, q, hp, hr, look, fps, prior_scale=prior, v_prev=q - q_last,
                                       q_pref=pref), q
             pos, _ = kin(q)
-            hand_prev, hand_now = hand_now, pos[:, self.ik.hands]
+            hand_now = pos[:, self.ik.hands]
 
             # ---- contacts and state updates after this frame's pose ----------------------
             contact = (hand_now - cur_pos).norm(dim=-1) < cfg.contact_radius
