@@ -45,6 +45,21 @@ def cmd_figures(args: argparse.Namespace) -> int:
     return figures_cli(args)
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from onerig.train.config import TrainConfig
+    from onerig.train.loop import TrainError, train
+
+    cfg = TrainConfig(model=args.model, rig=args.rig, experiment=args.experiment, profile=args.profile,
+                      data=args.data, runs=args.runs, warm_from=args.warm_from, seed=args.seed,
+                      epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend)
+    try:
+        run = train(cfg)
+    except (TrainError, ValueError) as e:
+        raise RigError(str(e)) from None
+    print(f"{run}: done")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m onerig", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -71,6 +86,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=0, help="parallel rig processes (default: CPU count)")
     s.add_argument("--force", action="store_true", help="regenerate rigs whose file already exists")
     s.set_defaults(func=cmd_data)
+
+    s = sub.add_parser("train", help="train one OMG run (resumes if its run folder has a checkpoint)")
+    s.add_argument("--model", default="fe-moe", help="registry name, e.g. fe-moe, fc-cat-dec-moe, fs-moe")
+    s.add_argument("--rig", default="R1")
+    s.add_argument("--experiment", default="E1", choices=["E1", "E2", "E3", "E4"])
+    s.add_argument("--profile", default="cpu", choices=["paper", "cpu", "tiny"])
+    s.add_argument("--warm-from", help="E3/E4: the source run folder (R1 E1 of the same model)")
+    s.add_argument("--data", default="data")
+    s.add_argument("--runs", default="runs")
+    s.add_argument("--seed", type=int, default=2021)
+    s.add_argument("--epochs", type=int, help="override the profile's epochs")
+    s.add_argument("--max-clips", type=int, help="cap the training clips")
+    s.add_argument("--phase-blend", type=float, default=0.9, help="weight of the previous phase (eq. 23)")
+    s.set_defaults(func=cmd_train)
 
     s = sub.add_parser("figures", help="render the doc pictures (rigs at rest, a reaching strip) from the data")
     s.add_argument("--data", default="data", help="dataset folder (default: data/)")

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from onerig.data.phase import local_phase
-from onerig.kinematics import Kinematics, matrix_to_6d, quat_to_matrix, root_frame, to_root_space
+from onerig.kinematics import Kinematics, matrix_to_6d, quat_to_matrix, root_frame, sixd_to_matrix, to_root_space
 from onerig.rigs import Rig
 
 K = 4
@@ -60,6 +60,22 @@ def rotation_cost(target_rot: torch.Tensor, joint_rot: torch.Tensor) -> torch.Te
     """Angles between matching axes (right, up, forward) / pi. [..., 3, 3] x2 -> [..., 3]."""
     dot = (target_rot * joint_rot).sum(-2)  # column-wise dot products
     return torch.arccos(dot.clamp(-1.0, 1.0)) / math.pi
+
+
+def costs_from_pose(pose: torch.Tensor, control: torch.Tensor, joints: int, key: list[int]) -> torch.Tensor:
+    """Cost features recomputed from a (decoded) pose and the targets, differentiably.
+
+    pose [..., 12J] (the X^S block: pos 3J | rot 6J | vel 3J), control [..., 15K] (the X^V block)
+    -> [..., 6K] = cost_pos (3K) | cost_rot (3K). Used by the closed-loop rollout (a moved
+    target takes effect through it) and by autoregressive training.
+    """
+    key_t = torch.as_tensor(key)
+    pos = pose[..., :3 * joints].unflatten(-1, (joints, 3))[..., key_t, :]
+    rot = sixd_to_matrix(pose[..., 3 * joints:9 * joints].unflatten(-1, (joints, 6))[..., key_t, :])
+    tp = control[..., :3 * K].unflatten(-1, (K, 3))
+    tr = sixd_to_matrix(control[..., 3 * K:9 * K].unflatten(-1, (K, 6)))
+    dot = (tr * rot).sum(-2).clamp(-1 + 1e-6, 1 - 1e-6)  # finite arccos gradient
+    return torch.cat([(tp - pos).flatten(-2), (torch.arccos(dot) / math.pi).flatten(-2)], -1)
 
 
 def key_targets(rig: Rig, hand_pos: torch.Tensor, hand_rot: torch.Tensor):

@@ -1,0 +1,144 @@
+"""The objective-driven motion generation network (thesis 4.2, item 8) and its variants.
+
+One step: (phase [B, 2K], pose [B, 12J], control [B, 15K], state) ->
+          (next phase [B, 2K], next pose [B, 12J], next cost [B, 6K], gating [B, E], state).
+All inputs and outputs are raw features (layout in onerig.data.features); the train split's
+mean/std live inside the model as frozen buffers, so export and the browser see raw units.
+
+Split for transfer: the per-rig *adapter* is the autoencoder (Enc, Dec) plus the rig's
+normalisation; the shared *core* is CostEnc, the clustering layer and MoGen.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from onerig.data.features import K
+from onerig.models.layers import CLUSTERS, MLP3, LSTMGen, MoE
+
+TECHNIQUES = ("fe", "fc-in", "fc-cat", "fs")
+N_PHASE, N_CONTROL, N_COST = 2 * K, 15 * K, 6 * K  # 8, 60, 24
+
+
+@dataclass
+class OMGConfig:
+    technique: str = "fe"  # fe | fc-in | fc-cat | fs
+    cluster: str | None = None  # rbf | vae | dec (fc-* only)
+    mogen: str = "moe"  # moe | lstm
+    joints: int = 31  # J of the rig (pose = 12J features)
+    selected: list = field(default_factory=list)  # fs: the six selected joint indices
+    key: list = field(default_factory=list)  # the K = 4 key joint indices (for recomputed costs)
+    latent: int = 256
+    hidden: int = 256
+    cost_hidden: int = 128
+    cost_out: int = 128
+    clusters: int = 128
+    experts: int = 4
+    gate_hidden: int = 128
+    lstm_layers: int = 4
+    dropout: float = 0.0
+    phase_blend: float = 0.9  # next phase = blend * phase + (1 - blend) * update (thesis eq. 23)
+    dec_alpha: float = 1.0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def feature_slices(joints: int) -> dict[str, slice]:
+    """The three groups of the feature vector and the parts of X^V the model uses."""
+    s0, v0 = N_PHASE, N_PHASE + 12 * joints
+    return {"P": slice(0, s0), "S": slice(s0, v0), "V": slice(v0, v0 + N_CONTROL),
+            "cost": slice(v0 + 9 * K, v0 + N_CONTROL)}
+
+
+def selected_columns(joints: int, selected: list[int]) -> list[int]:
+    """Columns of the pose block X^S (pos 3J | rot 6J | vel 3J) that belong to `selected`."""
+    cols = []
+    for base, width in ((0, 3), (3 * joints, 6), (9 * joints, 3)):
+        for j in selected:
+            cols += range(base + width * j, base + width * (j + 1))
+    return cols
+
+
+class OMG(nn.Module):
+    def __init__(self, cfg: OMGConfig):
+        super().__init__()
+        if cfg.technique not in TECHNIQUES:
+            raise ValueError(f"unknown technique {cfg.technique!r}")
+        if cfg.technique.startswith("fc") != (cfg.cluster is not None):
+            raise ValueError("fc-in/fc-cat need a clustering layer; fe/fs take none")
+        self.cfg = cfg
+        n_pose = 12 * cfg.joints
+        n_feat = N_PHASE + n_pose + N_CONTROL
+        self.register_buffer("mean", torch.zeros(n_feat))
+        self.register_buffer("std", torch.ones(n_feat))
+        sel = selected_columns(cfg.joints, cfg.selected) if cfg.technique == "fs" else list(range(n_pose))
+        self.register_buffer("enc_cols", torch.tensor(sel, dtype=torch.long), persistent=False)
+        self.enc = MLP3(len(sel), cfg.hidden, cfg.latent, cfg.dropout)
+        self.dec = MLP3(cfg.latent, cfg.hidden, n_pose, cfg.dropout)
+        self.cost_enc = MLP3(N_CONTROL, cfg.cost_hidden, cfg.cost_out, cfg.dropout)
+        if cfg.cluster is not None:
+            kw = {"alpha": cfg.dec_alpha} if cfg.cluster == "dec" else {}
+            self.cluster = CLUSTERS[cfg.cluster](cfg.latent, cfg.clusters, **kw)
+        else:
+            self.cluster = None
+        n_in = {"fe": cfg.latent, "fs": cfg.latent, "fc-in": cfg.clusters,
+                "fc-cat": cfg.latent + cfg.clusters}[cfg.technique] + cfg.cost_out
+        n_out = N_PHASE + cfg.latent + N_COST
+        if cfg.mogen == "moe":
+            self.mogen = MoE(N_PHASE, n_in, n_out, cfg.experts, cfg.gate_hidden, cfg.hidden, cfg.dropout)
+        elif cfg.mogen == "lstm":
+            self.mogen = LSTMGen(N_PHASE, n_in, n_out, cfg.lstm_layers, cfg.hidden, cfg.dropout)
+        else:
+            raise ValueError(f"unknown MoGen {cfg.mogen!r}")
+        self.sl = feature_slices(cfg.joints)
+
+    # ---- normalisation (frozen buffers, set from the rig's train split) -------------------
+    def set_stats(self, mean, std) -> None:
+        self.mean.copy_(torch.as_tensor(mean, dtype=self.mean.dtype))
+        self.std.copy_(torch.as_tensor(std, dtype=self.std.dtype))
+
+    def normalise(self, x: torch.Tensor, part: str) -> torch.Tensor:
+        sl = self.sl[part]
+        return (x - self.mean[sl]) / self.std[sl]
+
+    def denormalise(self, x: torch.Tensor, part: str) -> torch.Tensor:
+        sl = self.sl[part]
+        return x * self.std[sl] + self.mean[sl]
+
+    # ---- parameter groups for transfer ------------------------------------------------------
+    def adapter_modules(self) -> list[nn.Module]:
+        return [self.enc, self.dec]
+
+    def core_modules(self) -> list[nn.Module]:
+        return [m for m in (self.cost_enc, self.cluster, self.mogen) if m is not None]
+
+    def encode(self, pose: torch.Tensor) -> torch.Tensor:
+        return self.enc(self.normalise(pose, "S")[..., self.enc_cols])
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return self.denormalise(self.dec(z), "S")
+
+    def step(self, phase, pose, control, state=None):
+        """One frame. Returns dict: phase, pose, cost, gating, state, z, z_next, reg (losses)."""
+        z = self.encode(pose)
+        c = self.cost_enc(self.normalise(control, "V"))
+        reg = {}
+        if self.cluster is not None:
+            psi, reg = self.cluster(z)
+            x = torch.cat([psi, c] if self.cfg.technique == "fc-in" else [z, psi, c], -1)
+        else:
+            x = torch.cat([z, c], -1)
+        y, gating, state = self.mogen(self.normalise(phase, "P"), x, state)
+        d_phase, z_next, cost = y.split([N_PHASE, self.cfg.latent, N_COST], -1)
+        b = self.cfg.phase_blend
+        next_phase = b * phase + (1 - b) * self.denormalise(d_phase, "P")
+        return {"phase": next_phase, "pose": self.decode(z_next), "cost": self.denormalise(cost, "cost"),
+                "gating": gating, "state": state, "z": z, "z_next": z_next, "reg": reg}
+
+    def forward(self, phase, pose, control, state=None):
+        out = self.step(phase, pose, control, state)
+        return out["phase"], out["pose"], out["cost"], out["gating"], out["state"]

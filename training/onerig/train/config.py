@@ -1,0 +1,84 @@
+"""Training configuration, profiles and the transfer protocol (thesis 4.3-4.4).
+
+Experiments:
+  E1  reference: the rig's full train split, random init
+  E2  cold start: the 16 % subset, random init
+  E3  warm start from R1's E1 model; core (CostEnc, clustering layer, MoGen) frozen, only the
+      new rig's autoencoder trains (for FS the encoder reads the same six joints on every
+      rig, so it is transferred and frozen too: only the decoder trains)
+  E4  like E3 with everything trainable
+Profiles scale epochs and data: `paper` is the thesis (E1 51 epochs, autoregression +0.5 at
+epochs 20 and 40; E2-E4 31 epochs, +0.5 at 10 and 20); `cpu` fits the demo set on 2 cores;
+`tiny` is for tests.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+EXPERIMENTS = ("E1", "E2", "E3", "E4")
+
+PROFILES = {
+    # experiment group -> (epochs, autoregression milestones, max train clips or None)
+    "paper": {"E1": (51, (20, 40), None), "E2": (31, (10, 20), None)},
+    "cpu": {"E1": (8, (3, 6), None), "E2": (24, (8, 16), None)},
+    "tiny": {"E1": (2, (1,), 4), "E2": (2, (1,), 4)},
+}
+
+
+@dataclass
+class TrainConfig:
+    model: str = "fe-moe"
+    rig: str = "R1"
+    experiment: str = "E1"
+    profile: str = "cpu"
+    data: str = "data"
+    runs: str = "runs"
+    warm_from: str | None = None  # E3/E4: run folder of the source (R1 E1) model
+    epochs: int = 0  # 0: from the profile
+    ar_milestones: tuple = ()
+    max_clips: int | None = None
+    batch_clips: int = 32
+    window: int = 13
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    betas: tuple = (0.9, 0.999)
+    lr_step: int = 80
+    lr_gamma: float = 0.9
+    seed: int = 2021
+    discriminator: bool = True
+    phase_blend: float = 0.9
+    model_overrides: dict = field(default_factory=dict)
+
+    def resolved(self) -> "TrainConfig":
+        """Fill epochs/milestones/max_clips from the profile where not set."""
+        if self.experiment not in EXPERIMENTS:
+            raise ValueError(f"unknown experiment {self.experiment!r}; known: {', '.join(EXPERIMENTS)}")
+        if self.profile not in PROFILES:
+            raise ValueError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
+        group = "E1" if self.experiment == "E1" else "E2"
+        epochs, ms, max_clips = PROFILES[self.profile][group]
+        return dataclasses.replace(self, epochs=self.epochs or epochs,
+                                   ar_milestones=tuple(self.ar_milestones or ms),
+                                   max_clips=self.max_clips if self.max_clips is not None else max_clips)
+
+    @property
+    def clips(self) -> str:
+        return "train" if self.experiment == "E1" else "subset16"
+
+    @property
+    def freeze_core(self) -> bool:
+        return self.experiment == "E3"
+
+    @property
+    def warm(self) -> bool:
+        return self.experiment in ("E3", "E4")
+
+    def run_name(self) -> str:
+        return f"{self.rig}-{self.model}-{self.experiment}-{self.profile}-s{self.seed}"
+
+    def ar_probability(self, epoch: int) -> float:
+        return min(1.0, 0.5 * sum(epoch >= m for m in self.ar_milestones))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

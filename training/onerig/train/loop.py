@@ -1,0 +1,267 @@
+"""Autoregressive OMG training (thesis 4.3), one folder per run, resumable.
+
+Batches of 32 clips are cut into 13-frame windows (32 x 299 frames -> 736 x 13) and processed
+frame by frame; with the scheduled autoregression probability p each window's next input is
+the model's own output, fed back exactly as the closed-loop rollout does (the phase and pose
+from the model, the targets from the data, the costs recomputed from the decoded pose).
+Loss: MSE of the normalised prediction (phase, pose, cost) plus the clustering layer's KL or
+orthogonality term. An LSGAN discriminator learns real vs generated pose windows on the side;
+its losses are reported only.
+
+Run folder runs/<rig>-<model>-<experiment>-<profile>-s<seed>/: config.json, checkpoint.pt
+(written atomically after every epoch, loadable with torch.load(weights_only=True)),
+loss.csv, loss.png, metrics.json. Starting a run whose folder has a checkpoint resumes it.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from onerig.data.dataset import load_dataset
+from onerig.data.features import costs_from_pose
+from onerig.models import build
+from onerig.models.layers import Discriminator
+from onerig.models.omg import N_COST, OMG, OMGConfig
+from onerig.rigs import parse_rig
+from onerig.train.config import TrainConfig
+
+CHECKPOINT = "checkpoint.pt"
+
+
+class TrainError(ValueError):
+    pass
+
+
+def load_clips(cfg: TrainConfig):
+    """The rig's dataset: (rig, schema, train clips [N, T, F], val clips, mean, std)."""
+    path = Path(cfg.data) / f"{cfg.rig}.npz"
+    if not path.exists():
+        raise TrainError(f"{path}: no dataset (run `python -m onerig data --rig {cfg.rig}` first)")
+    d = load_dataset(path)
+    sel = d["subset16"] if cfg.clips == "subset16" else d["split"] == 0
+    train = np.nonzero(sel)[0]
+    if cfg.max_clips:
+        train = train[:cfg.max_clips]
+    val = np.nonzero(d["split"] == 1)[0][:max(4, (cfg.max_clips or 10 ** 9) // 4)]
+    x = d["X"]
+    return (parse_rig(d["schema"]["rig"], str(path)), d["schema"], torch.from_numpy(x[train]),
+            torch.from_numpy(x[val]), d["mean"], d["std"])
+
+
+def model_for(cfg: TrainConfig, rig, mean, std) -> OMG:
+    model = build(cfg.model, rig.num_joints, rig.selected_joints, rig.key_joints, phase_blend=cfg.phase_blend,
+                  **cfg.model_overrides)
+    model.set_stats(mean, std)
+    return model
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Checkpoints hold only tensors and plain data: no pickled code runs on load."""
+    return torch.load(Path(path), map_location="cpu", weights_only=True)
+
+
+def model_from_checkpoint(path: str | Path) -> OMG:
+    ck = load_checkpoint(path)
+    model = OMG(OMGConfig(**json.loads(ck["model_config"])))
+    model.load_state_dict(ck["model"])
+    return model.eval()
+
+
+def warm_start(model: OMG, source: str | Path, freeze: bool) -> None:
+    """Copy the source run's core (and for FS its encoder) into model; freeze it for E3."""
+    src = model_from_checkpoint(Path(source) / CHECKPOINT)
+    if parse_name_of(src) != parse_name_of(model):
+        raise TrainError(f"{source}: warm start from a different architecture")
+    shared = model.core_modules() + ([model.enc] if model.cfg.technique == "fs" else [])
+    src_shared = src.core_modules() + ([src.enc] if src.cfg.technique == "fs" else [])
+    for dst, s in zip(shared, src_shared):
+        dst.load_state_dict(s.state_dict())
+        if freeze:
+            for p in dst.parameters():
+                p.requires_grad_(False)
+
+
+def parse_name_of(model: OMG) -> tuple:
+    c = model.cfg
+    return c.technique, c.cluster, c.mogen, c.latent, c.hidden, c.clusters, c.experts
+
+
+def windows(clips: torch.Tensor, length: int) -> torch.Tensor:
+    """[B, T, F] -> [B * (T-1) // length, length, F] (the thesis's 32 x 299 -> 736 x 13)."""
+    n = (clips.shape[1] - 1) // length
+    return clips[:, :n * length].reshape(-1, length, clips.shape[-1])
+
+
+def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generator | None):
+    """Frame-by-frame over windows w [W, L, F]; returns (recon loss, reg losses, fake poses)."""
+    sl = model.sl
+    j, key = model.cfg.joints, model.cfg.key
+    phase, pose, control = w[:, 0, sl["P"]], w[:, 0, sl["S"]], w[:, 0, sl["V"]]
+    state, recon, reg, fakes = None, 0.0, {}, []
+    steps = w.shape[1] - 1
+    for t in range(steps):
+        out = model.step(phase, pose, control, state)
+        state = out["state"]
+        tgt = w[:, t + 1]
+        recon = recon + (F.mse_loss(model.normalise(out["phase"], "P"), model.normalise(tgt[:, sl["P"]], "P"))
+                         + F.mse_loss(model.normalise(out["pose"], "S"), model.normalise(tgt[:, sl["S"]], "S"))
+                         + F.mse_loss(model.normalise(out["cost"], "cost"), model.normalise(tgt[:, sl["cost"]], "cost"))) / 3
+        for k, v in out["reg"].items():
+            reg[k] = reg.get(k, 0.0) + v / steps
+        fakes.append(out["pose"])
+        if t + 1 < steps:
+            ctrl = tgt[:, sl["V"]]
+            if p_ar > 0:
+                fed = torch.cat([ctrl[:, :-N_COST], costs_from_pose(out["pose"], ctrl, j, key)], -1)
+                m = (torch.rand(len(w), 1, generator=gen) < p_ar).to(w.dtype)
+                phase = m * out["phase"] + (1 - m) * tgt[:, sl["P"]]
+                pose = m * out["pose"] + (1 - m) * tgt[:, sl["S"]]
+                control = m * fed + (1 - m) * ctrl
+            else:
+                phase, pose, control = tgt[:, sl["P"]], tgt[:, sl["S"]], ctrl
+    return recon / steps, reg, torch.stack(fakes, 1)
+
+
+def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None = None) -> Path:
+    """Train (or resume) one run; returns its folder. stop_after_epoch simulates an interruption."""
+    from tqdm import tqdm
+
+    cfg = cfg.resolved()
+    torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
+    rig, schema, train_x, val_x, mean, std = load_clips(cfg)
+    run = Path(cfg.runs) / cfg.run_name()
+    run.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    model = model_for(cfg, rig, mean, std)
+    if cfg.warm:
+        if not cfg.warm_from:
+            raise TrainError(f"{cfg.experiment} needs --warm-from (the R1 E1 run folder)")
+        warm_start(model, cfg.warm_from, freeze=cfg.freeze_core)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
+    sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step, cfg.lr_gamma)
+    disc = Discriminator(cfg.window - 1, model.sl["S"].stop - model.sl["S"].start) if cfg.discriminator else None
+    dopt = torch.optim.AdamW(disc.parameters(), lr=1e-4) if disc else None
+    start_epoch, history = 0, []
+    ck_path = run / CHECKPOINT
+    if ck_path.exists():
+        ck = load_checkpoint(ck_path)
+        if json.loads(ck["config"]) != json.loads(json.dumps(cfg.to_dict())):
+            raise TrainError(f"{ck_path}: existing run has a different config; use another --runs folder")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optim"])
+        sched.load_state_dict(ck["sched"])
+        if disc:
+            disc.load_state_dict(ck["disc"])
+            dopt.load_state_dict(ck["dopt"])
+        gen.set_state(ck["gen"])
+        torch.set_rng_state(ck["torch_rng"])
+        start_epoch, history = ck["epoch"], json.loads(ck["history"])
+    (run / "config.json").write_text(json.dumps({"train": cfg.to_dict(), "model": model.cfg.to_dict()}, indent=1))
+
+    n = len(train_x)
+    batches = (n + cfg.batch_clips - 1) // cfg.batch_clips
+    bar = tqdm(total=cfg.epochs * batches, initial=start_epoch * batches, disable=not progress,
+               desc=cfg.run_name(), unit="batch")
+    for epoch in range(start_epoch, cfg.epochs):
+        model.train()
+        p_ar = cfg.ar_probability(epoch)
+        perm = torch.randperm(n, generator=gen)
+        t0, sums, frames = time.time(), {}, 0
+        for b in range(batches):
+            w = windows(train_x[perm[b * cfg.batch_clips:(b + 1) * cfg.batch_clips]], cfg.window)
+            recon, reg, fakes = rollout_window(model, w, p_ar, gen)
+            loss = recon + sum(reg.values(), torch.zeros(()))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            frames += w.shape[0] * (w.shape[1] - 1)
+            logs = {"loss": loss.item(), "recon": recon.item(), **{k: float(v.detach()) for k, v in reg.items()}}
+            if disc:
+                logs.update(_disc_step(model, disc, dopt, w, fakes.detach(), gen))
+            for k, v in logs.items():
+                sums[k] = sums.get(k, 0.0) + v
+            bar.update(1)
+            bar.set_postfix(epoch=epoch + 1, loss=f"{logs['loss']:.4f}", p_ar=p_ar)
+        secs = time.time() - t0
+        row = {"epoch": epoch + 1, "p_ar": p_ar, "lr": sched.get_last_lr()[0], "seconds": round(secs, 2),
+               "frames_per_s": round(frames / secs, 1), **{k: v / batches for k, v in sums.items()},
+               "val_recon": validate(model, val_x, cfg.window)}
+        history.append(row)
+        _save(ck_path, cfg, model, opt, sched, disc, dopt, gen, epoch + 1, history)
+        _write_curves(run, history)
+        if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch:
+            bar.close()
+            return run
+    bar.close()
+    (run / "metrics.json").write_text(json.dumps({"run": cfg.run_name(), "final": history[-1] if history else {},
+                                                  "parameters": sum(p.numel() for p in model.parameters()),
+                                                  "trainable": sum(p.numel() for p in params)}, indent=1))
+    return run
+
+
+def _disc_step(model, disc, dopt, w, fakes, gen, n: int = 64):
+    """One LSGAN step on n random windows: real next poses vs the model's."""
+    idx = torch.randperm(len(w), generator=gen)[:n]
+    real = model.normalise(w[idx, 1:, model.sl["S"]], "S")
+    fake = model.normalise(fakes[idx], "S")
+    d_loss = 0.5 * ((disc(real) - 1) ** 2).mean() + 0.5 * (disc(fake) ** 2).mean()
+    dopt.zero_grad(set_to_none=True)
+    d_loss.backward()
+    dopt.step()
+    with torch.no_grad():
+        adv = 0.5 * ((disc(fake) - 1) ** 2).mean()
+    return {"disc": d_loss.item(), "adv": adv.item()}
+
+
+@torch.no_grad()
+def validate(model: OMG, val_x: torch.Tensor, length: int) -> float:
+    """Teacher-forced one-step reconstruction loss on the validation clips (dropout off)."""
+    model.eval()
+    recon, _, _ = rollout_window(model, windows(val_x, length), 0.0, None)
+    model.train()
+    return float(recon)
+
+
+def _save(path, cfg, model, opt, sched, disc, dopt, gen, epoch, history):
+    ck = {"config": json.dumps(cfg.to_dict()), "model_config": json.dumps(model.cfg.to_dict()),
+          "model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
+          "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "epoch": epoch,
+          "history": json.dumps(history)}
+    if disc:
+        ck["disc"], ck["dopt"] = disc.state_dict(), dopt.state_dict()
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(ck, tmp)
+    os.replace(tmp, path)
+
+
+def _write_curves(run: Path, history: list[dict]) -> None:
+    keys = sorted({k for h in history for k in h})
+    with open(run / "loss.csv", "w", newline="") as f:
+        wr = csv.DictWriter(f, fieldnames=keys)
+        wr.writeheader()
+        wr.writerows(history)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ep = [h["epoch"] for h in history]
+    for k in ("recon", "val_recon", "adv"):
+        if k in history[-1]:
+            ax.plot(ep, [h[k] for h in history], label=k, marker="o", ms=3)
+    ax.set_xlabel("epoch")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title(run.name, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(run / "loss.png", dpi=90)
+    plt.close(fig)

@@ -1,0 +1,121 @@
+"""OMG models and training (tiny profile): registry, MoE forms, normalisation, freezing, resume."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from onerig.data.dataset import generate_rig, save_dataset
+from onerig.data.reaching import ReachConfig
+from onerig.models import REGISTRY, build, parse_name
+from onerig.models.layers import MoE
+from onerig.rigs import load_rig
+from onerig.train.config import TrainConfig
+from onerig.train.loop import CHECKPOINT, load_checkpoint, model_from_checkpoint, train
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    """Tiny datasets for two rigs, made by the real generator."""
+    d = tmp_path_factory.mktemp("data")
+    for name in ("R1", "R4"):
+        arrays = generate_rig(load_rig(name), ReachConfig(clips=24, frames=40))
+        save_dataset(d / f"{name}.npz", arrays)
+    return d
+
+
+@pytest.mark.parametrize("name", REGISTRY)
+def test_every_registry_model_runs_forward_and_backward(name):
+    rig = load_rig("R3")
+    m = build(name, rig.num_joints, rig.selected_joints, rig.key_joints)
+    b = 3
+    out = m.step(torch.randn(b, 8), torch.randn(b, 12 * rig.num_joints), torch.randn(b, 60))
+    assert out["phase"].shape == (b, 8) and out["pose"].shape == (b, 12 * rig.num_joints)
+    assert out["cost"].shape == (b, 24)
+    loss = out["pose"].square().mean() + out["cost"].square().mean() + sum(out["reg"].values(), torch.zeros(()))
+    loss.backward()
+    grads = [p.grad for p in m.parameters() if p.requires_grad]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert parse_name(name)["mogen"] in name
+
+
+def test_moe_summed_experts_equal_blended_weights():
+    torch.manual_seed(0)
+    moe = MoE(8, 384, 288)
+    phase, x = torch.randn(16, 8), torch.randn(16, 384)
+    y1, a1, _ = moe(phase, x)
+    moe.blend_weights = True
+    y2, a2, _ = moe(phase, x)
+    torch.testing.assert_close(y1, y2, atol=1e-5, rtol=1e-5)
+    assert torch.equal(a1, a2) and torch.allclose(a1.sum(-1), torch.ones(16))
+
+
+def test_normalisation_round_trips_inside_the_model():
+    rig = load_rig("R1")
+    m = build("fe-moe", rig.num_joints, rig.selected_joints, rig.key_joints)
+    f = m.mean.numel()
+    mean, std = torch.randn(f), torch.rand(f) + 0.5
+    m.set_stats(mean, std)
+    x = torch.randn(5, 12 * rig.num_joints)
+    torch.testing.assert_close(m.denormalise(m.normalise(x, "S"), "S"), x)
+    assert {"mean", "std"} <= set(dict(m.named_buffers())) and not any(
+        n in ("mean", "std") for n, _ in m.named_parameters())
+
+
+def test_phase_update_uses_the_configured_blend():
+    rig = load_rig("R1")
+    m = build("fe-moe", rig.num_joints, rig.selected_joints, rig.key_joints, phase_blend=1.0)
+    phase = torch.randn(2, 8)
+    out = m.step(phase, torch.randn(2, 12 * rig.num_joints), torch.randn(2, 60))
+    torch.testing.assert_close(out["phase"], phase)  # blend 1: the previous phase only
+
+
+def _cfg(data_dir, tmp_path, **kw):
+    base = dict(rig="R1", profile="tiny", data=str(data_dir), runs=str(tmp_path / "runs"), discriminator=True)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_resumed_run_continues_exactly(data_dir, tmp_path):
+    straight = train(_cfg(data_dir, tmp_path / "a", epochs=3), progress=False)
+    cut = _cfg(data_dir, tmp_path / "b", epochs=3)
+    train(cut, progress=False, stop_after_epoch=1)
+    assert load_checkpoint(tmp_path / "b" / "runs" / cut.run_name() / CHECKPOINT)["epoch"] == 1
+    resumed = train(cut, progress=False)
+    a = load_checkpoint(straight / CHECKPOINT)["model"]
+    b = load_checkpoint(resumed / CHECKPOINT)["model"]
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    rows = (resumed / "loss.csv").read_text().splitlines()
+    assert len(rows) == 4  # header + 3 epochs, none repeated or lost
+    assert json.loads((resumed / "metrics.json").read_text())["final"]["epoch"] == 3
+
+
+@pytest.mark.parametrize("model", ["fe-moe", "fs-moe", "fc-cat-rbf-moe"])
+def test_e3_freezes_the_core_and_e4_trains_it(data_dir, tmp_path, model):
+    src = train(_cfg(data_dir, tmp_path, model=model), progress=False)
+    source = model_from_checkpoint(src / CHECKPOINT)
+    e3 = model_from_checkpoint(train(_cfg(data_dir, tmp_path, model=model, rig="R4", experiment="E3",
+                                          warm_from=str(src)), progress=False) / CHECKPOINT)
+    e4 = model_from_checkpoint(train(_cfg(data_dir, tmp_path, model=model, rig="R4", experiment="E4",
+                                          warm_from=str(src)), progress=False) / CHECKPOINT)
+    shared = ["cost_enc", "mogen"] + (["cluster"] if source.cluster is not None else []) + (
+        ["enc"] if model.startswith("fs") else [])
+    for part in shared:
+        for (k, p_src), (_, p_e3), (_, p_e4) in zip(getattr(source, part).state_dict().items(),
+                                                     getattr(e3, part).state_dict().items(),
+                                                     getattr(e4, part).state_dict().items()):
+            assert torch.equal(p_src, p_e3), f"E3 changed {part}.{k}"
+        assert any(not torch.equal(a, b) for a, b in zip(getattr(source, part).state_dict().values(),
+                                                        getattr(e4, part).state_dict().values())), part
+    # the new rig's decoder trained in both
+    assert e3.dec.l3.weight.shape[0] == 12 * load_rig("R4").num_joints
+
+
+def test_checkpoint_loads_without_pickle(data_dir, tmp_path):
+    run = train(_cfg(data_dir, tmp_path), progress=False)
+    ck = torch.load(run / CHECKPOINT, weights_only=True)  # raises on any pickled object
+    assert json.loads(ck["config"])["model"] == "fe-moe"
+    m = model_from_checkpoint(run / CHECKPOINT)
+    assert not m.training
+    assert np.isfinite(json.loads((run / "metrics.json").read_text())["final"]["val_recon"])
