@@ -60,6 +60,35 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from onerig.eval import evaluate
+    from onerig.train.loop import CHECKPOINT, model_from_checkpoint
+
+    if args.ground_truth:
+        res = evaluate(None, Path(args.data) / f"{args.ground_truth}.npz", args.split, args.max_clips)
+        out = Path(args.out or f"{args.data}/{args.ground_truth}.eval-{args.split}.json")
+    else:
+        if not args.run:
+            raise RigError("eval: give a run folder or checkpoint, or --ground-truth RIG")
+        ck = Path(args.run)
+        ck = ck / CHECKPOINT if ck.is_dir() else ck
+        if not ck.exists():
+            raise RigError(f"{ck}: no checkpoint")
+        model = model_from_checkpoint(ck)
+        cfg = json.loads((ck.parent / "config.json").read_text())["train"]
+        res = evaluate(model, Path(args.data) / f"{cfg['rig']}.npz", args.split, args.max_clips)
+        res["run"] = ck.parent.name
+        out = Path(args.out or ck.parent / f"eval-{args.split}.json")
+    out.write_text(json.dumps(res, indent=1) + "\n")
+    cl = res["closed_loop"]
+    print(f"{out}: contact accuracy {cl['contact_accuracy']:.3f} (ground truth {cl['contact_accuracy_ground_truth']:.3f}), "
+          f"reconstruction {cl['reconstruction']:.4f}, position error {cl['position_error_m']:.3f} m")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m onerig", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -100,6 +129,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-clips", type=int, help="cap the training clips")
     s.add_argument("--phase-blend", type=float, default=0.9, help="weight of the previous phase (eq. 23)")
     s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("eval", help="closed-loop evaluation of a run (or of the ground truth) to a metrics JSON")
+    s.add_argument("run", nargs="?", help="run folder or checkpoint file")
+    s.add_argument("--ground-truth", metavar="RIG", help="evaluate the dataset itself instead")
+    s.add_argument("--data", default="data")
+    s.add_argument("--split", default="test", choices=["train", "val", "test"])
+    s.add_argument("--max-clips", type=int)
+    s.add_argument("--out", help="metrics JSON (default: in the run folder)")
+    s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("figures", help="render the doc pictures (rigs at rest, a reaching strip) from the data")
     s.add_argument("--data", default="data", help="dataset folder (default: data/)")

@@ -21,7 +21,9 @@ EXPERIMENTS = ("E1", "E2", "E3", "E4")
 PROFILES = {
     # experiment group -> (epochs, autoregression milestones, max train clips or None)
     "paper": {"E1": (51, (20, 40), None), "E2": (31, (10, 20), None)},
-    "cpu": {"E1": (8, (3, 6), None), "E2": (24, (8, 16), None)},
+    # cpu: ~1.4 s per 32-clip batch on one core; E1 30 epochs x 24 batches, E2-E4 30 epochs x
+    # 5 batches, so the demo set (~26 runs, two at a time) fits about 90 minutes
+    "cpu": {"E1": (30, (12, 24), None), "E2": (30, (10, 20), None)},
     "tiny": {"E1": (2, (1,), 4), "E2": (2, (1,), 4)},
 }
 

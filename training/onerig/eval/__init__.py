@@ -1,0 +1,173 @@
+"""Closed-loop evaluation of OMG checkpoints and of the ground-truth data (thesis 4.4.1).
+
+`python -m onerig eval RUN_OR_CHECKPOINT [--data data] [--clips test] [--out metrics.json]`
+`python -m onerig eval --ground-truth R1` evaluates the data itself with the same metric code
+(its contact accuracy is the ceiling a model can reach).
+
+Closed loop: only a clip's first frame and its targets are given; each later input is the
+model's own phase and decoded pose, with the cost features recomputed from that pose and the
+clip's targets (as the browser runs it).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from onerig.data.dataset import load_dataset
+from onerig.data.features import K, costs_from_pose
+from onerig.data.report import FOOT_SKATE_H
+from onerig.kinematics import sixd_to_matrix
+from onerig.models.omg import N_COST, OMG, feature_slices
+from onerig.rigs import Rig, parse_rig
+
+CONTACT_M = 0.1
+
+
+@torch.no_grad()
+def closed_loop(model: OMG, x: torch.Tensor) -> torch.Tensor:
+    """x [N, T, F] ground-truth clips -> the model's own clips [N, T, F] (frame 0 copied)."""
+    model.eval()
+    sl = model.sl
+    phase, pose, control = x[:, 0, sl["P"]], x[:, 0, sl["S"]], x[:, 0, sl["V"]]
+    out_x = x.clone()
+    state = None
+    for t in range(1, x.shape[1]):
+        out = model.step(phase, pose, control, state)
+        state, phase, pose = out["state"], out["phase"], out["pose"]
+        ctrl = x[:, t, sl["V"]]
+        control = torch.cat([ctrl[:, :-N_COST], costs_from_pose(pose, ctrl, model.cfg.joints, model.cfg.key)], -1)
+        out_x[:, t, sl["P"]], out_x[:, t, sl["S"]], out_x[:, t, sl["V"]] = phase, pose, control
+    return out_x
+
+
+@torch.no_grad()
+def one_step(model: OMG, x: torch.Tensor) -> torch.Tensor:
+    """Teacher-forced one-step predictions [N, T, F] (frame t+1 predicted from true frame t)."""
+    model.eval()
+    sl = model.sl
+    n, t, f = x.shape
+    if model.cfg.mogen == "lstm":  # the LSTM needs its state: roll it along the true clip
+        outs, state = [], None
+        for i in range(t - 1):
+            o = model.step(x[:, i, sl["P"]], x[:, i, sl["S"]], x[:, i, sl["V"]], state)
+            state = o["state"]
+            outs.append(o)
+        phase = torch.stack([o["phase"] for o in outs], 1)
+        pose = torch.stack([o["pose"] for o in outs], 1)
+        cost = torch.stack([o["cost"] for o in outs], 1)
+    else:  # stateless: all frames in one batch
+        flat = x[:, :-1].reshape(-1, f)
+        out = model.step(flat[:, sl["P"]], flat[:, sl["S"]], flat[:, sl["V"]])
+        phase = out["phase"].view(n, t - 1, -1)
+        pose = out["pose"].view(n, t - 1, -1)
+        cost = out["cost"].view(n, t - 1, -1)
+    y = x.clone()
+    y[:, 1:, sl["P"]], y[:, 1:, sl["S"]], y[:, 1:, sl["cost"]] = phase, pose, cost
+    return y
+
+
+def target_events(target_pos: np.ndarray, home: np.ndarray):
+    """Spawned-target segments per clip and hand: list of (clip, hand, start, stop)."""
+    ev = []
+    n, t = target_pos.shape[:2]
+    for c in range(n):
+        for h in range(2):
+            away = np.abs(target_pos[c, :, h] - home[h]).max(-1) > 1e-5
+            change = np.any(np.abs(np.diff(target_pos[c, :, h], axis=0)) > 1e-6, -1)
+            start = None
+            for i in range(t):
+                new = i == 0 or change[i - 1]
+                if start is not None and (new or not away[i]):
+                    ev.append((c, h, start, i))
+                    start = None
+                if away[i] and start is None:
+                    start = i
+            if start is not None:
+                ev.append((c, h, start, t))
+    return ev
+
+
+def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.ndarray, fps: float,
+            mean: np.ndarray, std: np.ndarray) -> dict:
+    """Thesis metrics of predicted clips against the ground truth, both [N, T, F] raw."""
+    j = rig.num_joints
+    sl = feature_slices(j)
+    p_pos = pred[..., sl["S"]][..., :3 * j].reshape(pred.shape[:2] + (j, 3))
+    t_pos = truth[..., sl["S"]][..., :3 * j].reshape(truth.shape[:2] + (j, 3))
+    p_rot = sixd_to_matrix(torch.from_numpy(pred[..., sl["S"]][..., 3 * j:9 * j].reshape(pred.shape[:2] + (j, 6))))
+    t_rot = sixd_to_matrix(torch.from_numpy(truth[..., sl["S"]][..., 3 * j:9 * j].reshape(truth.shape[:2] + (j, 6))))
+    rel = (p_rot.transpose(-1, -2) @ t_rot).diagonal(dim1=-2, dim2=-1).sum(-1)
+    rot_err = torch.arccos(((rel - 1) / 2).clamp(-1, 1)).numpy()  # [N, T, J] rad
+    pos_err = np.linalg.norm(p_pos - t_pos, axis=-1)
+    cols = np.r_[sl["P"], sl["S"], sl["cost"]]
+    recon = float((((pred[:, 1:, cols] - truth[:, 1:, cols]) / std[cols]) ** 2).mean())
+
+    hands = [rig.role("left_hand"), rig.role("right_hand")]
+    home = truth[0, 0, sl["V"]][:3 * K].reshape(K, 3)[:2]  # hand targets at frame 0 are home
+    tp = truth[..., sl["V"]][..., :3 * K].reshape(truth.shape[:2] + (K, 3))[..., :2, :]
+    ev = target_events(tp, home)
+    hit_p, hit_t = [], []
+    for c, h, a, b in ev:
+        hit_p.append((np.linalg.norm(p_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1) < CONTACT_M).any())
+        hit_t.append((np.linalg.norm(t_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1) < CONTACT_M).any())
+    cost = pred[..., sl["cost"]]
+    feet = [rig.role("left_foot"), rig.role("right_foot")]
+    fp = p_pos[:, :, feet]
+    step = np.linalg.norm(np.diff(fp[..., [0, 2]], axis=1), axis=-1)
+    h_ = fp[:, 1:, :, 1] - t_pos[:, :1, feet, 1]
+    skate = float((step * np.clip(2 - 2 ** (h_ / FOOT_SKATE_H), 0, None)).mean())
+    jerk = float(np.linalg.norm(np.diff(p_pos[:, :, hands], n=3, axis=1) * fps ** 3, axis=-1).mean())
+    par = rig.parents
+    child = np.nonzero(par >= 0)[0]
+    bl = np.linalg.norm(p_pos[:, :, child] - p_pos[:, :, par[child]], axis=-1)
+    return {
+        "clips": int(pred.shape[0]), "frames": int(pred.shape[0] * pred.shape[1]),
+        "reconstruction": recon,
+        "position_error_m": float(pos_err[:, 1:].mean()),
+        "rotation_error_rad": float(rot_err[:, 1:].mean()),
+        "rotation_error_variance": float(rot_err[:, 1:].var()),
+        "contact_accuracy": float(np.mean(hit_p)) if ev else None,
+        "contact_accuracy_ground_truth": float(np.mean(hit_t)) if ev else None,
+        "targets": len(ev),
+        "cost_sum": float(np.abs(cost[..., :3 * K]).sum(-1).mean() + cost[..., 3 * K:].sum(-1).mean()),
+        "foot_skating": skate,
+        "hand_jerk_m_s3": jerk,
+        "bone_length_error_m": float(np.abs(bl - rig.bone_lengths).mean()),
+        "finite": bool(np.isfinite(pred).all()),
+    }
+
+
+def complexity(model: OMG) -> dict:
+    """Learnable parameters and FLOPs of one step for one character (torch's FLOP counter)."""
+    from torch.utils.flop_counter import FlopCounterMode
+    f = model.mean.numel()
+    x = torch.zeros(1, f)
+    sl = model.sl
+    with FlopCounterMode(display=False) as fc, torch.no_grad():
+        model.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])
+    return {"parameters": sum(p.numel() for p in model.parameters()),
+            "flops_per_step": int(fc.get_total_flops())}
+
+
+def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_clips: int | None = None) -> dict:
+    d = load_dataset(data_file)
+    rig = parse_rig(d["schema"]["rig"], str(data_file))
+    idx = np.nonzero(d["split"] == {"train": 0, "val": 1, "test": 2}[split])[0][:max_clips]
+    x = d["X"][idx]
+    fps = d["schema"]["fps"]
+    args = (rig, None, x, d["target_pos"][idx], fps, d["mean"], d["std"])
+    if model is None:  # the ground truth evaluated by the same code
+        return {"rig": rig.name, "model": "ground-truth", "split": split, "closed_loop": metrics(*_with(args, x))}
+    xt = torch.from_numpy(x)
+    cl = closed_loop(model, xt).numpy()
+    tf = one_step(model, xt).numpy()
+    return {"rig": rig.name, "split": split, "closed_loop": metrics(*_with(args, cl)),
+            "one_step": metrics(*_with(args, tf)), **complexity(model)}
+
+
+def _with(args, pred):
+    rig, _, truth, tp, fps, mean, std = args
+    return rig, pred, truth, tp, fps, mean, std

@@ -1,0 +1,94 @@
+"""Closed-loop evaluation and the metrics, on the real generator's data and a tiny model."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from onerig.data.dataset import generate_rig, save_dataset
+from onerig.data.features import costs_from_pose
+from onerig.data.reaching import ReachConfig
+from onerig.eval import closed_loop, evaluate, metrics, target_events
+from onerig.models import build
+from onerig.rigs import load_rig
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    rig = load_rig("R4")
+    save_dataset(d / "R4.npz", generate_rig(rig, ReachConfig(clips=30, frames=90)))
+    return d, rig
+
+
+def _model(rig, path):
+    from onerig.data.dataset import load_dataset
+    d = load_dataset(path)
+    torch.manual_seed(0)
+    m = build("fe-moe", rig.num_joints, rig.selected_joints, rig.key_joints)
+    m.set_stats(d["mean"], d["std"])
+    return m, torch.from_numpy(d["X"][:4])
+
+
+def test_ground_truth_scores_perfectly_against_itself(data):
+    d, rig = data
+    res = evaluate(None, d / "R4.npz", "train")
+    cl = res["closed_loop"]
+    assert cl["reconstruction"] == 0 and cl["position_error_m"] == 0
+    assert cl["targets"] > 0 and cl["contact_accuracy"] == cl["contact_accuracy_ground_truth"] > 0.3
+    assert cl["foot_skating"] == 0 and cl["bone_length_error_m"] < 1e-6
+
+
+def test_closed_loop_feeds_back_recomputed_costs(data):
+    d, rig = data
+    m, x = _model(rig, d / "R4.npz")
+    y = closed_loop(m, x)
+    assert torch.equal(y[:, 0], x[:, 0]) and torch.isfinite(y).all()
+    sl = m.sl
+    # the targets come from the clip, the costs from the model's own decoded pose
+    assert torch.equal(y[:, 1:, sl["V"]][..., :36], x[:, 1:, sl["V"]][..., :36])
+    rec = costs_from_pose(y[:, 1:, sl["S"]], y[:, 1:, sl["V"]], rig.num_joints, rig.key_joints)
+    torch.testing.assert_close(y[:, 1:, sl["cost"]], rec)
+    # a moved target takes effect through the recomputed cost
+    moved = x.clone()
+    moved[:, :, sl["V"].start:sl["V"].start + 3] += 0.3  # left hand target 30 cm along +X
+    y2 = closed_loop(m, moved)
+    assert not torch.allclose(y2[:, 2:, sl["S"]], y[:, 2:, sl["S"]])
+
+
+def test_target_events_from_a_hand_made_pattern():
+    home = np.zeros((2, 3))
+    tp = np.zeros((1, 20, 2, 3))
+    tp[0, 3:8, 0] = [1, 0, 0]  # left: one target 3..8
+    tp[0, 8:12, 0] = [0, 1, 0]  # then another straight after (a new spawn)
+    tp[0, 15:20, 1] = [0, 0, 1]  # right: one until the clip's end
+    assert target_events(tp, home) == [(0, 0, 3, 8), (0, 0, 8, 12), (0, 1, 15, 20)]
+
+
+def test_metrics_see_a_pose_error(data):
+    d, rig = data
+    from onerig.data.dataset import load_dataset
+    dd = load_dataset(d / "R4.npz")
+    x = dd["X"][:3]
+    bad = x.copy()
+    j = rig.num_joints
+    bad[:, 1:, 8:8 + 3 * j] += 0.05  # every joint 5 cm off along x, y and z
+    m = metrics(rig, bad, x, dd["target_pos"][:3], 60.0, dd["mean"], dd["std"])
+    assert abs(m["position_error_m"] - 0.05 * 3 ** 0.5) < 1e-5 and m["reconstruction"] > 0
+
+
+def test_eval_cli_on_a_trained_tiny_run(data, tmp_path):
+    d, rig = data
+    runs = tmp_path / "runs"
+    r = subprocess.run([sys.executable, "-m", "onerig", "train", "--rig", "R4", "--profile", "tiny",
+                        "--data", str(d), "--runs", str(runs)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    run = next(runs.iterdir())
+    r = subprocess.run([sys.executable, "-m", "onerig", "eval", str(run), "--data", str(d), "--split", "train",
+                        "--max-clips", "3"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    res = json.loads((run / "eval-train.json").read_text())
+    assert res["closed_loop"]["finite"] and res["parameters"] > 1e6 and res["flops_per_step"] > 1e6
+    assert "one_step" in res and res["one_step"]["reconstruction"] < res["closed_loop"]["reconstruction"] * 10
