@@ -8,9 +8,7 @@
  * Rest local rotations are identity, so at rest every joint frame is aligned with the world
  * axes (Y up, character facing +Z, character's left is +X) and rest offsets simply add up.
  *
- * Differences from the Python parser, all on inputs no valid rig contains: booleans are never
- * numbers here (Python's isinstance(True, int) holds), and a "dof" that is not a list or a
- * "source" that is not an object is a RigError (Python iterates or crashes). JSON cannot tell
+ * Differences from the Python parser, all on inputs no valid rig contains: JSON cannot tell
  * 1 from 1.0, so a parent written 1.0 passes here, and the "limits inverted" message prints
  * limits as floats ("min 30.0"), as Python does for the files it writes.
  */

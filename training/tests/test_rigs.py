@@ -112,3 +112,9 @@ def test_rigs_cli_prints_table():
     for name, (j, d, b) in THESIS_TABLE.items():
         row = next(line for line in lines if line.startswith(name))
         assert row.split()[1:4] == [str(j), str(d), f"{b:.3f}"]
+
+
+def test_boolean_is_not_a_number(tmp_path):
+    d = _rig_json()
+    d["joints"][3]["offset"][0] = True
+    _expect_error(d, "offset must be 3 finite numbers", tmp_path)

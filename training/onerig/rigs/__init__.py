@@ -178,6 +178,11 @@ def _out(d: Dof, hi: bool = False) -> float:
     return round(math.degrees(v), 4) if d.is_rotation else round(v, 6)
 
 
+def _is_num(v) -> bool:
+    """A finite JSON number (booleans are not numbers here, as in the TypeScript parser)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _fail(where: str, problem: str) -> RigError:
     return RigError(f"{where}: {problem}")
 
@@ -214,11 +219,14 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
         parents.append(p)
         off = jd.get("offset")
         if (not isinstance(off, list) or len(off) != 3
-                or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in off)):
+                or not all(_is_num(v) for v in off)):
             raise _fail(where, f"joint {jn!r} offset must be 3 finite numbers")
         offsets.append([float(v) for v in off])
         seen = set()
-        for dd in jd.get("dof", []):
+        dof_list = jd.get("dof", [])
+        if not isinstance(dof_list, list):
+            raise _fail(where, f"joint {jn!r} dof must be a list")
+        for dd in dof_list:
             axis = dd.get("axis") if isinstance(dd, dict) else None
             if axis not in ROT_AXES + TRANS_AXES:
                 raise _fail(where, f"joint {jn!r} has unknown DOF axis {axis!r}")
@@ -226,7 +234,7 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
                 raise _fail(where, f"joint {jn!r} repeats DOF axis {axis!r}")
             seen.add(axis)
             lo, hi = dd.get("min"), dd.get("max")
-            if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (lo, hi)):
+            if not all(_is_num(v) for v in (lo, hi)):
                 raise _fail(where, f"joint {jn!r} DOF {axis} limits must be finite numbers")
             if lo > hi:
                 raise _fail(where, f"joint {jn!r} DOF {axis} limits inverted (min {lo} > max {hi})")
@@ -251,6 +259,8 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
         if p >= j:
             raise _fail(where, f"joint {names[j]!r} listed before its parent {names[p]!r}")
 
+    if not isinstance(data.get("source", {}), dict):
+        raise _fail(where, '"source" must be an object')
     rig = Rig(name=name, joint_names=names, parents=np.array(parents, dtype=np.int64),
               offsets=np.array(offsets, dtype=np.float64), dofs=dofs,
               roles={}, description=str(data.get("description", "")),
