@@ -225,7 +225,7 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
         seen = set()
         dof_list = jd.get("dof", [])
         if not isinstance(dof_list, list):
-            raise _fail(where, f"joint {jn!r} dof must be a list")
+            raise _fail(where, f'joint {jn!r} "dof" must be a list')
         for dd in dof_list:
             axis = dd.get("axis") if isinstance(dd, dict) else None
             if axis not in ROT_AXES + TRANS_AXES:
