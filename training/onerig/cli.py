@@ -81,6 +81,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         cfg = json.loads((ck.parent / "config.json").read_text())["train"]
         res = evaluate(model, Path(args.data) / f"{cfg['rig']}.npz", args.split, args.max_clips)
         res["run"] = ck.parent.name
+        if args.stability:
+            from onerig.eval import stability
+            res["stability"] = stability(model, Path(args.data) / f"{cfg['rig']}.npz", args.stability)
+            print(f"stability: {res['stability']}")
         out = Path(args.out or ck.parent / f"eval-{args.split}.json")
     out.write_text(json.dumps(res, indent=1) + "\n")
     cl = res["closed_loop"]
@@ -137,6 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--split", default="test", choices=["train", "val", "test"])
     s.add_argument("--max-clips", type=int)
     s.add_argument("--out", help="metrics JSON (default: in the run folder)")
+    s.add_argument("--stability", type=int, metavar="FRAMES",
+                   help="also run a closed loop of FRAMES frames with fresh random targets (e.g. 10000)")
     s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("figures", help="render the doc pictures (rigs at rest, a reaching strip) from the data")

@@ -87,8 +87,10 @@ def test_eval_cli_on_a_trained_tiny_run(data, tmp_path):
     assert r.returncode == 0, r.stderr
     run = next(runs.iterdir())
     r = subprocess.run([sys.executable, "-m", "onerig", "eval", str(run), "--data", str(d), "--split", "train",
-                        "--max-clips", "3"], capture_output=True, text=True)
+                        "--max-clips", "3", "--stability", "300"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     res = json.loads((run / "eval-train.json").read_text())
     assert res["closed_loop"]["finite"] and res["parameters"] > 1e6 and res["flops_per_step"] > 1e6
+    st = res["stability"]
+    assert st["frames"] == 300 and st["finite"] and st["target_blocks"] >= 1
     assert "one_step" in res and res["one_step"]["reconstruction"] < res["closed_loop"]["reconstruction"] * 10

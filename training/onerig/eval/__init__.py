@@ -171,3 +171,55 @@ def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_
 def _with(args, pred):
     rig, _, truth, tp, fps, mean, std = args
     return rig, pred, truth, tp, fps, mean, std
+
+
+@torch.no_grad()
+def stability(model: OMG, data_file: str | Path, frames: int = 10_000, seed: int = 0) -> dict:
+    """A long closed-loop rollout with fresh random targets: does anything blow up?
+
+    Starts from the first test clip's first frame. Every 60-150 frames the targets change:
+    alternately a random spawned target block of the test split (both hands' targets as the
+    generator placed them) and the home block. Reports finiteness, the largest joint distance
+    from the root, bone-length error, and how many targets the hands touched.
+    """
+    d = load_dataset(data_file)
+    rig = parse_rig(d["schema"]["rig"], str(data_file))
+    sl = model.sl
+    test = d["X"][d["split"] == 2]
+    v = test[..., sl["V"]]
+    home = v[0, 0, :9 * K].copy()
+    spawned = v[np.abs(v[..., :6] - home[:6]).max(-1) > 1e-4][:, :9 * K]  # frames with a hand target out
+    rng = np.random.default_rng(seed)
+    x = torch.from_numpy(test[:1, 0])
+    phase, pose = x[:, sl["P"]], x[:, sl["S"]]
+    model.eval()
+    state, switch, out_block, j = None, 0, False, rig.num_joints
+    hands = [rig.role("left_hand"), rig.role("right_hand")]
+    worst, bone, touched, blocks, touching = 0.0, 0.0, 0, 0, np.zeros(2, bool)
+    for t in range(1, frames + 1):
+        if t >= switch:
+            out_block = not out_block
+            targets = torch.from_numpy(spawned[rng.integers(len(spawned))] if out_block else home)[None]
+            switch = t + int(rng.integers(60, 151))
+            blocks += out_block
+            touching[:] = False
+        # costs of the current pose against the current targets, as the browser computes them
+        ctrl = torch.cat([targets, torch.zeros(1, N_COST)], -1)
+        control = torch.cat([targets, costs_from_pose(pose, ctrl, j, model.cfg.key)], -1)
+        out = model.step(phase, pose, control, state)
+        state, phase, pose = out["state"], out["phase"], out["pose"]
+        if not torch.isfinite(pose).all():
+            return {"frames": t, "finite": False}
+        p = pose[0, :3 * j].view(j, 3).numpy()
+        worst = max(worst, float(np.abs(p).max()))
+        par = rig.parents
+        child = np.nonzero(par >= 0)[0]
+        bone = max(bone, float(np.abs(np.linalg.norm(p[child] - p[par[child]], axis=-1) - rig.bone_lengths).max()))
+        if out_block:
+            tp = targets[0, :6].view(2, 3).numpy()
+            now = np.linalg.norm(p[hands] - tp, axis=-1) < CONTACT_M
+            touched += int((now & ~touching).sum())
+            touching |= now
+    return {"frames": frames, "finite": True, "max_abs_position_m": worst, "max_bone_length_error_m": bone,
+            "target_blocks": int(blocks), "hand_targets": int(2 * blocks), "hand_targets_touched": touched,
+            "rig": rig.name}
