@@ -93,6 +93,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_set(args: argparse.Namespace) -> int:
+    from onerig.train.demo_set import train_set_cli
+
+    return train_set_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m onerig", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -133,6 +139,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-clips", type=int, help="cap the training clips")
     s.add_argument("--phase-blend", type=float, default=0.9, help="weight of the previous phase (eq. 23)")
     s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("train-set", help="retrain every model the demo ships (resumable; re-run to resume)")
+    s.add_argument("--profile", default="cpu", choices=["paper", "cpu", "tiny"])
+    s.add_argument("--data", default="data")
+    s.add_argument("--runs", default="runs")
+    s.add_argument("--seed", type=int, default=2021)
+    s.add_argument("--workers", type=int, default=2)
+    s.set_defaults(func=cmd_train_set)
 
     s = sub.add_parser("eval", help="closed-loop evaluation of a run (or of the ground truth) to a metrics JSON")
     s.add_argument("run", nargs="?", help="run folder or checkpoint file")

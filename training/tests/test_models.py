@@ -119,3 +119,25 @@ def test_checkpoint_loads_without_pickle(data_dir, tmp_path):
     m = model_from_checkpoint(run / CHECKPOINT)
     assert not m.training
     assert np.isfinite(json.loads((run / "metrics.json").read_text())["final"]["val_recon"])
+
+
+def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    d2 = tmp_path / "data"  # all five rigs, tiny
+    d2.mkdir()
+    shutil.copy(data_dir / "R1.npz", d2 / "R1.npz")
+    for r in ("R2", "R3", "R4", "R5"):
+        save_dataset(d2 / f"{r}.npz", generate_rig(load_rig(r), ReachConfig(clips=8, frames=30)))
+    r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
+                        "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((tmp_path / "runs" / "demo-set.json").read_text())
+    assert len(summary["runs"]) == 6 + 4 * 5 and summary["fc_cat_cluster"] in ("rbf", "vae", "dec")
+    for name in summary["runs"]:
+        assert (tmp_path / "runs" / name / "metrics.json").exists(), name
+    # re-running skips everything
+    r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
+                        "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
+    assert r.stderr.count("already trained") == 26

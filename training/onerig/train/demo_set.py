@@ -1,0 +1,76 @@
+"""The models the demo ships, retrained by one command: `python -m onerig train-set`.
+
+Stage 1 (R1, E1): fe-moe, fs-moe, fe-lstm and fc-cat-moe with each clustering layer (rbf,
+vae, dec); the clustering layer with the lowest validation reconstruction is the one shipped.
+Stage 2 (R2-R5): fe-moe E2, E3, E4; fc-cat-<best>-moe E3; fs-moe E3, warm-started from stage 1.
+Runs go two at a time (one core each); finished runs (metrics.json present) are skipped and
+interrupted ones resume from their last epoch, so the command itself can be re-run to resume.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import sys
+from pathlib import Path
+
+from onerig.train.config import TrainConfig
+
+TARGET_RIGS = ("R2", "R3", "R4", "R5")
+CLUSTER_CHOICES = ("rbf", "vae", "dec")
+
+
+def stage1(base: TrainConfig) -> list[TrainConfig]:
+    models = ["fe-moe", "fs-moe", "fe-lstm"] + [f"fc-cat-{c}-moe" for c in CLUSTER_CHOICES]
+    return [dataclasses.replace(base, model=m, rig="R1", experiment="E1") for m in models]
+
+
+def best_cluster(base: TrainConfig) -> str:
+    scores = {}
+    for c in CLUSTER_CHOICES:
+        cfg = dataclasses.replace(base, model=f"fc-cat-{c}-moe", rig="R1", experiment="E1").resolved()
+        m = json.loads((Path(base.runs) / cfg.run_name() / "metrics.json").read_text())
+        scores[c] = m["final"]["val_recon"]
+    return min(scores, key=scores.get)
+
+
+def stage2(base: TrainConfig, cluster: str) -> list[TrainConfig]:
+    def src(model):
+        return str(Path(base.runs) / dataclasses.replace(base, model=model, rig="R1", experiment="E1").resolved().run_name())
+    runs = []
+    for rig in TARGET_RIGS:
+        runs.append(dataclasses.replace(base, model="fe-moe", rig=rig, experiment="E2"))
+        for e in ("E3", "E4"):
+            runs.append(dataclasses.replace(base, model="fe-moe", rig=rig, experiment=e, warm_from=src("fe-moe")))
+        fc = f"fc-cat-{cluster}-moe"
+        runs.append(dataclasses.replace(base, model=fc, rig=rig, experiment="E3", warm_from=src(fc)))
+        runs.append(dataclasses.replace(base, model="fs-moe", rig=rig, experiment="E3", warm_from=src("fs-moe")))
+    return runs
+
+
+def _run(cfg: TrainConfig) -> str:
+    from onerig.train.loop import train
+    done = Path(cfg.runs) / cfg.resolved().run_name() / "metrics.json"
+    if done.exists():
+        return f"{done.parent.name}: already trained"
+    train(cfg, progress=False)
+    return f"{done.parent.name}: trained"
+
+
+def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
+    with mp.get_context("spawn").Pool(workers) as pool:
+        for i, msg in enumerate(pool.imap_unordered(_run, cfgs), 1):
+            print(f"[{i}/{len(cfgs)}] {msg}", file=sys.stderr, flush=True)
+
+
+def train_set_cli(args) -> int:
+    base = TrainConfig(profile=args.profile, data=args.data, runs=args.runs, seed=args.seed)
+    run_stage(stage1(base), args.workers)
+    cluster = best_cluster(base)
+    print(f"clustering layer for fc-cat: {cluster} (lowest validation reconstruction on R1)", file=sys.stderr)
+    run_stage(stage2(base, cluster), args.workers)
+    (Path(args.runs) / "demo-set.json").write_text(json.dumps({"profile": args.profile, "fc_cat_cluster": cluster,
+                                                               "runs": [c.resolved().run_name() for c in
+                                                                        stage1(base) + stage2(base, cluster)]},
+                                                              indent=1) + "\n")
+    return 0
