@@ -99,6 +99,12 @@ def cmd_train_set(args: argparse.Namespace) -> int:
     return train_set_cli(args)
 
 
+def cmd_results(args: argparse.Namespace) -> int:
+    from onerig.eval.results import results_cli
+
+    return results_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m onerig", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -158,6 +164,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--stability", type=int, metavar="FRAMES",
                    help="also run a closed loop of FRAMES frames with fresh random targets (e.g. 10000)")
     s.set_defaults(func=cmd_eval)
+
+    s = sub.add_parser("results", help="evaluate the demo set and write the transfer table (results/)")
+    s.add_argument("--runs", default="runs")
+    s.add_argument("--data", default="data")
+    s.add_argument("--out", default="results")
+    s.set_defaults(func=cmd_results)
 
     s = sub.add_parser("figures", help="render the doc pictures (rigs at rest, a reaching strip) from the data")
     s.add_argument("--data", default="data", help="dataset folder (default: data/)")

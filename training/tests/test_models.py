@@ -141,3 +141,11 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
                         "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
     assert r.stderr.count("already trained") == 26
+    # and the results table over them
+    r = subprocess.run([sys.executable, "-m", "onerig", "results", "--runs", str(tmp_path / "runs"), "--data", str(d2),
+                        "--out", str(tmp_path / "results")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = json.loads((tmp_path / "results" / "transfer.json").read_text())
+    assert {(x["rig"], x["model"], x["experiment"]) for x in rows} >= {("R3", "fe-moe", "E3"), ("R5", "fs-moe", "E3")}
+    assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 26
+    assert "| R2 |" in (tmp_path / "results" / "transfer.md").read_text()

@@ -103,7 +103,8 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
     rot_err = torch.arccos(((rel - 1) / 2).clamp(-1, 1)).numpy()  # [N, T, J] rad
     pos_err = np.linalg.norm(p_pos - t_pos, axis=-1)
     cols = np.r_[sl["P"], sl["S"], sl["cost"]]
-    recon = float((((pred[:, 1:, cols] - truth[:, 1:, cols]) / std[cols]) ** 2).mean())
+    recon_clip = (((pred[:, 1:, cols] - truth[:, 1:, cols]) / std[cols]) ** 2).mean((1, 2))
+    recon = float(recon_clip.mean())
 
     hands = [rig.role("left_hand"), rig.role("right_hand")]
     home = truth[0, 0, sl["V"]][:3 * K].reshape(K, 3)[:2]  # hand targets at frame 0 are home
@@ -113,6 +114,9 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
     for c, h, a, b in ev:
         hit_p.append((np.linalg.norm(p_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1) < CONTACT_M).any())
         hit_t.append((np.linalg.norm(t_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1) < CONTACT_M).any())
+    hits = np.full((pred.shape[0], 2), 0.0)
+    for (c, _, _, _), hp in zip(ev, hit_p):
+        hits[c] += (float(hp), 1.0)
     cost = pred[..., sl["cost"]]
     feet = [rig.role("left_foot"), rig.role("right_foot")]
     fp = p_pos[:, :, feet]
@@ -137,6 +141,9 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
         "hand_jerk_m_s3": jerk,
         "bone_length_error_m": float(np.abs(bl - rig.bone_lengths).mean()),
         "finite": bool(np.isfinite(pred).all()),
+        # per clip, for significance tests over test clips (None: the clip had no target)
+        "per_clip_reconstruction": [float(r) for r in recon_clip],
+        "per_clip_contact_accuracy": [float(a / n) if n else None for a, n in hits],
     }
 
 

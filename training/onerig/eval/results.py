@@ -1,0 +1,84 @@
+"""The transfer results table: `python -m onerig results`.
+
+Evaluates every run of the demo set (runs/demo-set.json) closed-loop on its rig's test clips,
+copies each run's metrics JSON to results/runs/, and writes results/transfer.md and
+results/transfer.json: for R2-R5, FE-MoE E2 (cold) vs E3 (warm, frozen core) vs E4 (warm,
+tuned), and FC-CAT / FS E3 beside them, with contact accuracy and reconstruction error and
+one-sided Mann-Whitney U p-values over test clips (scipy) for "warm beats cold".
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from scipy.stats import mannwhitneyu
+
+from onerig.eval import evaluate
+from onerig.train.loop import CHECKPOINT, model_from_checkpoint
+
+COLUMNS = (("fe-moe", "E2"), ("fe-moe", "E3"), ("fe-moe", "E4"), ("fc-cat", "E3"), ("fs-moe", "E3"))
+
+
+def run_metrics(run: Path, data: str) -> dict:
+    """The run's test metrics, computed once and cached as eval-test.json in its folder."""
+    cached = run / "eval-test.json"
+    if cached.exists():
+        return json.loads(cached.read_text())
+    cfg = json.loads((run / "config.json").read_text())["train"]
+    res = evaluate(model_from_checkpoint(run / CHECKPOINT), Path(data) / f"{cfg['rig']}.npz", "test")
+    res.update(run=run.name, train=cfg, final=json.loads((run / "metrics.json").read_text())["final"])
+    cached.write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
+def _p(warm: list, cold: list, greater: bool) -> float | None:
+    w = [v for v in warm if v is not None]
+    c = [v for v in cold if v is not None]
+    if len(w) < 3 or len(c) < 3:
+        return None
+    return float(mannwhitneyu(w, c, alternative="greater" if greater else "less").pvalue)
+
+
+def results_cli(args) -> int:
+    runs = Path(args.runs)
+    summary = json.loads((runs / "demo-set.json").read_text())
+    out = Path(args.out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    by = {}
+    for name in summary["runs"]:
+        m = run_metrics(runs / name, args.data)
+        shutil.copy(runs / name / "eval-test.json", out / "runs" / f"{name}.json")
+        t = m["train"]
+        fam = "fc-cat" if t["model"].startswith("fc-cat") else t["model"]
+        by[(t["rig"], fam, t["experiment"])] = m
+    rows, table = [], []
+    head = "| rig | " + " | ".join(f"{f} {e}" for f, e in COLUMNS) + " |"
+    table += [f"Contact accuracy on test clips (closed loop; ground truth in brackets) and reconstruction "
+              f"error; p: one-sided Mann-Whitney U over test clips against FE-MoE E2 (cold start), seed "
+              f"{summary.get('seed', 2021)}, profile {summary['profile']}, FC-CAT layer {summary['fc_cat_cluster']}.", "",
+              head, "|---" * (len(COLUMNS) + 1) + "|"]
+    for rig in ("R2", "R3", "R4", "R5"):
+        cold = by.get((rig, "fe-moe", "E2"))
+        cells = []
+        for fam, e in COLUMNS:
+            m = by.get((rig, fam, e))
+            if m is None:
+                cells.append("-")
+                continue
+            cl = m["closed_loop"]
+            cell = f"{cl['contact_accuracy']:.3f} ({cl['contact_accuracy_ground_truth']:.3f}), {cl['reconstruction']:.3f}"
+            if cold is not None and (fam, e) != ("fe-moe", "E2"):
+                pc = _p(cl["per_clip_contact_accuracy"], cold["closed_loop"]["per_clip_contact_accuracy"], True)
+                pr = _p(cl["per_clip_reconstruction"], cold["closed_loop"]["per_clip_reconstruction"], False)
+                cell += f"; p {pc:.2g} / {pr:.2g}" if pc is not None and pr is not None else ""
+                rows.append({"rig": rig, "model": fam, "experiment": e, "p_contact": pc, "p_recon": pr,
+                             "contact": cl["contact_accuracy"], "recon": cl["reconstruction"],
+                             "cold_contact": cold["closed_loop"]["contact_accuracy"],
+                             "cold_recon": cold["closed_loop"]["reconstruction"]})
+            cells.append(cell)
+        table.append(f"| {rig} | " + " | ".join(cells) + " |")
+    (out / "transfer.md").write_text("\n".join(table) + "\n")
+    (out / "transfer.json").write_text(json.dumps(rows, indent=1) + "\n")
+    print("\n".join(table))
+    return 0
