@@ -105,6 +105,12 @@ def cmd_results(args: argparse.Namespace) -> int:
     return results_cli(args)
 
 
+def cmd_pack(args: argparse.Namespace) -> int:
+    from onerig.train.pack import pack_cli
+
+    return pack_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m onerig", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -164,6 +170,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--stability", type=int, metavar="FRAMES",
                    help="also run a closed loop of FRAMES frames with fresh random targets (e.g. 10000)")
     s.set_defaults(func=cmd_eval)
+
+    s = sub.add_parser("pack", help="write compact fp16 checkpoints of the shipped demo models")
+    s.add_argument("--runs", default="runs")
+    s.add_argument("--out", default="training/checkpoints")
+    s.set_defaults(func=cmd_pack)
 
     s = sub.add_parser("results", help="evaluate the demo set and write the transfer table (results/)")
     s.add_argument("--runs", default="runs")

@@ -149,3 +149,20 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     assert {(x["rig"], x["model"], x["experiment"]) for x in rows} >= {("R3", "fe-moe", "E3"), ("R5", "fs-moe", "E3")}
     assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 26
     assert "| R2 |" in (tmp_path / "results" / "transfer.md").read_text()
+    # compact checkpoints: fp16, the E3 core stored once, loading gives the trained model back
+    r = subprocess.run([sys.executable, "-m", "onerig", "pack", "--runs", str(tmp_path / "runs"),
+                        "--out", str(tmp_path / "ck")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    from onerig.train.pack import load_packed
+    packed = sorted((tmp_path / "ck").glob("*.pt"))
+    assert len(packed) == 24  # the two clustering layers not chosen are not shipped
+    e3 = next(p for p in packed if p.name.startswith("R4-fe-moe-E3"))
+    e1 = tmp_path / "ck" / e3.name.replace("R4-fe-moe-E3", "R1-fe-moe-E1")
+    assert e3.stat().st_size < 0.6 * e1.stat().st_size
+    full = model_from_checkpoint(tmp_path / "runs" / e3.stem / CHECKPOINT)
+    small = load_packed(e3)
+    x = torch.from_numpy(np.load(d2 / "R4.npz")["X"][:2, 0])
+    sl = full.sl
+    a = full.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])["pose"]
+    b = small.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])["pose"]
+    assert (a - b).abs().max() < 2e-2 * (a.abs().max() + 1)
