@@ -50,8 +50,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     from onerig.train.loop import TrainError, train
 
     cfg = TrainConfig(model=args.model, rig=args.rig, experiment=args.experiment, profile=args.profile,
-                      data=args.data, runs=args.runs, warm_from=args.warm_from, seed=args.seed,
-                      epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend)
+                      data=args.data, runs=args.runs, warm_from=args.warm_from, ae_from=args.ae_from, seed=args.seed,
+                      epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
+                      lr=args.lr, ae_weight=args.ae_weight, model_overrides={"residual": False} if args.no_residual else {})
     try:
         run = train(cfg)
     except (TrainError, ValueError) as e:
@@ -141,15 +142,19 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("train", help="train one OMG run (resumes if its run folder has a checkpoint)")
     s.add_argument("--model", default="fe-moe", help="registry name, e.g. fe-moe, fc-cat-dec-moe, fs-moe")
     s.add_argument("--rig", default="R1")
-    s.add_argument("--experiment", default="E1", choices=["E1", "E2", "E3", "E4"])
+    s.add_argument("--experiment", default="E1", choices=["E0", "E1", "E2", "E3", "E4"])
     s.add_argument("--profile", default="cpu", choices=["paper", "cpu", "tiny"])
     s.add_argument("--warm-from", help="E3/E4: the source run folder (R1 E1 of the same model)")
+    s.add_argument("--ae-from", help="E1-E4: this rig's E0 run folder to start the autoencoder from")
     s.add_argument("--data", default="data")
     s.add_argument("--runs", default="runs")
     s.add_argument("--seed", type=int, default=2021)
     s.add_argument("--epochs", type=int, help="override the profile's epochs")
     s.add_argument("--max-clips", type=int, help="cap the training clips")
     s.add_argument("--phase-blend", type=float, default=0.9, help="weight of the previous phase (eq. 23)")
+    s.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate (thesis: 1e-4)")
+    s.add_argument("--ae-weight", type=float, default=1.0, help="weight of the autoencoder reconstruction loss")
+    s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
     s.set_defaults(func=cmd_train)
 
     s = sub.add_parser("train-set", help="retrain every model the demo ships (resumable; re-run to resume)")

@@ -166,3 +166,20 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     a = full.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])["pose"]
     b = small.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])["pose"]
     assert (a - b).abs().max() < 2e-2 * (a.abs().max() + 1)
+
+
+def test_e0_trains_only_the_autoencoder_and_e1_starts_from_it(data_dir, tmp_path):
+    e0 = train(_cfg(data_dir, tmp_path, experiment="E0", epochs=3), progress=False)
+    assert len((e0 / "loss.csv").read_text().splitlines()) == 4
+    ae = model_from_checkpoint(e0 / CHECKPOINT)
+    torch.manual_seed(2021)  # train() seeds like this before building the model
+    init = build("fe-moe", ae.cfg.joints, ae.cfg.selected, ae.cfg.key)
+
+    def same(a, b):
+        return all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    assert same(ae.mogen, init.mogen) and same(ae.cost_enc, init.cost_enc)  # the core did not train
+    assert not same(ae.enc, init.enc) and not same(ae.dec, init.dec)
+    # E1 from E0 (lr 0, so nothing moves): its autoencoder is E0's, its core the fresh one
+    e1 = model_from_checkpoint(train(_cfg(data_dir, tmp_path, epochs=1, lr=0.0, ae_from=str(e0),
+                                          discriminator=False), progress=False) / CHECKPOINT)
+    assert same(e1.enc, ae.enc) and same(e1.dec, ae.dec) and same(e1.mogen, init.mogen)

@@ -41,6 +41,7 @@ class OMGConfig:
     lstm_layers: int = 4
     dropout: float = 0.0
     phase_blend: float = 0.9  # next phase = blend * phase + (1 - blend) * update (thesis eq. 23)
+    residual: bool = True  # MoGen predicts the change of the latent: z_next = z + MoGen(...)
     dec_alpha: float = 1.0
 
     def to_dict(self) -> dict:
@@ -134,6 +135,8 @@ class OMG(nn.Module):
             x = torch.cat([z, c], -1)
         y, gating, state = self.mogen(self.normalise(phase, "P"), x, state)
         d_phase, z_next, cost = y.split([N_PHASE, self.cfg.latent, N_COST], -1)
+        if self.cfg.residual:
+            z_next = z + z_next
         b = self.cfg.phase_blend
         next_phase = b * phase + (1 - b) * self.denormalise(d_phase, "P")
         return {"phase": next_phase, "pose": self.decode(z_next), "cost": self.denormalise(cost, "cost"),

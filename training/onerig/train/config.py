@@ -1,6 +1,8 @@
 """Training configuration, profiles and the transfer protocol (thesis 4.3-4.4).
 
 Experiments:
+  E0  autoencoder pretraining: Enc/Dec reconstruct single poses of the rig's train split (the
+      thesis trains the autoencoders first); E1-E4 start their autoencoder from it (--ae-from)
   E1  reference: the rig's full train split, random init
   E2  cold start: the 16 % subset, random init
   E3  warm start from R1's E1 model; core (CostEnc, clustering layer, MoGen) frozen, only the
@@ -16,15 +18,15 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-EXPERIMENTS = ("E1", "E2", "E3", "E4")
+EXPERIMENTS = ("E0", "E1", "E2", "E3", "E4")
 
 PROFILES = {
     # experiment group -> (epochs, autoregression milestones, max train clips or None)
-    "paper": {"E1": (51, (20, 40), None), "E2": (31, (10, 20), None)},
+    "paper": {"E0": (200, (), None), "E1": (51, (20, 40), None), "E2": (31, (10, 20), None)},
     # cpu: ~1.4 s per 32-clip batch on one core; E1 30 epochs x 24 batches, E2-E4 30 epochs x
     # 5 batches, so the demo set (~26 runs, two at a time) fits about 90 minutes
-    "cpu": {"E1": (30, (12, 24), None), "E2": (30, (10, 20), None)},
-    "tiny": {"E1": (2, (1,), 4), "E2": (2, (1,), 4)},
+    "cpu": {"E0": (40, (), None), "E1": (30, (12, 24), None), "E2": (30, (10, 20), None)},
+    "tiny": {"E0": (2, (), 4), "E1": (2, (1,), 4), "E2": (2, (1,), 4)},
 }
 
 
@@ -37,6 +39,8 @@ class TrainConfig:
     data: str = "data"
     runs: str = "runs"
     warm_from: str | None = None  # E3/E4: run folder of the source (R1 E1) model
+    ae_from: str | None = None  # E1-E4: run folder of this rig's E0 autoencoder
+    ae_batch: int = 4096  # E0: poses per batch
     epochs: int = 0  # 0: from the profile
     ar_milestones: tuple = ()
     max_clips: int | None = None
@@ -50,6 +54,7 @@ class TrainConfig:
     seed: int = 2021
     discriminator: bool = True
     phase_blend: float = 0.9
+    ae_weight: float = 1.0  # autoencoder reconstruction of each input pose (the thesis's E0, folded in)
     model_overrides: dict = field(default_factory=dict)
 
     def resolved(self) -> "TrainConfig":
@@ -58,7 +63,7 @@ class TrainConfig:
             raise ValueError(f"unknown experiment {self.experiment!r}; known: {', '.join(EXPERIMENTS)}")
         if self.profile not in PROFILES:
             raise ValueError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
-        group = "E1" if self.experiment == "E1" else "E2"
+        group = self.experiment if self.experiment in ("E0", "E1") else "E2"
         epochs, ms, max_clips = PROFILES[self.profile][group]
         return dataclasses.replace(self, epochs=self.epochs or epochs,
                                    ar_milestones=tuple(self.ar_milestones or ms),
@@ -66,7 +71,7 @@ class TrainConfig:
 
     @property
     def clips(self) -> str:
-        return "train" if self.experiment == "E1" else "subset16"
+        return "train" if self.experiment in ("E0", "E1") else "subset16"
 
     @property
     def freeze_core(self) -> bool:

@@ -99,7 +99,7 @@ def windows(clips: torch.Tensor, length: int) -> torch.Tensor:
     return clips[:, :n * length].reshape(-1, length, clips.shape[-1])
 
 
-def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generator | None):
+def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generator | None, ae_weight: float = 0.0):
     """Frame-by-frame over windows w [W, L, F]; returns (recon loss, reg losses, fake poses)."""
     sl = model.sl
     j, key = model.cfg.joints, model.cfg.key
@@ -115,6 +115,9 @@ def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generato
                          + F.mse_loss(model.normalise(out["cost"], "cost"), model.normalise(tgt[:, sl["cost"]], "cost"))) / 3
         for k, v in out["reg"].items():
             reg[k] = reg.get(k, 0.0) + v / steps
+        if ae_weight:
+            ae = F.mse_loss(model.dec(out["z"]), model.normalise(pose, "S"))
+            reg["ae"] = reg.get("ae", 0.0) + ae_weight * ae / steps
         fakes.append(out["pose"])
         if t + 1 < steps:
             ctrl = tgt[:, sl["V"]]
@@ -141,14 +144,25 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model = model_for(cfg, rig, mean, std)
+    if cfg.ae_from:
+        ae = model_from_checkpoint(Path(cfg.ae_from) / CHECKPOINT)
+        model.enc.load_state_dict(ae.enc.state_dict())
+        model.dec.load_state_dict(ae.dec.state_dict())
     if cfg.warm:
         if not cfg.warm_from:
             raise TrainError(f"{cfg.experiment} needs --warm-from (the R1 E1 run folder)")
         warm_start(model, cfg.warm_from, freeze=cfg.freeze_core)
+    if cfg.experiment == "E0":  # only the autoencoder trains
+        for p in model.parameters():
+            p.requires_grad_(False)
+        for m in model.adapter_modules():
+            for p in m.parameters():
+                p.requires_grad_(True)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
     sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step, cfg.lr_gamma)
-    disc = Discriminator(cfg.window - 1, model.sl["S"].stop - model.sl["S"].start) if cfg.discriminator else None
+    use_disc = cfg.discriminator and cfg.experiment != "E0"
+    disc = Discriminator(cfg.window - 1, model.sl["S"].stop - model.sl["S"].start) if use_disc else None
     dopt = torch.optim.AdamW(disc.parameters(), lr=1e-4) if disc else None
     start_epoch, history = 0, []
     ck_path = run / CHECKPOINT
@@ -167,8 +181,10 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
         start_epoch, history = ck["epoch"], json.loads(ck["history"])
     (run / "config.json").write_text(json.dumps({"train": cfg.to_dict(), "model": model.cfg.to_dict()}, indent=1))
 
-    n = len(train_x)
-    batches = (n + cfg.batch_clips - 1) // cfg.batch_clips
+    poses = train_x.reshape(-1, train_x.shape[-1])[:, model.sl["S"]] if cfg.experiment == "E0" else None
+    n = len(train_x) if poses is None else len(poses)
+    per = cfg.batch_clips if poses is None else cfg.ae_batch
+    batches = (n + per - 1) // per
     bar = tqdm(total=cfg.epochs * batches, initial=start_epoch * batches, disable=not progress,
                desc=cfg.run_name(), unit="batch")
     for epoch in range(start_epoch, cfg.epochs):
@@ -177,14 +193,20 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
         perm = torch.randperm(n, generator=gen)
         t0, sums, frames = time.time(), {}, 0
         for b in range(batches):
-            w = windows(train_x[perm[b * cfg.batch_clips:(b + 1) * cfg.batch_clips]], cfg.window)
-            recon, reg, fakes = rollout_window(model, w, p_ar, gen)
+            idx = perm[b * per:(b + 1) * per]
+            if poses is not None:  # E0: reconstruct single poses
+                target = model.normalise(poses[idx], "S")
+                recon, reg, fakes, size = F.mse_loss(model.dec(model.encode(poses[idx])), target), {}, None, len(idx)
+            else:
+                w = windows(train_x[idx], cfg.window)
+                recon, reg, fakes = rollout_window(model, w, p_ar, gen, cfg.ae_weight)
+                size = w.shape[0] * (w.shape[1] - 1)
             loss = recon + sum(reg.values(), torch.zeros(()))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             sched.step()
-            frames += w.shape[0] * (w.shape[1] - 1)
+            frames += size
             logs = {"loss": loss.item(), "recon": recon.item(), **{k: float(v.detach()) for k, v in reg.items()}}
             if disc:
                 logs.update(_disc_step(model, disc, dopt, w, fakes.detach(), gen))
@@ -195,7 +217,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
         secs = time.time() - t0
         row = {"epoch": epoch + 1, "p_ar": p_ar, "lr": sched.get_last_lr()[0], "seconds": round(secs, 2),
                "frames_per_s": round(frames / secs, 1), **{k: v / batches for k, v in sums.items()},
-               "val_recon": validate(model, val_x, cfg.window)}
+               "val_recon": validate_ae(model, val_x) if poses is not None else validate(model, val_x, cfg.window)}
         history.append(row)
         _save(ck_path, cfg, model, opt, sched, disc, dopt, gen, epoch + 1, history)
         _write_curves(run, history)
@@ -230,6 +252,16 @@ def validate(model: OMG, val_x: torch.Tensor, length: int) -> float:
     recon, _, _ = rollout_window(model, windows(val_x, length), 0.0, None)
     model.train()
     return float(recon)
+
+
+@torch.no_grad()
+def validate_ae(model: OMG, val_x: torch.Tensor) -> float:
+    """Autoencoder reconstruction error (normalised MSE) of the validation poses."""
+    model.eval()
+    pose = val_x.reshape(-1, val_x.shape[-1])[:, model.sl["S"]]
+    err = F.mse_loss(model.dec(model.encode(pose)), model.normalise(pose, "S"))
+    model.train()
+    return float(err)
 
 
 def _save(path, cfg, model, opt, sched, disc, dopt, gen, epoch, history):
