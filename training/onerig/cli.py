@@ -52,7 +52,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(model=args.model, rig=args.rig, experiment=args.experiment, profile=args.profile,
                       data=args.data, runs=args.runs, warm_from=args.warm_from, ae_from=args.ae_from, seed=args.seed,
                       epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
-                      lr=args.lr, ae_weight=args.ae_weight, model_overrides={"residual": False} if args.no_residual else {})
+                      lr=args.lr, ae_weight=args.ae_weight, ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
     try:
         run = train(cfg)
     except (TrainError, ValueError) as e:
@@ -153,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-clips", type=int, help="cap the training clips")
     s.add_argument("--phase-blend", type=float, default=0.9, help="weight of the previous phase (eq. 23)")
     s.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate (thesis: 1e-4)")
+    s.add_argument("--ar-milestones", type=int, nargs="+", metavar="EPOCH",
+                   help="epochs at which the autoregression probability rises by 0.5 (default: the profile's)")
     s.add_argument("--ae-weight", type=float, default=1.0, help="weight of the autoencoder reconstruction loss")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
     s.set_defaults(func=cmd_train)
