@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from onerig.data.features import BLOCKS, K, compute_features, layout
+from onerig.data.features import BLOCKS, compute_features, layout
 from onerig.data.reaching import ReachConfig, ReachingGenerator
 from onerig.kinematics import matrix_to_quat
 from onerig.rigs import KEY_ROLES, SELECTED_ROLES, Rig, RigError, load_rig

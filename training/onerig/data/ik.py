@@ -174,7 +174,6 @@ class ReachIK:
         """
         c = self.cfg
         kin, act = self.kin, self.active
-        n = act.numel()
         lo, hi = self.lo, self.hi
         if speed_limit:
             dmax = c.max_speed / fps

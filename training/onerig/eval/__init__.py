@@ -10,14 +10,13 @@ clip's targets (as the browser runs it).
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from onerig.data.dataset import load_dataset
-from onerig.data.features import K, costs_from_pose
+from onerig.data.features import K
 from onerig.data.report import FOOT_SKATE_H
 from onerig.kinematics import sixd_to_matrix
 from onerig.models.omg import N_COST, OMG, feature_slices
@@ -37,8 +36,7 @@ def closed_loop(model: OMG, x: torch.Tensor) -> torch.Tensor:
     for t in range(1, x.shape[1]):
         out = model.step(phase, pose, control, state)
         state, phase, pose = out["state"], out["phase"], out["pose"]
-        ctrl = x[:, t, sl["V"]]
-        control = torch.cat([ctrl[:, :-N_COST], costs_from_pose(pose, ctrl, model.cfg.joints, model.cfg.key)], -1)
+        control = model.control_for(pose, x[:, t, sl["V"]])
         out_x[:, t, sl["P"]], out_x[:, t, sl["S"]], out_x[:, t, sl["V"]] = phase, pose, control
     return out_x
 
@@ -211,8 +209,7 @@ def stability(model: OMG, data_file: str | Path, frames: int = 10_000, seed: int
             blocks += out_block
             touching[:] = False
         # costs of the current pose against the current targets, as the browser computes them
-        ctrl = torch.cat([targets, torch.zeros(1, N_COST)], -1)
-        control = torch.cat([targets, costs_from_pose(pose, ctrl, j, model.cfg.key)], -1)
+        control = model.control_for(pose, torch.cat([targets, torch.zeros(1, N_COST)], -1))
         out = model.step(phase, pose, control, state)
         state, phase, pose = out["state"], out["phase"], out["pose"]
         if not torch.isfinite(pose).all():

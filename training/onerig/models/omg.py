@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from onerig.data.features import K
+from onerig.data.features import K, costs_from_pose
 from onerig.models.layers import CLUSTERS, MLP3, LSTMGen, MoE
 
 TECHNIQUES = ("fe", "fc-in", "fc-cat", "fs")
@@ -122,6 +122,12 @@ class OMG(nn.Module):
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         return self.denormalise(self.dec(z), "S")
+
+    def control_for(self, pose: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        """X^V for a (decoded) pose: the targets of `control` [B, 15K], with the costs recomputed
+        from `pose` [B, 12J]. The closed loop, autoregressive training and the browser all feed
+        the model's own pose back through this, which is how a moved target takes effect."""
+        return torch.cat([control[..., :-N_COST], costs_from_pose(pose, control, self.cfg.joints, self.cfg.key)], -1)
 
     def step(self, phase, pose, control, state=None):
         """One frame. Returns dict: phase, pose, cost, gating, state, z, z_next, reg (losses)."""

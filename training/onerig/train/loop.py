@@ -25,10 +25,9 @@ import torch
 from torch.nn import functional as F
 
 from onerig.data.dataset import load_dataset
-from onerig.data.features import costs_from_pose
 from onerig.models import build
 from onerig.models.layers import Discriminator
-from onerig.models.omg import N_COST, OMG, OMGConfig
+from onerig.models.omg import OMG, OMGConfig
 from onerig.rigs import parse_rig
 from onerig.train.config import TrainConfig
 
@@ -102,7 +101,6 @@ def windows(clips: torch.Tensor, length: int) -> torch.Tensor:
 def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generator | None, ae_weight: float = 0.0):
     """Frame-by-frame over windows w [W, L, F]; returns (recon loss, reg losses, fake poses)."""
     sl = model.sl
-    j, key = model.cfg.joints, model.cfg.key
     phase, pose, control = w[:, 0, sl["P"]], w[:, 0, sl["S"]], w[:, 0, sl["V"]]
     state, recon, reg, fakes = None, 0.0, {}, []
     steps = w.shape[1] - 1
@@ -122,7 +120,7 @@ def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generato
         if t + 1 < steps:
             ctrl = tgt[:, sl["V"]]
             if p_ar > 0:
-                fed = torch.cat([ctrl[:, :-N_COST], costs_from_pose(out["pose"], ctrl, j, key)], -1)
+                fed = model.control_for(out["pose"], ctrl)
                 m = (torch.rand(len(w), 1, generator=gen) < p_ar).to(w.dtype)
                 phase = m * out["phase"] + (1 - m) * tgt[:, sl["P"]]
                 pose = m * out["pose"] + (1 - m) * tgt[:, sl["S"]]
