@@ -152,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--epochs", type=int, help="override the profile's epochs")
     s.add_argument("--max-clips", type=int, help="cap the training clips")
     s.add_argument("--phase-blend", type=float, default=0.9, help="weight of the previous phase (eq. 23)")
-    s.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate (thesis: 1e-4)")
+    s.add_argument("--lr", type=float, help="AdamW learning rate (default: the profile's; thesis 1e-4)")
     s.add_argument("--ar-milestones", type=int, nargs="+", metavar="EPOCH",
                    help="epochs at which the autoregression probability rises by 0.5 (default: the profile's)")
     s.add_argument("--ae-weight", type=float, default=1.0, help="weight of the autoencoder reconstruction loss")

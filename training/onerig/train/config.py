@@ -24,10 +24,15 @@ PROFILES = {
     # experiment group -> (epochs, autoregression milestones, max train clips or None)
     "paper": {"E0": (200, (), None), "E1": (51, (20, 40), None), "E2": (31, (10, 20), None)},
     # cpu: ~1.4 s per 32-clip batch on one core; E1 30 epochs x 24 batches, E2-E4 30 epochs x
-    # 5 batches, so the demo set (~26 runs, two at a time) fits about 90 minutes
-    "cpu": {"E0": (40, (), None), "E1": (30, (12, 24), None), "E2": (30, (10, 20), None)},
+    # 5 batches, so the demo set (~26 runs, two at a time) fits about 90 minutes. Early
+    # autoregression (epochs 4 and 8) more than doubled closed-loop contact accuracy against
+    # the thesis-like 12/24 in a measured R1 run (docs/training.md).
+    "cpu": {"E0": (40, (), None), "E1": (30, (4, 8), None), "E2": (30, (4, 8), None)},
     "tiny": {"E0": (2, (), 4), "E1": (2, (1,), 4), "E2": (2, (1,), 4)},
 }
+# learning rate per profile: the thesis's 1e-4, or 1e-3 where the step budget is small
+# (measured: 3 epochs of R1 FE-MoE reach validation reconstruction 0.136 at 1e-3, 0.319 at 1e-4)
+PROFILE_LR = {"paper": 1e-4, "cpu": 1e-3, "tiny": 1e-3}
 
 
 @dataclass
@@ -46,7 +51,7 @@ class TrainConfig:
     max_clips: int | None = None
     batch_clips: int = 32
     window: int = 13
-    lr: float = 1e-4
+    lr: float | None = None  # None: the profile's
     weight_decay: float = 0.01
     betas: tuple = (0.9, 0.999)
     lr_step: int = 80
@@ -65,7 +70,8 @@ class TrainConfig:
             raise ValueError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
         group = self.experiment if self.experiment in ("E0", "E1") else "E2"
         epochs, ms, max_clips = PROFILES[self.profile][group]
-        return dataclasses.replace(self, epochs=self.epochs or epochs,
+        lr = self.lr if self.lr is not None else PROFILE_LR[self.profile]
+        return dataclasses.replace(self, epochs=self.epochs or epochs, lr=lr,
                                    ar_milestones=tuple(self.ar_milestones or ms),
                                    max_clips=self.max_clips if self.max_clips is not None else max_clips)
 
