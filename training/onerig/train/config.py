@@ -25,9 +25,9 @@ PROFILES = {
     "paper": {"E0": (200, (), None), "E1": (51, (20, 40), None), "E2": (31, (10, 20), None)},
     # cpu: ~1.4 s per 32-clip batch on one core; E1 30 epochs x 24 batches, E2-E4 30 epochs x
     # 5 batches, so the demo set (~26 runs, two at a time) fits about 90 minutes. Early
-    # autoregression (epochs 4 and 8) more than doubled closed-loop contact accuracy against
-    # the thesis-like 12/24 in a measured R1 run (docs/training.md).
-    "cpu": {"E0": (40, (), None), "E1": (30, (4, 8), None), "E2": (30, (4, 8), None)},
+    # autoregression raised R1's closed-loop contact accuracy from 0.127 (milestones 12/24)
+    # to 0.312 (4/8) and 0.382 (1/2) in measured runs (docs/training.md).
+    "cpu": {"E0": (40, (), None), "E1": (30, (1, 2), None), "E2": (30, (1, 2), None)},
     "tiny": {"E0": (2, (), 4), "E1": (2, (1,), 4), "E2": (2, (1,), 4)},
 }
 # learning rate per profile: the thesis's 1e-4, or 1e-3 where the step budget is small
