@@ -154,7 +154,6 @@ def _plots(data: dict, folder: Path) -> None:
     rot = [i for i, d in enumerate(rig.dofs) if d.is_rotation and d.hi > d.lo]
     lo = np.array([rig.dofs[i].lo for i in rot])
     hi = np.array([rig.dofs[i].hi for i in rot])
-    u = ((q[..., rot] - lo) / (hi - lo)).reshape(-1)
     moving = np.abs(q[..., rot]).max((0, 1)) > 1e-6
     u = ((q[..., rot][..., moving] - lo[moving]) / (hi - lo)[moving]).reshape(-1)
     par = rig.parents

@@ -163,19 +163,14 @@ def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_
     idx = np.nonzero(d["split"] == {"train": 0, "val": 1, "test": 2}[split])[0][:max_clips]
     x = d["X"][idx]
     fps = d["schema"]["fps"]
-    args = (rig, None, x, d["target_pos"][idx], fps, d["mean"], d["std"])
+
+    def score(pred):
+        return metrics(rig, pred, x, d["target_pos"][idx], fps, d["mean"], d["std"])
     if model is None:  # the ground truth evaluated by the same code
-        return {"rig": rig.name, "model": "ground-truth", "split": split, "closed_loop": metrics(*_with(args, x))}
+        return {"rig": rig.name, "model": "ground-truth", "split": split, "closed_loop": score(x)}
     xt = torch.from_numpy(x)
-    cl = closed_loop(model, xt).numpy()
-    tf = one_step(model, xt).numpy()
-    return {"rig": rig.name, "split": split, "closed_loop": metrics(*_with(args, cl)),
-            "one_step": metrics(*_with(args, tf)), **complexity(model)}
-
-
-def _with(args, pred):
-    rig, _, truth, tp, fps, mean, std = args
-    return rig, pred, truth, tp, fps, mean, std
+    return {"rig": rig.name, "split": split, "closed_loop": score(closed_loop(model, xt).numpy()),
+            "one_step": score(one_step(model, xt).numpy()), **complexity(model)}
 
 
 @torch.no_grad()
@@ -200,6 +195,8 @@ def stability(model: OMG, data_file: str | Path, frames: int = 10_000, seed: int
     model.eval()
     state, switch, out_block, j = None, 0, False, rig.num_joints
     hands = [rig.role("left_hand"), rig.role("right_hand")]
+    par = rig.parents
+    child = np.nonzero(par >= 0)[0]
     worst, bone, touched, blocks, touching = 0.0, 0.0, 0, 0, np.zeros(2, bool)
     for t in range(1, frames + 1):
         if t >= switch:
@@ -216,8 +213,6 @@ def stability(model: OMG, data_file: str | Path, frames: int = 10_000, seed: int
             return {"frames": t, "finite": False}
         p = pose[0, :3 * j].view(j, 3).numpy()
         worst = max(worst, float(np.abs(p).max()))
-        par = rig.parents
-        child = np.nonzero(par >= 0)[0]
         bone = max(bone, float(np.abs(np.linalg.norm(p[child] - p[par[child]], axis=-1) - rig.bone_lengths).max()))
         if out_block:
             tp = targets[0, :6].view(2, 3).numpy()

@@ -39,7 +39,7 @@ class TrainError(ValueError):
 
 
 def load_clips(cfg: TrainConfig):
-    """The rig's dataset: (rig, schema, train clips [N, T, F], val clips, mean, std)."""
+    """The rig's dataset: (rig, train clips [N, T, F], val clips, mean, std)."""
     path = Path(cfg.data) / f"{cfg.rig}.npz"
     if not path.exists():
         raise TrainError(f"{path}: no dataset (run `python -m onerig data --rig {cfg.rig}` first)")
@@ -50,7 +50,7 @@ def load_clips(cfg: TrainConfig):
         train = train[:cfg.max_clips]
     val = np.nonzero(d["split"] == 1)[0][:max(4, (cfg.max_clips or 10 ** 9) // 4)]
     x = d["X"]
-    return (parse_rig(d["schema"]["rig"], str(path)), d["schema"], torch.from_numpy(x[train]),
+    return (parse_rig(d["schema"]["rig"], str(path)), torch.from_numpy(x[train]),
             torch.from_numpy(x[val]), d["mean"], d["std"])
 
 
@@ -136,7 +136,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
 
     cfg = cfg.resolved()
     torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
-    rig, schema, train_x, val_x, mean, std = load_clips(cfg)
+    rig, train_x, val_x, mean, std = load_clips(cfg)
     run = Path(cfg.runs) / cfg.run_name()
     run.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
