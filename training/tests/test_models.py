@@ -140,7 +140,10 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     # re-running skips everything
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
                         "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
-    assert r.stderr.count("already trained") == 26
+    assert r.stderr.count("already trained") == 26 + 6  # and the six E0 autoencoder runs
+    cfg = json.loads((tmp_path / "runs" / "R3-fe-moe-E3-tiny-s2021" / "config.json").read_text())["train"]
+    assert cfg["ae_from"].endswith("R3-fe-moe-E0-sub16-tiny-s2021") and cfg["warm_from"].endswith("R1-fe-moe-E1-tiny-s2021")
+    assert (tmp_path / "runs" / "R3-fe-moe-E0-sub16-tiny-s2021" / "metrics.json").exists()
     # and the results table over them
     r = subprocess.run([sys.executable, "-m", "onerig", "results", "--runs", str(tmp_path / "runs"), "--data", str(d2),
                         "--out", str(tmp_path / "results")], capture_output=True, text=True)

@@ -23,11 +23,12 @@ EXPERIMENTS = ("E0", "E1", "E2", "E3", "E4")
 PROFILES = {
     # experiment group -> (epochs, autoregression milestones, max train clips or None)
     "paper": {"E0": (200, (), None), "E1": (51, (20, 40), None), "E2": (31, (10, 20), None)},
-    # cpu: ~1.4 s per 32-clip batch on one core; E1 30 epochs x 24 batches, E2-E4 30 epochs x
-    # 5 batches, so the demo set (~26 runs, two at a time) fits about 90 minutes. Early
+    # cpu: ~1.4 s per 32-clip batch on one core; E1 20 epochs x 24 batches (768 clips), E2-E4
+    # 20 epochs x 5 batches (154 clips), E0 40 epochs of 4096 poses, so the demo set (32 runs,
+    # two at a time) fits about 75 minutes. Early
     # autoregression raised R1's closed-loop contact accuracy from 0.127 (milestones 12/24)
     # to 0.312 (4/8) and 0.382 (1/2) in measured runs (docs/training.md).
-    "cpu": {"E0": (40, (), None), "E1": (30, (1, 2), None), "E2": (30, (1, 2), None)},
+    "cpu": {"E0": (40, (), None), "E1": (20, (1, 2), None), "E2": (20, (1, 2), None)},
     "tiny": {"E0": (2, (), 4), "E1": (2, (1,), 4), "E2": (2, (1,), 4)},
 }
 # learning rate per profile: the thesis's 1e-4, or 1e-3 where the step budget is small
@@ -45,6 +46,7 @@ class TrainConfig:
     runs: str = "runs"
     warm_from: str | None = None  # E3/E4: run folder of the source (R1 E1) model
     ae_from: str | None = None  # E1-E4: run folder of this rig's E0 autoencoder
+    subset: bool = False  # E0: train on the 16 % subset (the data a cold or warm start on the rig has)
     ae_batch: int = 4096  # E0: poses per batch
     epochs: int = 0  # 0: from the profile
     ar_milestones: tuple = ()
@@ -77,7 +79,7 @@ class TrainConfig:
 
     @property
     def clips(self) -> str:
-        return "train" if self.experiment in ("E0", "E1") else "subset16"
+        return "train" if self.experiment in ("E0", "E1") and not self.subset else "subset16"
 
     @property
     def freeze_core(self) -> bool:
@@ -88,7 +90,8 @@ class TrainConfig:
         return self.experiment in ("E3", "E4")
 
     def run_name(self) -> str:
-        return f"{self.rig}-{self.model}-{self.experiment}-{self.profile}-s{self.seed}"
+        sub = "-sub16" if self.subset and self.experiment in ("E0", "E1") else ""
+        return f"{self.rig}-{self.model}-{self.experiment}{sub}-{self.profile}-s{self.seed}"
 
     def ar_probability(self, epoch: int) -> float:
         return min(1.0, 0.5 * sum(epoch >= m for m in self.ar_milestones))

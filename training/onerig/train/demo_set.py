@@ -1,8 +1,13 @@
 """The models the demo ships, retrained by one command: `python -m onerig train-set`.
 
+Stage 0 (E0, autoencoders): R1 fe-moe and fs-moe on the train split.
 Stage 1 (R1, E1): fe-moe, fs-moe, fe-lstm and fc-cat-moe with each clustering layer (rbf,
-vae, dec); the clustering layer with the lowest validation reconstruction is the one shipped.
-Stage 2 (R2-R5): fe-moe E2, E3, E4; fc-cat-<best>-moe E3; fs-moe E3, warm-started from stage 1.
+vae, dec), each starting its autoencoder from stage 0 (fs-moe from its own); the clustering
+layer with the lowest validation reconstruction is the one shipped. Alongside: fe-moe E0 of
+R2-R5 on their 16 % subsets.
+Stage 2 (R2-R5): fe-moe E2, E3, E4 and fc-cat-<best>-moe E3 (autoencoders from the rig's
+subset E0); fs-moe E3 (its encoder is R1's, frozen; the decoder trains from scratch);
+E3/E4 warm-started from stage 1.
 Runs go two at a time (one core each); finished runs (metrics.json present) are skipped and
 interrupted ones resume from their last epoch, so the command itself can be re-run to resume.
 """
@@ -20,9 +25,24 @@ TARGET_RIGS = ("R2", "R3", "R4", "R5")
 CLUSTER_CHOICES = ("rbf", "vae", "dec")
 
 
+def _folder(cfg: TrainConfig) -> str:
+    return str(Path(cfg.runs) / cfg.resolved().run_name())
+
+
+def _ae(base: TrainConfig, rig: str, model: str = "fe-moe") -> TrainConfig:
+    return dataclasses.replace(base, model=model, rig=rig, experiment="E0", subset=rig != "R1")
+
+
+def stage0(base: TrainConfig) -> list[TrainConfig]:
+    return [_ae(base, "R1"), _ae(base, "R1", "fs-moe")]
+
+
 def stage1(base: TrainConfig) -> list[TrainConfig]:
     models = ["fe-moe", "fs-moe", "fe-lstm"] + [f"fc-cat-{c}-moe" for c in CLUSTER_CHOICES]
-    return [dataclasses.replace(base, model=m, rig="R1", experiment="E1") for m in models]
+    e1 = [dataclasses.replace(base, model=m, rig="R1", experiment="E1",
+                              ae_from=_folder(_ae(base, "R1", "fs-moe" if m == "fs-moe" else "fe-moe")))
+          for m in models]
+    return e1 + [_ae(base, rig) for rig in TARGET_RIGS]
 
 
 def best_cluster(base: TrainConfig) -> str:
@@ -36,14 +56,16 @@ def best_cluster(base: TrainConfig) -> str:
 
 def stage2(base: TrainConfig, cluster: str) -> list[TrainConfig]:
     def src(model):
-        return str(Path(base.runs) / dataclasses.replace(base, model=model, rig="R1", experiment="E1").resolved().run_name())
+        return _folder(dataclasses.replace(base, model=model, rig="R1", experiment="E1"))
     runs = []
     for rig in TARGET_RIGS:
-        runs.append(dataclasses.replace(base, model="fe-moe", rig=rig, experiment="E2"))
+        ae = _folder(_ae(base, rig))
+        runs.append(dataclasses.replace(base, model="fe-moe", rig=rig, experiment="E2", ae_from=ae))
         for e in ("E3", "E4"):
-            runs.append(dataclasses.replace(base, model="fe-moe", rig=rig, experiment=e, warm_from=src("fe-moe")))
+            runs.append(dataclasses.replace(base, model="fe-moe", rig=rig, experiment=e, warm_from=src("fe-moe"),
+                                            ae_from=ae))
         fc = f"fc-cat-{cluster}-moe"
-        runs.append(dataclasses.replace(base, model=fc, rig=rig, experiment="E3", warm_from=src(fc)))
+        runs.append(dataclasses.replace(base, model=fc, rig=rig, experiment="E3", warm_from=src(fc), ae_from=ae))
         runs.append(dataclasses.replace(base, model="fs-moe", rig=rig, experiment="E3", warm_from=src("fs-moe")))
     return runs
 
@@ -65,12 +87,14 @@ def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
 
 def train_set_cli(args) -> int:
     base = TrainConfig(profile=args.profile, data=args.data, runs=args.runs, seed=args.seed)
+    run_stage(stage0(base), args.workers)
     run_stage(stage1(base), args.workers)
     cluster = best_cluster(base)
     print(f"clustering layer for fc-cat: {cluster} (lowest validation reconstruction on R1)", file=sys.stderr)
     run_stage(stage2(base, cluster), args.workers)
     (Path(args.runs) / "demo-set.json").write_text(json.dumps({"profile": args.profile, "fc_cat_cluster": cluster,
                                                                "runs": [c.resolved().run_name() for c in
-                                                                        stage1(base) + stage2(base, cluster)]},
+                                                                        stage1(base) + stage2(base, cluster)
+                                                                        if c.experiment != "E0"]},
                                                               indent=1) + "\n")
     return 0
