@@ -27,10 +27,14 @@ CONTACT_M = 0.1
 
 @torch.no_grad()
 def closed_loop(model: OMG, x: torch.Tensor) -> torch.Tensor:
-    """x [N, T, F] ground-truth clips -> the model's own clips [N, T, F] (frame 0 copied)."""
+    """x [N, T, F] ground-truth clips -> the model's own clips [N, T, F] (frame 0 copied).
+
+    Only the first phase and pose and each frame's targets are read from x; the costs are
+    recomputed from the model's pose every frame, the first included, as the browser does."""
     model.eval()
     sl = model.sl
-    phase, pose, control = x[:, 0, sl["P"]], x[:, 0, sl["S"]], x[:, 0, sl["V"]]
+    phase, pose = x[:, 0, sl["P"]], x[:, 0, sl["S"]]
+    control = model.control_for(pose, x[:, 0, sl["V"]])
     out_x = x.clone()
     state = None
     for t in range(1, x.shape[1]):

@@ -90,7 +90,7 @@ class LSTMGen(nn.Module):
             state = self.initial_state(len(x), x)
         y, state = self.lstm(torch.cat([phase, x], -1)[:, None], state)
         # gating weights do not exist for an LSTM; a constant keeps the step's outputs uniform
-        return self.out(y[:, 0]), x.new_zeros(len(x), 1), state
+        return self.out(y[:, 0]), torch.zeros_like(x[:, :1]), state  # zeros_like: batch stays dynamic in export
 
 
 class RBFLayer(nn.Module):

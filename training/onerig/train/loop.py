@@ -223,10 +223,21 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
             bar.close()
             return run
     bar.close()
-    (run / "metrics.json").write_text(json.dumps({"run": cfg.run_name(), "final": history[-1] if history else {},
+    (run / "metrics.json").write_text(json.dumps({"run": cfg.run_name(), "commit": source_commit(),
+                                                  "final": history[-1] if history else {},
                                                   "parameters": sum(p.numel() for p in model.parameters()),
                                                   "trainable": sum(p.numel() for p in params)}, indent=1))
     return run
+
+
+def source_commit() -> str:
+    """The git commit of the training code ("" outside a checkout)."""
+    import subprocess
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
 
 
 def _disc_step(model, disc, dopt, w, fakes, gen, n: int = 64):
