@@ -112,6 +112,12 @@ def cmd_pack(args: argparse.Namespace) -> int:
     return pack_cli(args)
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from onerig.export import export_cli
+
+    return export_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m onerig", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -178,7 +184,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also run a closed loop of FRAMES frames with fresh random targets (e.g. 10000)")
     s.set_defaults(func=cmd_eval)
 
-    s = sub.add_parser("pack", help="write compact fp16 checkpoints of the shipped demo models")
+    s = sub.add_parser("export", help="packed checkpoints -> public/models/ (ONNX + manifest) and tests/fixtures/")
+    s.add_argument("--checkpoints", default="training/checkpoints")
+    s.add_argument("--data", default="data", help="datasets (test clips give the check inputs and fixtures)")
+    s.add_argument("--out", default="public/models")
+    s.add_argument("--fixtures", default="tests/fixtures")
+    s.add_argument("--metrics", default="results/runs", help="per-run metrics JSONs for the manifest's headline metrics")
+    s.add_argument("--only", nargs="+", metavar="ID", help="export only these models (e.g. R1-fe-moe-E1)")
+    s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("pack", help="write compact checkpoints (int8/fp16) of the shipped demo models")
     s.add_argument("--runs", default="runs")
     s.add_argument("--out", default="training/checkpoints")
     s.set_defaults(func=cmd_pack)

@@ -210,6 +210,16 @@ def forward_kinematics(parents: list[int], offsets: torch.Tensor, local_rot: tor
     return torch.stack(pos, -2), torch.stack(rot, -3)
 
 
+def local_from_global(parents: list[int], rot: torch.Tensor) -> torch.Tensor:
+    """Global (or root-space) joint rotations [..., J, 3, 3] -> local rotations (R_parent^T R);
+    the root keeps its own. What the renderer feeds to forward kinematics with the rig's
+    own bone offsets."""
+    out = [rot[..., 0, :, :]]
+    for j in range(1, len(parents)):
+        out.append(rot[..., parents[j], :, :].transpose(-1, -2) @ rot[..., j, :, :])
+    return torch.stack(out, -3)
+
+
 def root_frame(left_hip: torch.Tensor, right_hip: torch.Tensor):
     """Root space: origin on the ground under the midpoint of the hip joints (the thighs'
     roots), +X toward the left hip, Y up, +Z forward.

@@ -99,6 +99,14 @@ def spawn_point(cfg: ReachConfig, index: int, radius: float, centre: np.ndarray,
     return np.array([centre[0] + r * math.sin(phi), y, centre[2] + r * math.cos(phi)])
 
 
+def target_rotation(target: torch.Tensor, shoulder: torch.Tensor, home: torch.Tensor,
+                    home_rot: torch.Tensor) -> torch.Tensor:
+    """A target's orientation: the home hand rotation turned by the minimal rotation taking the
+    rest arm direction (home hand - shoulder) onto shoulder -> target, i.e. the hand as if the
+    arm pointed straight at the target with a neutral wrist. [..., 3] x3, [..., 3, 3] -> [..., 3, 3]."""
+    return rotation_between((home - shoulder).expand_as(target), target - shoulder) @ home_rot
+
+
 def random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
@@ -166,9 +174,8 @@ class ReachingGenerator:
         # for random-rotation clips, a random rotation of up to random_rotation_deg on top.
         home = self.pref_pos
         sh = home[[self.rig.role("left_upper_arm"), self.rig.role("right_upper_arm")]]
-        arm0 = torch.tensor(home[self.ik.hands] - sh)  # [2, 3]
-        natural = rotation_between(arm0.expand(n, rmax, 2, 3), torch.tensor(pos - sh))
-        rot = (natural @ self.home_rot @ torch.tensor(rot)).numpy()
+        natural = target_rotation(torch.tensor(pos), torch.tensor(sh), torch.tensor(home[self.ik.hands]), self.home_rot)
+        rot = (natural @ torch.tensor(rot)).numpy()
         return pos, rot, point
 
     def reachable(self, pos: np.ndarray, rot: np.ndarray):

@@ -67,10 +67,12 @@ def pack_run(run: Path, out: Path) -> Path:
         packed[k], sc = pack_tensor(k, v)
         if sc is not None:
             scales[k] = sc
+    metrics = run / "metrics.json"
+    commit = json.loads(metrics.read_text()).get("commit", "") if metrics.exists() else ""
     dst = out / f"{run.name}.pt"
     tmp = dst.with_name(dst.name + ".tmp")
     torch.save({"model_config": json.dumps(model_cfg), "train_config": json.dumps(train_cfg),
-                "core_from": core_from, "state": packed, "scales": scales}, tmp)
+                "core_from": core_from, "commit": commit, "state": packed, "scales": scales}, tmp)
     os.replace(tmp, dst)
     return dst
 

@@ -1,0 +1,216 @@
+"""Export: packed checkpoints -> public/models/ (ONNX + manifest) and the parity fixtures.
+
+`python -m onerig export [--checkpoints training/checkpoints] [--data data]
+                         [--out public/models] [--fixtures tests/fixtures]`
+
+Everything is written to temporary names first and moved into place only when every graph has
+passed its onnxruntime check and the manifest validates, so a failed export changes nothing.
+
+The manifest (schema: schemas/manifest.schema.json) is the whole contract with the browser:
+the rigs (their rig file, key and selected joints, where the hands rest and how a target's
+orientation is chosen, the reach cylinder, a start frame), and the models (rig, technique,
+MoGen, start, file, input/output names and shapes, the feature layout as named slices, fps,
+training commit and profile, headline metrics).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from onerig.data.features import K, layout
+from onerig.data.reaching import ReachConfig, ReachingGenerator
+from onerig.export.step_graph import TOLERANCE, ExportError, export_step, io_names
+from onerig.models.omg import OMG, OMGConfig
+from onerig.rigs import Rig, parse_rig
+from onerig.train.pack import read_packed, unpack_state
+
+MANIFEST_FORMAT = "onerig.manifest"
+MANIFEST_VERSION = 1
+SCHEMA = Path(__file__).resolve().parents[3] / "schemas" / "manifest.schema.json"
+STARTS = {"E1": "reference", "E2": "cold", "E3": "warm-frozen", "E4": "warm-tuned"}
+# the default demo view: all five rigs driven by R1's FE-MoE core (R1 itself, R2-R5 warm-frozen)
+DEFAULT_VIEW = ["R1-fe-moe-E1"] + [f"R{i}-fe-moe-E3" for i in range(2, 6)]
+ROLLOUT_FRAMES = 300
+STEP_BATCH = 4
+
+
+def model_id(train_cfg: dict) -> str:
+    return f"{train_cfg['rig']}-{train_cfg['model']}-{train_cfg['experiment']}"
+
+
+def load_dataset(data: Path, rig_name: str) -> tuple[Rig, np.ndarray, dict]:
+    """-> (rig, test clips X [N, T, F], schema) of data/<rig>.npz; one-line error if missing."""
+    path = data / f"{rig_name}.npz"
+    if not path.exists():
+        raise ExportError(f"{path}: missing; generate it with `python -m onerig data --all`")
+    d = np.load(path)
+    schema = json.loads(str(d["schema"]))
+    rig = parse_rig(schema["rig"], str(path))
+    return rig, d["X"][d["split"] == 2], schema
+
+
+def rig_entry(rig: Rig, x_test: np.ndarray, fps: float) -> dict:
+    """What the page needs to draw, pose and drive one rig (all in root space)."""
+    gen = ReachingGenerator(rig, ReachConfig())
+    cfg = gen.cfg
+    sh = gen.pref_pos[[rig.role("left_upper_arm"), rig.role("right_upper_arm")]]
+    lay = layout(rig)
+    first = x_test[0, 0]
+    return {
+        "rig": rig.to_json(),
+        "joints": rig.num_joints,
+        "key": rig.key_joints,
+        "selected": rig.selected_joints,
+        "hips": [rig.role("left_thigh"), rig.role("right_thigh")],
+        # hands at rest and the target orientation rule of the training data: R = rotation
+        # taking (home hand - shoulder) onto (target - shoulder), times the home hand rotation
+        "home": {"hand_pos": gen.home.numpy().tolist(), "hand_rot": gen.home_rot.numpy().reshape(2, 9).tolist(),
+                 "shoulder": sh.tolist()},
+        "reach": {"centre": gen.centre.tolist(), "radii": [gen.scale * r for r in cfg.radii],
+                  "height": [float(gen.centre[1] - gen.scale * cfg.cylinder_height / 2),
+                             float(gen.centre[1] + gen.scale * cfg.cylinder_height / 2)],
+                  "levels": cfg.levels, "points_per_level": cfg.points_per_level,
+                  "contact_radius": cfg.contact_radius, "reach_time": list(cfg.reach_time)},
+        "start": {"phase": first[slice(*lay["P"])].tolist(), "pose": first[slice(*lay["S"])].tolist()},
+        "fps": fps,
+    }
+
+
+def feature_slices(rig: Rig) -> dict:
+    """Named slices inside each graph input: phase / pose / control (start, stop)."""
+    lay = layout(rig)
+    groups = {"phase": ("P", ["phase"]), "pose": ("S", ["pos", "rot", "vel"]),
+              "control": ("V", ["target_pos", "target_rot", "cost_pos", "cost_rot"])}
+    out = {}
+    for name, (g, blocks) in groups.items():
+        g0 = lay[g][0]
+        out[name] = {b: [lay[b][0] - g0, lay[b][1] - g0] for b in blocks}
+    return out
+
+
+def io_spec(model: OMG) -> tuple[list[dict], list[dict]]:
+    c = model.cfg
+    widths = {"phase": 2 * K, "pose": 12 * c.joints, "control": 15 * K, "next_phase": 2 * K,
+              "next_pose": 12 * c.joints, "next_cost": 6 * K, "gating": c.experts if c.mogen == "moe" else 1}
+    ins, outs = io_names(model)
+    state = [c.lstm_layers, "batch", c.hidden]
+
+    def spec(n):
+        return {"name": n, "shape": state if n in ("h", "c", "h_next", "c_next") else ["batch", widths[n]]}
+    return [spec(n) for n in ins], [spec(n) for n in outs]
+
+
+def headline(metrics_dir: Path, run: str) -> dict | None:
+    """Closed-loop test metrics of the run (results/runs/<run>.json), if evaluated."""
+    path = metrics_dir / f"{run}.json"
+    if not path.exists():
+        return None
+    m = json.loads(path.read_text())
+    keys = ("contact_accuracy", "recon", "pos_error", "rot_error", "foot_skating", "bone_length_error")
+    out = {k: m["closed_loop"][k] for k in keys if k in m.get("closed_loop", {})}
+    if "ground_truth" in m:
+        out["ground_truth_contact_accuracy"] = m["ground_truth"].get("contact_accuracy")
+    return out
+
+
+def validate_manifest(manifest: dict, where: str) -> None:
+    import jsonschema
+    schema = json.loads(SCHEMA.read_text())
+    try:
+        jsonschema.validate(manifest, schema)
+    except jsonschema.ValidationError as e:
+        path = "/".join(str(p) for p in e.absolute_path) or "(root)"
+        raise ExportError(f"{where}: manifest does not validate at {path}: {e.message}") from None
+
+
+def export_all(checkpoints: Path, data: Path, out: Path, fixtures: Path, metrics_dir: Path,
+               only: list[str] | None = None) -> dict:
+    from onerig.export.fixtures import feature_fixture, rollout_fixture, step_fixture
+
+    files = sorted(checkpoints.glob("*.pt"))
+    if only:
+        files = [f for f in files if model_id(json.loads(torch.load(f, weights_only=True)["train_config"])) in only]
+    if not files:
+        raise ExportError(f"{checkpoints}: no packed checkpoints (*.pt); run `python -m onerig pack`")
+    stage_models, stage_fix = out.with_name(out.name + ".tmp"), fixtures.with_name(fixtures.name + ".tmp")
+    for d in (stage_models, stage_fix):
+        shutil.rmtree(d, ignore_errors=True)
+        (d / "steps").mkdir(parents=True) if d is stage_fix else d.mkdir(parents=True)
+    (stage_fix / "rollouts").mkdir()
+    rigs, models, datasets = {}, [], {}
+    for i, f in enumerate(files, 1):
+        p = torch.load(f, map_location="cpu", weights_only=True)
+        tcfg = json.loads(p["train_config"])
+        mid = model_id(tcfg)
+        rig_name = tcfg["rig"]
+        if rig_name not in datasets:
+            datasets[rig_name] = load_dataset(data, rig_name)
+        rig, x_test, schema = datasets[rig_name]
+        cfg, state, scales = read_packed(f)
+        model = OMG(OMGConfig(**cfg))
+        model.load_state_dict(unpack_state(state, scales))
+        model.eval()
+        try:
+            onnx_bytes = export_step(model, state, scales, x_test[1, 5:8], x_test[2, 20:27])
+        except ExportError as e:
+            raise ExportError(f"{f}: {e}") from None
+        name = f"{mid}.onnx"
+        (stage_models / name).write_bytes(onnx_bytes)
+        ins, outs = io_spec(model)
+        if rig_name not in rigs:
+            rigs[rig_name] = rig_entry(rig, x_test, schema["fps"])
+            (stage_fix / f"features-{rig_name}.json").write_text(json.dumps(feature_fixture(rig, x_test)))
+        (stage_fix / "steps" / f"{mid}.json").write_text(json.dumps(step_fixture(model, x_test, STEP_BATCH)))
+        (stage_fix / "rollouts" / f"{mid}.json").write_text(json.dumps(rollout_fixture(model, x_test, ROLLOUT_FRAMES)))
+        run = f.stem
+        models.append({
+            "id": mid, "rig": rig_name, "technique": cfg["technique"], "cluster": cfg["cluster"],
+            "mogen": cfg["mogen"], "start": STARTS[tcfg["experiment"]], "experiment": tcfg["experiment"],
+            "file": name, "bytes": len(onnx_bytes), "sha256": hashlib.sha256(onnx_bytes).hexdigest(),
+            "inputs": ins, "outputs": outs, "layout": feature_slices(rig),
+            "state": {"layers": cfg["lstm_layers"], "hidden": cfg["hidden"]} if cfg["mogen"] == "lstm" else None,
+            "experts": cfg["experts"] if cfg["mogen"] == "moe" else 0,
+            "phase_blend": cfg["phase_blend"], "fps": schema["fps"],
+            "training": {"run": run, "commit": tcfg.get("commit") or p.get("commit", ""),
+                         "profile": tcfg["profile"], "epochs": tcfg["epochs"], "seed": tcfg["seed"],
+                         "core_from": p["core_from"] or None},
+            "metrics": headline(metrics_dir, run),
+        })
+        print(f"[{i}/{len(files)}] {name}: {len(onnx_bytes) / 1e6:.2f} MB, onnxruntime within {TOLERANCE:.0e}",
+              file=sys.stderr, flush=True)
+    ids = {m["id"] for m in models}
+    manifest = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "opset": 17,
+                "default_view": [m for m in DEFAULT_VIEW if m in ids] or [models[0]["id"]],
+                "tolerances": {"export_onnxruntime": TOLERANCE},
+                "rigs": rigs, "models": models}
+    validate_manifest(manifest, str(out / "manifest.json"))
+    (stage_models / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    for stage, final in ((stage_models, out), (stage_fix, fixtures)):
+        keep = final / ".gitkeep"
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(stage, final)
+        if final is out:
+            keep.touch()
+    return manifest
+
+
+def export_cli(args) -> int:
+    try:
+        m = export_all(Path(args.checkpoints), Path(args.data), Path(args.out), Path(args.fixtures),
+                       Path(args.metrics), args.only)
+    except ExportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    total = sum(x["bytes"] for x in m["models"])
+    default = sum(x["bytes"] for x in m["models"] if x["id"] in m["default_view"])
+    print(f"{len(m['models'])} models, {total / 1e6:.1f} MB in {args.out} (default view {default / 1e6:.1f} MB); "
+          f"fixtures in {args.fixtures}")
+    return 0
