@@ -26,6 +26,7 @@ import torch
 
 from onerig.data.features import K, layout
 from onerig.data.reaching import ReachConfig, ReachingGenerator
+from onerig.kinematics import root_frame, to_root_space
 from onerig.export.step_graph import TOLERANCE, ExportError, export_step, io_names
 from onerig.models.omg import OMG, OMGConfig
 from onerig.rigs import Rig, parse_rig
@@ -57,25 +58,32 @@ def load_dataset(data: Path, rig_name: str) -> tuple[Rig, np.ndarray, dict]:
 
 
 def rig_entry(rig: Rig, x_test: np.ndarray, fps: float) -> dict:
-    """What the page needs to draw, pose and drive one rig (all in root space)."""
+    """What the page needs to draw, pose and drive one rig, all in root space (the generator
+    works in world space with the root fixed; its root frame comes from the rest hips)."""
     gen = ReachingGenerator(rig, ReachConfig())
     cfg = gen.cfg
-    sh = gen.pref_pos[[rig.role("left_upper_arm"), rig.role("right_upper_arm")]]
+    rest = torch.tensor(rig.rest_positions())
+    hips = [rig.role("left_thigh"), rig.role("right_thigh")]
+    rp, rr = root_frame(rest[hips[0]], rest[hips[1]])
+    arms = [rig.role("left_upper_arm"), rig.role("right_upper_arm")]
+    home, home_rot = to_root_space(gen.home, gen.home_rot, rp, rr)
+    sh, _ = to_root_space(torch.tensor(gen.pref_pos[arms]), None, rp, rr)
+    centre, _ = to_root_space(torch.tensor(gen.centre)[None], None, rp, rr)
     lay = layout(rig)
     first = x_test[0, 0]
+    half = gen.scale * cfg.cylinder_height / 2
     return {
         "rig": rig.to_json(),
         "joints": rig.num_joints,
         "key": rig.key_joints,
         "selected": rig.selected_joints,
-        "hips": [rig.role("left_thigh"), rig.role("right_thigh")],
+        "hips": hips,
         # hands at rest and the target orientation rule of the training data: R = rotation
         # taking (home hand - shoulder) onto (target - shoulder), times the home hand rotation
-        "home": {"hand_pos": gen.home.numpy().tolist(), "hand_rot": gen.home_rot.numpy().reshape(2, 9).tolist(),
-                 "shoulder": sh.tolist()},
-        "reach": {"centre": gen.centre.tolist(), "radii": [gen.scale * r for r in cfg.radii],
-                  "height": [float(gen.centre[1] - gen.scale * cfg.cylinder_height / 2),
-                             float(gen.centre[1] + gen.scale * cfg.cylinder_height / 2)],
+        "home": {"hand_pos": home.tolist(), "hand_rot": home_rot.reshape(2, 9).tolist(), "shoulder": sh.tolist(),
+                 "targets": first[slice(lay["V"][0], lay["V"][0] + 9 * K)].tolist()},
+        "reach": {"centre": centre[0].tolist(), "radii": [gen.scale * r for r in cfg.radii],
+                  "height": [float(centre[0, 1] - half), float(centre[0, 1] + half)],
                   "levels": cfg.levels, "points_per_level": cfg.points_per_level,
                   "contact_radius": cfg.contact_radius, "reach_time": list(cfg.reach_time)},
         "start": {"phase": first[slice(*lay["P"])].tolist(), "pose": first[slice(*lay["S"])].tolist()},
@@ -166,7 +174,7 @@ def export_all(checkpoints: Path, data: Path, out: Path, fixtures: Path, metrics
         ins, outs = io_spec(model)
         if rig_name not in rigs:
             rigs[rig_name] = rig_entry(rig, x_test, schema["fps"])
-            (stage_fix / f"features-{rig_name}.json").write_text(json.dumps(feature_fixture(rig, x_test)))
+            (stage_fix / f"features-{rig_name}.json").write_text(json.dumps(feature_fixture(rig, x_test, rigs[rig_name]["home"])))
         (stage_fix / "steps" / f"{mid}.json").write_text(json.dumps(step_fixture(model, x_test, STEP_BATCH)))
         (stage_fix / "rollouts" / f"{mid}.json").write_text(json.dumps(rollout_fixture(model, x_test, ROLLOUT_FRAMES)))
         run = f.stem

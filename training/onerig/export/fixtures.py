@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from onerig.data.features import K, costs_from_pose
-from onerig.data.reaching import ReachConfig, ReachingGenerator, target_rotation
+from onerig.data.reaching import target_rotation
 from onerig.eval import closed_loop
 from onerig.export.step_graph import example_inputs, io_names
 from onerig.kinematics import (forward_kinematics, local_from_global, matrix_to_6d, matrix_to_quat,
@@ -40,7 +40,8 @@ def rounded(a: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(a, dtype=np.float64), DECIMALS).astype(np.float32)
 
 
-def feature_fixture(rig: Rig, x_test: np.ndarray) -> dict:
+def feature_fixture(rig: Rig, x_test: np.ndarray, home: dict) -> dict:
+    """home: the manifest rig entry's "home" (root space), which the browser uses."""
     j = rig.num_joints
     f = torch.from_numpy(rounded(x_test[0, 40])).double()  # one mid-reach frame
     pose, control = f[2 * K:2 * K + 12 * j], f[2 * K + 12 * j:]
@@ -58,10 +59,10 @@ def feature_fixture(rig: Rig, x_test: np.ndarray) -> dict:
     world_rot = yaw @ mat
     rp, rr = root_frame(world_pos[hips[0]], world_pos[hips[1]])
     back_pos, back_rot = to_root_space(world_pos, world_rot, rp, rr)
-    gen = ReachingGenerator(rig, ReachConfig())
-    sh = torch.tensor(gen.pref_pos[[rig.role("left_upper_arm"), rig.role("right_upper_arm")]])
     targets = torch.tensor([[0.5, 1.2, 0.4], [-0.3, 0.9, 0.6]], dtype=torch.float64)
-    trot = target_rotation(targets, sh, gen.home, gen.home_rot)
+    f64 = dict(dtype=torch.float64)
+    trot = target_rotation(targets, torch.tensor(home["shoulder"], **f64), torch.tensor(home["hand_pos"], **f64),
+                           torch.tensor(home["hand_rot"], **f64).view(2, 3, 3))
     return {
         "rig": rig.name, "joints": j, "key": rig.key_joints, "hips": hips,
         "pose": r(pose), "control": r(control),

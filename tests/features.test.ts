@@ -1,0 +1,116 @@
+/**
+ * web/core feature functions against the Python reference (tests/fixtures/features-<rig>.json,
+ * written by `python -m onerig export` from onerig.kinematics / onerig.data.features), for
+ * every rig in the manifest. Tolerance 1e-5: the fixtures are rounded to 7 decimals and the
+ * TypeScript runs in float64.
+ */
+import { readFileSync } from 'node:fs';
+import { join } from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { describe, expect, it } from 'vitest';
+import { costsFromPose, controlFor, targetRotation, K } from '../web/core/features';
+import {
+  forwardKinematics, fromRootSpace, localFromGlobal, matrixTo6d, matrixToQuat, quatToMatrix, rootFrame,
+  rotationBetween, sixdToMatrix, toRootSpace,
+} from '../web/core/kinematics';
+import { parseManifest } from '../web/core/manifest';
+import { PoseToBones } from '../web/core/pose';
+
+const ROOT = fileURLToPath(new URL('..', import.meta.url));
+const readJson = (path: string) => JSON.parse(readFileSync(path, 'utf8'));
+const catalog = parseManifest(readJson(join(ROOT, 'public', 'models', 'manifest.json')));
+const TOL = 1e-5;
+
+const flat = (a: number[] | number[][]) => (a as number[]).flat(2) as number[];
+function close(got: ArrayLike<number>, want: number[] | number[][], what: string, tol = TOL) {
+  const w = flat(want);
+  expect(got.length, what).toBe(w.length);
+  let m = 0;
+  for (let i = 0; i < w.length; i++) m = Math.max(m, Math.abs(got[i] - w[i]));
+  expect(Number.isNaN(m) ? Infinity : m, `${what}: max abs diff`).toBeLessThanOrEqual(tol);
+}
+
+describe.each([...catalog.rigs.keys()])('features of %s', (rigName) => {
+  const fx = readJson(join(ROOT, 'tests', 'fixtures', `features-${rigName}.json`));
+  const { rig, entry } = catalog.rigs.get(rigName)!;
+  const j = fx.joints as number;
+  const pose = Float64Array.from(fx.pose);
+  const mats = new Float64Array(9 * j);
+  for (let i = 0; i < j; i++) sixdToMatrix(pose, 3 * j + 6 * i, mats, 9 * i);
+
+  it('6D -> matrix -> quaternion -> matrix -> 6D', () => {
+    close(mats, fx.sixd_to_matrix, 'sixdToMatrix');
+    const q = new Float64Array(4 * j), back = new Float64Array(9 * j), six = new Float64Array(6 * j);
+    for (let i = 0; i < j; i++) {
+      matrixToQuat(mats, 9 * i, q, 4 * i);
+      quatToMatrix(q, 4 * i, back, 9 * i);
+      matrixTo6d(mats, 9 * i, six, 6 * i);
+    }
+    close(q, fx.matrix_to_quat, 'matrixToQuat');
+    close(back, fx.quat_to_matrix, 'quatToMatrix');
+    close(six, fx.matrix_to_6d, 'matrixTo6d');
+  });
+
+  it('local rotations and forward kinematics with the rig offsets', () => {
+    const local = new Float64Array(9 * j);
+    localFromGlobal(rig.parents, mats, local);
+    close(local, fx.local_from_global, 'localFromGlobal');
+    const pos = new Float64Array(3 * j), rot = new Float64Array(9 * j);
+    forwardKinematics(rig.parents, rig.offsets, local, pose, 0, pos, rot);
+    close(pos, fx.forward_kinematics.pos, 'FK positions');
+    close(rot, fx.forward_kinematics.rot, 'FK rotations');
+    // the renderer's path gives the same bones
+    const p2 = new Float64Array(3 * j), r2 = new Float64Array(9 * j);
+    new PoseToBones(rig).run(pose, 0, p2, r2);
+    close(p2, fx.forward_kinematics.pos, 'PoseToBones positions');
+  });
+
+  it('root frame and world <-> root space', () => {
+    const rs = fx.root_space;
+    const wp = Float64Array.from(flat(rs.world_pos)), wr = Float64Array.from(flat(rs.world_rot));
+    const rp = new Float64Array(3), rr = new Float64Array(9);
+    rootFrame(wp, 3 * fx.hips[0], wp, 3 * fx.hips[1], rp, rr);
+    close(rp, rs.root_pos, 'rootFrame position');
+    close(rr, rs.root_rot, 'rootFrame rotation');
+    const p = new Float64Array(3 * j), r = new Float64Array(9 * j);
+    toRootSpace(wp, wr, j, rp, rr, p, r);
+    close(p, rs.pos, 'toRootSpace positions');
+    close(r, rs.rot, 'toRootSpace rotations');
+    const p2 = new Float64Array(3 * j), r2 = new Float64Array(9 * j);
+    fromRootSpace(p, r, j, rp, rr, p2, r2);
+    close(p2, rs.world_pos, 'fromRootSpace positions');
+    close(r2, rs.world_rot, 'fromRootSpace rotations');
+  });
+
+  it('costs from the pose and the targets; control_for', () => {
+    const control = Float64Array.from(fx.control);
+    const cost = new Float64Array(6 * K);
+    costsFromPose(pose, 0, control, 0, j, fx.key, cost);
+    close(cost, fx.costs_from_pose, 'costsFromPose');
+    const out = new Float64Array(15 * K);
+    controlFor(pose, 0, control, 0, j, fx.key, out);
+    close(out.subarray(0, 9 * K), Array.from(control.subarray(0, 9 * K)), 'controlFor targets');
+    close(out.subarray(9 * K), fx.costs_from_pose, 'controlFor costs');
+  });
+
+  it('target orientation follows the training data rule', () => {
+    const out = new Float64Array(18);
+    const t = flat(fx.target_rotation.targets);
+    for (let h = 0; h < 2; h++) {
+      targetRotation(t, 3 * h, entry.home.shoulder[h], 0, entry.home.hand_pos[h], 0, entry.home.hand_rot[h], 0, out, 9 * h);
+    }
+    close(out, fx.target_rotation.rot, 'targetRotation', 1e-5);
+  });
+});
+
+describe('rotationBetween', () => {
+  it('maps a onto b, including the antiparallel case', () => {
+    const m = new Float64Array(9), v = new Float64Array(3);
+    for (const [a, b] of [[[1, 0, 0], [0, 1, 0]], [[0, 0, 1], [0, 0, -1]], [[1, 2, 3], [-1, 0.5, 2]]]) {
+      rotationBetween(a, 0, b, 0, m);
+      const n = Math.hypot(...a), nb = Math.hypot(...b);
+      for (let r = 0; r < 3; r++) v[r] = (m[3 * r] * a[0] + m[3 * r + 1] * a[1] + m[3 * r + 2] * a[2]) / n;
+      close(v, b.map((x) => x / nb), `R a = b for ${a} -> ${b}`, 1e-12);
+    }
+  });
+});
