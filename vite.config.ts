@@ -71,14 +71,39 @@ function rigsPlugin(): Plugin {
   };
 }
 
+/** onnxruntime-web's runtime files, served by the app itself at ort/ (no CDN; works offline). */
+const ORT_DIR = join(ROOT, 'node_modules', 'onnxruntime-web', 'dist');
+const ORT_FILES = ['ort-wasm-simd-threaded.jsep.wasm', 'ort-wasm-simd-threaded.jsep.mjs'];
+
+function ortPlugin(): Plugin {
+  return {
+    name: 'onerig-ort',
+    configureServer(server) {
+      server.middlewares.use((req, res, next) => {
+        const path = (req.url ?? '').split('?')[0];
+        const name = path.slice(path.lastIndexOf('/') + 1);
+        if (!/\/ort\//.test(path) || !ORT_FILES.includes(name)) return next();
+        res.setHeader('Content-Type', name.endsWith('.wasm') ? 'application/wasm' : 'text/javascript');
+        res.end(readFileSync(join(ORT_DIR, name)));
+      });
+    },
+    generateBundle() {
+      for (const name of ORT_FILES) {
+        this.emitFile({ type: 'asset', fileName: `ort/${name}`, source: readFileSync(join(ORT_DIR, name)) });
+      }
+    },
+  };
+}
+
 export default defineConfig({
   root: ROOT,
   base: './',
   publicDir: 'public',
-  plugins: [rigsPlugin()],
+  plugins: [rigsPlugin(), ortPlugin()],
+  worker: { format: 'es' },
   optimizeDeps: {
     entries: ['index.html'],
-    exclude: ['onnxruntime-web'],
+    exclude: ['onnxruntime-web', 'onnxruntime-web/webgpu'],
   },
   server: {
     headers: CROSS_ORIGIN_ISOLATION,

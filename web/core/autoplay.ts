@@ -1,0 +1,70 @@
+/**
+ * Autoplay: targets spawned like the training data (onerig.data.reaching.spawn_point): points
+ * on the reach cylinder (levels x points_per_level around the hips, radius from the rig's
+ * radii), the one further to the character's left (+X) for the left hand. Frontal points only
+ * (|angle| <= 90 deg), since the data's points behind a planted character are mostly
+ * unreachable; now and then both hands go home. Seeded, so a run is reproducible.
+ */
+import type { RigEntry } from './manifest';
+
+/** mulberry32: a tiny seeded PRNG (Math.random cannot be seeded). */
+export function rng(seed: number): () => number {
+  let a = seed >>> 0;
+  return () => {
+    a = (a + 0x6d2b79f5) >>> 0;
+    let t = a;
+    t = Math.imul(t ^ (t >>> 15), t | 1);
+    t ^= t + Math.imul(t ^ (t >>> 7), t | 61);
+    return ((t ^ (t >>> 14)) >>> 0) / 4294967296;
+  };
+}
+
+/** The spawn point `index` (level * points_per_level + k) at `radius` (m), root space. */
+export function spawnPoint(reach: RigEntry['reach'], index: number, radius: number, out: number[] | Float64Array): void {
+  const level = Math.floor(index / reach.points_per_level), k = index % reach.points_per_level;
+  const phi = (2 * Math.PI * k) / reach.points_per_level; // from +Z (forward) toward +X (left)
+  const [y0, y1] = reach.height;
+  out[0] = reach.centre[0] + radius * Math.sin(phi);
+  out[1] = reach.levels > 1 ? y0 + ((y1 - y0) * level) / (reach.levels - 1) : (y0 + y1) / 2;
+  out[2] = reach.centre[2] + radius * Math.cos(phi);
+}
+
+export type Spawn = (hand: 0 | 1, p: ArrayLike<number> | null) => void;
+
+export class Autoplay {
+  private readonly random: () => number;
+  private next = 0;
+  private readonly a = new Float64Array(3);
+  private readonly b = new Float64Array(3);
+  private readonly frontal: number[];
+
+  constructor(private readonly reach: RigEntry['reach'], private readonly fps: number, seed = 1) {
+    this.random = rng(seed);
+    const n = reach.points_per_level;
+    this.frontal = [];
+    for (let k = 0; k < n; k++) if (Math.cos((2 * Math.PI * k) / n) >= -1e-9) this.frontal.push(k);
+  }
+
+  /** Call once per frame; spawns new targets when due. */
+  tick(frame: number, spawn: Spawn): void {
+    if (frame < this.next) return;
+    const [t0, t1] = this.reach.reach_time;
+    this.next = frame + Math.round(this.fps * (t0 + t1 + 0.6 + 0.8 * this.random()));
+    if (this.random() < 0.15) {
+      spawn(0, null);
+      spawn(1, null);
+      return;
+    }
+    const pick = (out: Float64Array) => {
+      const level = Math.floor(this.random() * this.reach.levels);
+      const k = this.frontal[Math.floor(this.random() * this.frontal.length)];
+      const radius = this.reach.radii[Math.floor(this.random() * this.reach.radii.length)];
+      spawnPoint(this.reach, level * this.reach.points_per_level + k, radius, out);
+    };
+    pick(this.a);
+    pick(this.b);
+    const [l, r] = this.a[0] >= this.b[0] ? [this.a, this.b] : [this.b, this.a];
+    spawn(0, l);
+    spawn(1, r);
+  }
+}

@@ -1,0 +1,62 @@
+/**
+ * The page's side of the worker protocol: request() returns a promise settled by the reply
+ * with the same id; pushed messages (frame, progress, notice, error) go to listeners. Frame
+ * buffers are handed back to the worker after the listeners ran (see RecycleMessage).
+ */
+import type { FrameMessage, NoticeMessage, ProgressMessage, Reply, Request, WorkerMessage } from './protocol';
+
+type Pushed = FrameMessage | ProgressMessage | NoticeMessage | { type: 'error'; message: string };
+type Listener<T extends Pushed['type']> = (m: Extract<Pushed, { type: T }>) => void;
+type DistributiveOmit<T, K extends keyof never> = T extends unknown ? Omit<T, K> : never;
+
+export class SimClient {
+  private nextId = 1;
+  private readonly waiting = new Map<number, { resolve: (v: unknown) => void; reject: (e: Error) => void }>();
+  private readonly listeners = new Map<string, Set<(m: never) => void>>();
+
+  constructor(readonly worker: Worker) {
+    worker.onmessage = (e: MessageEvent<WorkerMessage>) => this.receive(e.data);
+    worker.onerror = (e) => this.emit({ type: 'error', message: `worker: ${e.message || 'failed to start'}` });
+  }
+
+  request<T = unknown>(r: DistributiveOmit<Request, 'id'>): Promise<T> {
+    const id = this.nextId++;
+    return new Promise<T>((resolve, reject) => {
+      this.waiting.set(id, { resolve: resolve as (v: unknown) => void, reject });
+      this.worker.postMessage({ ...r, id });
+    });
+  }
+
+  on<T extends Pushed['type']>(type: T, fn: Listener<T>): () => void {
+    let set = this.listeners.get(type);
+    if (!set) this.listeners.set(type, (set = new Set()));
+    set.add(fn as (m: never) => void);
+    return () => set!.delete(fn as (m: never) => void);
+  }
+
+  terminate(): void {
+    this.worker.terminate();
+    for (const w of this.waiting.values()) w.reject(new Error('worker terminated'));
+    this.waiting.clear();
+  }
+
+  private emit(m: Pushed): void {
+    for (const fn of this.listeners.get(m.type) ?? []) (fn as (x: Pushed) => void)(m);
+  }
+
+  private receive(m: WorkerMessage): void {
+    if (m.type === 'reply') {
+      const w = this.waiting.get((m as Reply).id);
+      if (!w) return;
+      this.waiting.delete(m.id);
+      if (m.ok) w.resolve(m.result);
+      else w.reject(new Error(m.error));
+      return;
+    }
+    this.emit(m);
+    if (m.type === 'frame') {
+      const buffers = m.groups.map((g) => g.data);
+      this.worker.postMessage({ type: 'recycle', buffers }, buffers.map((b) => b.buffer));
+    }
+  }
+}

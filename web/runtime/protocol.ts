@@ -1,0 +1,124 @@
+/**
+ * The typed message protocol between the page (client.ts) and the simulation worker
+ * (worker.ts). Requests carry an id and get exactly one Reply with that id (ok or error);
+ * the worker also pushes Frame, Progress, Notice and Error messages unprompted.
+ *
+ * A "group" is the set of characters one model drives: they run batched, one session run per
+ * frame. Positions and targets are in each character's root space (the page owns placement).
+ */
+
+export type Backend = 'webgpu' | 'wasm';
+export type BackendChoice = Backend | 'auto';
+export type HandName = 'left' | 'right';
+
+export interface InitRequest {
+  type: 'init';
+  /** absolute URL of public/models/ (manifest.json and the .onnx files) */
+  modelsUrl: string;
+  /** absolute URL of the folder with onnxruntime-web's .wasm/.mjs files */
+  ortUrl: string;
+  backend: BackendChoice;
+  /** wasm threads (1 unless the page is cross-origin isolated) */
+  threads: number;
+}
+export interface AddGroupRequest { type: 'addGroup'; group: string; model: string; count: number }
+export interface RemoveGroupRequest { type: 'removeGroup'; group: string }
+export interface SetTargetRequest {
+  type: 'setTarget'; group: string; index: number; hand: HandName;
+  /** root space metres; null sends the hand home */
+  position: [number, number, number] | null;
+}
+export interface ResetRequest { type: 'reset'; group?: string }
+export interface PlayRequest { type: 'play'; playing: boolean }
+export interface StepRequest { type: 'step'; frames: number }
+export interface SpeedRequest { type: 'speed'; speed: number }
+export interface AutoplayRequest { type: 'autoplay'; on: boolean; seed?: number }
+export interface BackendRequest { type: 'backend'; backend: BackendChoice }
+export interface StatsRequest { type: 'stats' }
+
+export type Request = (
+  | InitRequest | AddGroupRequest | RemoveGroupRequest | SetTargetRequest | ResetRequest | PlayRequest
+  | StepRequest | SpeedRequest | AutoplayRequest | BackendRequest | StatsRequest
+) & { id: number };
+
+export interface Stats {
+  backend: Backend | null;
+  /** ms per simulation frame (all groups), over the last few seconds */
+  msPerStep: { p50: number; p95: number };
+  framesStepped: number;
+  /** reach events that ended in contact / reach events finished or touched so far */
+  contactAccuracy: number | null;
+  groups: number;
+  characters: number;
+}
+
+export interface Reply { type: 'reply'; id: number; ok: boolean; result?: unknown; error?: string }
+
+/** One group's state after a frame. data = pose [B*12J] | targets [B*9K] | gating [B*E] | dist [B*2] */
+export interface GroupFrame {
+  group: string;
+  count: number;
+  poseWidth: number;
+  experts: number;
+  data: Float32Array;
+}
+export interface ContactEvent { group: string; index: number; hand: HandName; frame: number }
+export interface FrameMessage {
+  type: 'frame';
+  frame: number;
+  groups: GroupFrame[];
+  contacts: ContactEvent[];
+  stats: Stats;
+}
+export interface ProgressMessage { type: 'progress'; what: string; loaded: number; total: number }
+export interface NoticeMessage { type: 'notice'; message: string }
+export interface ErrorMessage { type: 'error'; message: string }
+/** Page -> worker without reply: frame buffers handed back for reuse (no allocation per frame). */
+export interface RecycleMessage { type: 'recycle'; buffers: Float32Array[] }
+
+export type WorkerMessage = Reply | FrameMessage | ProgressMessage | NoticeMessage | ErrorMessage;
+
+export const HANDS: readonly HandName[] = ['left', 'right'];
+
+/** Offsets inside GroupFrame.data. */
+export function frameLayout(count: number, poseWidth: number, experts: number) {
+  const pose = 0, targets = count * poseWidth, gating = targets + count * 36, dist = gating + count * experts;
+  return { pose, targets, gating, dist, size: dist + count * 2 };
+}
+
+/** Check a request's shape (the worker trusts nothing); returns an error message or null. */
+export function checkRequest(r: unknown): string | null {
+  if (!r || typeof r !== 'object') return 'request is not an object';
+  const m = r as Record<string, unknown>;
+  if (typeof m.id !== 'number') return 'request has no numeric id';
+  switch (m.type) {
+    case 'init':
+      return typeof m.modelsUrl === 'string' && typeof m.ortUrl === 'string' ? null : 'init needs modelsUrl and ortUrl';
+    case 'addGroup':
+      return typeof m.group === 'string' && typeof m.model === 'string' && Number.isInteger(m.count) && (m.count as number) > 0
+        ? null : 'addGroup needs group, model and a positive integer count';
+    case 'removeGroup':
+      return typeof m.group === 'string' ? null : 'removeGroup needs group';
+    case 'setTarget': {
+      const p = m.position;
+      const okPos = p === null || (Array.isArray(p) && p.length === 3 && p.every((v) => Number.isFinite(v)));
+      return typeof m.group === 'string' && Number.isInteger(m.index) && (m.hand === 'left' || m.hand === 'right') && okPos
+        ? null : 'setTarget needs group, index, hand "left"|"right" and position [x, y, z] or null';
+    }
+    case 'step':
+      return Number.isInteger(m.frames) && (m.frames as number) >= 0 ? null : 'step needs a non-negative integer frames';
+    case 'speed':
+      return typeof m.speed === 'number' && m.speed > 0 && m.speed <= 8 ? null : 'speed must be in (0, 8]';
+    case 'play':
+      return typeof m.playing === 'boolean' ? null : 'play needs playing: boolean';
+    case 'autoplay':
+      return typeof m.on === 'boolean' ? null : 'autoplay needs on: boolean';
+    case 'backend':
+      return m.backend === 'auto' || m.backend === 'wasm' || m.backend === 'webgpu' ? null : 'backend must be auto|wasm|webgpu';
+    case 'reset':
+    case 'stats':
+      return null;
+    default:
+      return `unknown request type ${JSON.stringify(m.type)}`;
+  }
+}

@@ -1,0 +1,355 @@
+/**
+ * The simulation worker: owns the onnxruntime-web sessions (one per model, loaded lazily and
+ * shared by every group that uses it) and runs the autoregressive loop at a fixed 60 Hz
+ * (simulated time; `speed` scales it), all characters of a group batched into one session run
+ * per frame. After each frame it posts every group's poses as transferable Float32Arrays;
+ * the page hands the buffers back (recycle) so nothing is allocated per frame in steady state.
+ *
+ * Backend: WebGPU when the browser offers an adapter (or when asked), wasm otherwise; a WebGPU
+ * failure at load or run falls back to wasm and says so with a notice.
+ */
+import * as ort from 'onnxruntime-web/webgpu';
+import { Autoplay } from '../core/autoplay';
+import { parseManifest, type Catalog, type ModelEntry } from '../core/manifest';
+import { Rollout, type RunStep } from '../core/rollout';
+import {
+  checkRequest, frameLayout, HANDS, type Backend, type BackendChoice, type ContactEvent, type GroupFrame,
+  type InitRequest, type Request, type Stats, type WorkerMessage,
+} from './protocol';
+import { stepRunner } from './session';
+
+interface Group {
+  id: string;
+  model: ModelEntry;
+  rollout: Rollout;
+  contact: Uint8Array; // [B*2] hand currently within the contact radius
+  reached: Uint8Array; // [B*2] the current target has been touched
+  pending: Uint8Array; // [B*2] a reach event is open (a target was placed away from home)
+  autoplay: Autoplay[];
+  pool: Float32Array[];
+}
+
+const post = (m: WorkerMessage, transfer: Transferable[] = []) => (self as unknown as Worker).postMessage(m, transfer);
+
+let catalog: Catalog | null = null;
+let init: InitRequest | null = null;
+let backend: Backend | null = null;
+const sessions = new Map<string, Promise<{ session: ort.InferenceSession; run: RunStep }>>();
+const groups = new Map<string, Group>();
+let playing = true, speed = 1, autoplayOn = false, autoplaySeed = 1;
+let frame = 0;
+let clockStart = 0, clockFrames = 0; // wall time of the last (re)start and frames stepped since
+const stepMs = new Float64Array(240);
+let stepCount = 0;
+let events = 0, hits = 0; // reach events closed (touched, or replaced untouched) and touched
+let busy: Promise<void> = Promise.resolve();
+
+function fps(): number {
+  return catalog?.manifest.models[0]?.fps ?? 60;
+}
+
+async function chooseBackend(choice: BackendChoice): Promise<Backend> {
+  if (choice === 'wasm') return 'wasm';
+  const gpu = (navigator as Navigator & { gpu?: { requestAdapter(): Promise<unknown> } }).gpu;
+  const adapter = gpu ? await gpu.requestAdapter().catch(() => null) : null;
+  if (adapter) return 'webgpu';
+  if (choice === 'webgpu') post({ type: 'notice', message: 'WebGPU is not available in this browser: running on wasm' });
+  return 'wasm';
+}
+
+async function fetchBytes(url: string, what: string): Promise<Uint8Array> {
+  const res = await fetch(url);
+  if (!res.ok) throw new Error(`${url}: HTTP ${res.status}`);
+  const total = Number(res.headers.get('content-length')) || 0;
+  if (!res.body) return new Uint8Array(await res.arrayBuffer());
+  const reader = res.body.getReader();
+  const chunks: Uint8Array[] = [];
+  let loaded = 0;
+  for (;;) {
+    const { done, value } = await reader.read();
+    if (done) break;
+    chunks.push(value);
+    loaded += value.length;
+    post({ type: 'progress', what, loaded, total });
+  }
+  const out = new Uint8Array(loaded);
+  let o = 0;
+  for (const c of chunks) {
+    out.set(c, o);
+    o += c.length;
+  }
+  return out;
+}
+
+function session(model: ModelEntry) {
+  let s = sessions.get(model.id);
+  if (!s) {
+    s = (async () => {
+      const bytes = await fetchBytes(new URL(model.file, init!.modelsUrl).href, model.file);
+      let sess: ort.InferenceSession;
+      try {
+        sess = await ort.InferenceSession.create(bytes, { executionProviders: [backend!] });
+      } catch (e) {
+        if (backend !== 'webgpu') throw new Error(`${model.file}: session failed: ${(e as Error).message}`);
+        post({ type: 'notice', message: `WebGPU failed for ${model.file} (${(e as Error).message}): falling back to wasm` });
+        backend = 'wasm';
+        sess = await ort.InferenceSession.create(bytes, { executionProviders: ['wasm'] });
+      }
+      return { session: sess, run: stepRunner(ort, sess, model) };
+    })();
+    sessions.set(model.id, s);
+    s.catch(() => sessions.delete(model.id));
+  }
+  return s;
+}
+
+async function releaseSessions(): Promise<void> {
+  const all = [...sessions.values()];
+  sessions.clear();
+  for (const s of all) await s.then((x) => x.session.release()).catch(() => undefined);
+}
+
+async function doInit(r: InitRequest): Promise<unknown> {
+  init = r;
+  ort.env.wasm.wasmPaths = r.ortUrl;
+  ort.env.wasm.numThreads = Math.max(1, r.threads);
+  ort.env.logLevel = 'error';
+  const res = await fetch(new URL('manifest.json', r.modelsUrl).href);
+  if (!res.ok) throw new Error(`${new URL('manifest.json', r.modelsUrl).href}: HTTP ${res.status}`);
+  let json: unknown;
+  try {
+    json = await res.json();
+  } catch {
+    throw new Error('manifest.json: not valid JSON');
+  }
+  catalog = parseManifest(json, 'manifest.json');
+  backend = await chooseBackend(r.backend);
+  return { backend, manifest: catalog.manifest };
+}
+
+function openEvent(g: Group, i: number, h: number) {
+  const k = 2 * i + h;
+  if (g.pending[k] && !g.reached[k]) events++; // the previous target was never touched
+  g.pending[k] = 1;
+  g.reached[k] = 0;
+}
+
+function setHand(g: Group, i: number, h: 0 | 1, p: ArrayLike<number> | null) {
+  if (p) {
+    g.rollout.setHandTarget(i, h, p);
+    openEvent(g, i, h);
+  } else {
+    g.rollout.homeHand(i, h);
+    const k = 2 * i + h;
+    if (g.pending[k] && !g.reached[k]) events++;
+    g.pending[k] = 0;
+  }
+}
+
+async function addGroup(id: string, modelId: string, count: number) {
+  if (!catalog) throw new Error('not initialised');
+  const model = catalog.models.get(modelId);
+  if (!model) throw new Error(`unknown model ${modelId}; the manifest has ${[...catalog.models.keys()].join(', ')}`);
+  await session(model);
+  const rig = catalog.rigs.get(model.rig)!.entry;
+  const autoplay = Array.from({ length: count }, (_, i) => new Autoplay(rig.reach, model.fps, autoplaySeed + 7919 * i));
+  groups.set(id, {
+    id, model, rollout: new Rollout(model, rig, count), contact: new Uint8Array(2 * count),
+    reached: new Uint8Array(2 * count), pending: new Uint8Array(2 * count), autoplay, pool: [],
+  });
+  return { group: id, model: modelId, rig: model.rig, count };
+}
+
+function percentile(sorted: Float64Array, q: number): number {
+  return sorted.length ? sorted[Math.min(sorted.length - 1, Math.floor(q * sorted.length))] : 0;
+}
+
+const sortScratch = new Float64Array(stepMs.length);
+function stats(): Stats {
+  const n = Math.min(stepCount, stepMs.length);
+  const s = sortScratch.subarray(0, n);
+  s.set(stepMs.subarray(0, n));
+  s.sort();
+  let chars = 0;
+  for (const g of groups.values()) chars += g.rollout.batch;
+  return {
+    backend, msPerStep: { p50: percentile(s, 0.5), p95: percentile(s, 0.95) }, framesStepped: frame,
+    contactAccuracy: events > 0 ? hits / events : null, groups: groups.size, characters: chars,
+  };
+}
+
+async function runGroup(g: Group) {
+  const s = await session(g.model);
+  try {
+    await g.rollout.step(s.run);
+  } catch (e) {
+    if (backend !== 'webgpu') throw e;
+    post({ type: 'notice', message: `WebGPU run failed (${(e as Error).message}): falling back to wasm` });
+    backend = 'wasm';
+    await releaseSessions();
+    await g.rollout.step((await session(g.model)).run);
+  }
+}
+
+/** One simulation frame for every group, then one Frame message. */
+async function stepFrame(): Promise<void> {
+  const t0 = performance.now();
+  const contacts: ContactEvent[] = [];
+  for (const g of groups.values()) {
+    if (autoplayOn) {
+      for (let i = 0; i < g.rollout.batch; i++) g.autoplay[i].tick(frame, (h, p) => setHand(g, i, h, p));
+    }
+    await runGroup(g);
+  }
+  frame++;
+  const dt = performance.now() - t0;
+  stepMs[stepCount++ % stepMs.length] = dt;
+  const frames: GroupFrame[] = [];
+  const transfer: Transferable[] = [];
+  for (const g of groups.values()) {
+    const r = g.rollout;
+    const radius = catalog!.rigs.get(g.model.rig)!.entry.reach.contact_radius;
+    const lay = frameLayout(r.batch, r.poseWidth, r.experts);
+    let buf = g.pool.pop();
+    if (!buf || buf.length !== lay.size) buf = new Float32Array(lay.size);
+    buf.set(r.pose, lay.pose);
+    buf.set(r.targets, lay.targets);
+    buf.set(r.gating, lay.gating);
+    for (let i = 0; i < r.batch; i++) {
+      for (let h = 0; h < 2; h++) {
+        const d = r.handDistance(i, h as 0 | 1);
+        buf[lay.dist + 2 * i + h] = d;
+        const k = 2 * i + h, inside = d < radius ? 1 : 0;
+        if (inside && !g.contact[k]) {
+          contacts.push({ group: g.id, index: i, hand: HANDS[h], frame });
+          if (g.pending[k] && !g.reached[k]) {
+            g.reached[k] = 1;
+            hits++;
+            events++;
+          }
+        }
+        g.contact[k] = inside;
+      }
+    }
+    frames.push({ group: g.id, count: r.batch, poseWidth: r.poseWidth, experts: r.experts, data: buf });
+    transfer.push(buf.buffer);
+  }
+  post({ type: 'frame', frame, groups: frames, contacts, stats: stats() }, transfer);
+}
+
+/** Serialise everything that touches the rollouts (frames, requests) through one chain. */
+function serial<T>(fn: () => Promise<T> | T): Promise<T> {
+  const p = busy.then(fn);
+  busy = p.then(() => undefined, () => undefined);
+  return p;
+}
+
+function tick() {
+  if (playing && groups.size && catalog) {
+    const due = Math.floor(((performance.now() - clockStart) / 1000) * fps() * speed);
+    // at most 4 frames per tick: a slow machine slows down rather than spiralling
+    const todo = Math.min(4, due - clockFrames);
+    if (todo > 0) {
+      serial(async () => {
+        for (let k = 0; k < todo; k++) await stepFrame();
+      }).catch((e) => post({ type: 'error', message: String((e as Error).message ?? e) }));
+      clockFrames += todo;
+      if (due - clockFrames > 30) restartClock();
+    }
+  }
+  setTimeout(tick, 4);
+}
+
+function restartClock() {
+  clockStart = performance.now();
+  clockFrames = 0;
+}
+
+async function handle(r: Request): Promise<unknown> {
+  switch (r.type) {
+    case 'init':
+      return doInit(r);
+    case 'addGroup':
+      return addGroup(r.group, r.model, r.count);
+    case 'removeGroup':
+      groups.delete(r.group);
+      // sessions no group uses any more are released
+      for (const [id, s] of sessions) {
+        if (![...groups.values()].some((g) => g.model.id === id)) {
+          sessions.delete(id);
+          await s.then((x) => x.session.release()).catch(() => undefined);
+        }
+      }
+      return { groups: groups.size, sessions: sessions.size };
+    case 'setTarget': {
+      const g = groups.get(r.group);
+      if (!g) throw new Error(`unknown group ${r.group}`);
+      if (r.index < 0 || r.index >= g.rollout.batch) throw new Error(`${r.group}: no character ${r.index}`);
+      setHand(g, r.index, r.hand === 'left' ? 0 : 1, r.position);
+      return null;
+    }
+    case 'reset':
+      for (const g of groups.values()) {
+        if (r.group && g.id !== r.group) continue;
+        for (let i = 0; i < g.rollout.batch; i++) g.rollout.reset(i);
+        g.contact.fill(0);
+        g.pending.fill(0);
+        g.reached.fill(0);
+      }
+      return null;
+    case 'play':
+      playing = r.playing;
+      restartClock();
+      return null;
+    case 'step':
+      for (let k = 0; k < r.frames; k++) await stepFrame();
+      return { frame };
+    case 'speed':
+      speed = r.speed;
+      restartClock();
+      return null;
+    case 'autoplay':
+      autoplayOn = r.on;
+      if (r.seed !== undefined) autoplaySeed = r.seed;
+      return null;
+    case 'backend': {
+      const next = await chooseBackend(r.backend);
+      if (next !== backend) {
+        backend = next;
+        await releaseSessions();
+        for (const g of groups.values()) await session(g.model);
+      }
+      return { backend };
+    }
+    case 'stats':
+      return stats();
+  }
+}
+
+self.onmessage = (e: MessageEvent) => {
+  const msg = e.data;
+  if (msg?.type === 'recycle') {
+    for (const b of msg.buffers as Float32Array[]) {
+      for (const g of groups.values()) {
+        if (g.pool.length < 3 && b.length === frameLayout(g.rollout.batch, g.rollout.poseWidth, g.rollout.experts).size) {
+          g.pool.push(b);
+          break;
+        }
+      }
+    }
+    return;
+  }
+  const bad = checkRequest(msg);
+  if (bad) {
+    post({ type: 'reply', id: typeof msg?.id === 'number' ? msg.id : -1, ok: false, error: bad });
+    return;
+  }
+  const r = msg as Request;
+  serial(() => handle(r)).then(
+    (result) => post({ type: 'reply', id: r.id, ok: true, result }),
+    (err) => post({ type: 'reply', id: r.id, ok: false, error: String((err as Error).message ?? err) }),
+  );
+};
+
+restartClock();
+tick();
