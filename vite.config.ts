@@ -1,7 +1,7 @@
 import { readdirSync, readFileSync } from 'node:fs';
 import { join } from 'node:path';
 import { fileURLToPath } from 'node:url';
-import type { Plugin } from 'vite';
+import { defaultClientConditions, type Plugin } from 'vite';
 import { defineConfig } from 'vitest/config';
 import { parseRigText } from './web/rig';
 
@@ -100,10 +100,13 @@ export default defineConfig({
   base: './',
   publicDir: 'public',
   plugins: [rigsPlugin(), ortPlugin()],
+  // the unbundled onnxruntime-web: it loads its .mjs/.wasm from ort/ (ortPlugin), which wasm
+  // threads need (their workers start from the .mjs) and which keeps one copy in dist/
+  resolve: { conditions: ['onnxruntime-web-use-extern-wasm', ...defaultClientConditions] },
   worker: { format: 'es' },
   optimizeDeps: {
     entries: ['index.html'],
-    exclude: ['onnxruntime-web', 'onnxruntime-web/webgpu'],
+    exclude: ['onnxruntime-web'],
   },
   server: {
     headers: CROSS_ORIGIN_ISOLATION,

@@ -1,54 +1,298 @@
-/** Placeholder demo page: lists the bundled rigs, computed from their rig files. */
-import { parseRig, type Rig, RigError } from './rig';
+/**
+ * The demo page: a OneRigView filling the window, a lil-gui panel, live readouts (backend,
+ * ms per step, frame rate, contact accuracy), per-hand distance curves (uPlot) and the MoE
+ * gating weights. Exposes the view's API as window.oneRig (see README).
+ *
+ * URL parameters (all optional): view=all|single, rig=R2, technique=fe|fc-cat|fs, mogen=moe|lstm,
+ * start=reference|cold|warm-frozen|warm-tuned, compare=none|cold|warm-frozen|warm-tuned|reference,
+ * backend=auto|wasm|webgpu, threads=N (wasm threads; default: up to 4 when cross-origin isolated),
+ * autoplay=1, paused=1.
+ */
+import GUI from 'lil-gui';
+import uPlot from 'uplot';
+import 'uplot/dist/uPlot.min.css';
+import type { ModelEntry, Start } from './core/manifest';
+import { OneRigView, type Vec3 } from './app/view';
+import type { BackendChoice, HandName } from './runtime/protocol';
+import { HAND_COLORS } from './render/targets';
 
-async function fetchJson(url: string): Promise<unknown> {
-  const res = await fetch(url);
-  if (!res.ok) {
-    const detail = (await res.text()).split('\n')[0].slice(0, 300); // the dev server's one-line reason
-    throw new Error(`${url}: HTTP ${res.status}${detail ? ` (${detail})` : ''}`);
-  }
-  try {
-    return await res.json();
-  } catch (e) {
-    throw new RigError(`${url}: not readable JSON (${e instanceof Error ? e.message : e})`);
-  }
+const params = new URLSearchParams(location.search);
+const $ = <T extends HTMLElement>(sel: string) => document.querySelector(sel) as T;
+const stageEl = $('#stage'), loading = $('#loading'), toasts = $('#toasts');
+
+function toast(message: string, kind: 'error' | 'notice' = 'notice') {
+  const el = document.createElement('div');
+  el.className = `toast ${kind}`;
+  el.textContent = message;
+  el.setAttribute('role', kind === 'error' ? 'alert' : 'status');
+  toasts.append(el);
+  if (kind === 'notice') setTimeout(() => el.remove(), 8000);
+  else el.addEventListener('click', () => el.remove());
 }
 
-async function loadRigs(): Promise<Rig[]> {
-  const names = await fetchJson('rigs/index.json');
-  if (!Array.isArray(names) || !names.every((n) => typeof n === 'string')) {
-    throw new Error('rigs/index.json: expected a list of rig names');
-  }
-  return Promise.all(names.map(async (n) => parseRig(await fetchJson(`rigs/${n}.json`), `rigs/${n}.json`)));
+const base = new URL('./', document.baseURI);
+const view = new OneRigView(stageEl, {
+  modelsUrl: new URL('models/', base).href,
+  ortUrl: new URL('ort/', base).href,
+  backend: (params.get('backend') as BackendChoice) || 'auto',
+  preserveDrawingBuffer: true,
+  ...(params.get('threads') ? { threads: Number(params.get('threads')) } : {}),
+});
+view.on('error', (e) => toast(e.message, 'error'));
+view.on('notice', (e) => toast(e.message));
+view.on('progress', (p) => {
+  loading.textContent = `Loading ${p.what}… ${p.total ? Math.round((100 * p.loaded) / p.total) : Math.round(p.loaded / 1e3)}${p.total ? ' %' : ' kB'}`;
+});
+
+// ---- panel --------------------------------------------------------------------------------
+const state = {
+  view: params.get('view') === 'single' ? 'single' : 'all',
+  rig: params.get('rig') ?? 'R2',
+  technique: params.get('technique') ?? 'fe',
+  mogen: params.get('mogen') ?? 'moe',
+  start: (params.get('start') as Start) ?? 'warm-frozen',
+  compare: params.get('compare') ?? 'cold',
+  backend: (params.get('backend') as BackendChoice) || 'auto',
+  hand: 'auto' as HandName | 'auto',
+  autoplay: params.get('autoplay') === '1',
+  paused: params.get('paused') === '1',
+  speed: 1,
+  trails: false,
+  reset: () => void view.reset(),
+  step: () => void view.step(1),
+};
+
+const gui = new GUI({ title: 'One Rig', container: $('#panel') });
+const TECHNIQUES: Record<string, string> = { fe: 'FE (feature encoding)', 'fc-cat': 'FC-CAT (clustering)', fs: 'FS (feature selection)', 'fc-in': 'FC-IN' };
+const STARTS: Record<string, string> = { reference: 'reference (E1)', cold: 'cold (E2)', 'warm-frozen': 'warm, frozen core (E3)', 'warm-tuned': 'warm, tuned (E4)' };
+
+let models: ModelEntry[] = [];
+const ctl: Record<string, ReturnType<GUI['add']>> = {};
+
+function options(key: 'technique' | 'mogen' | 'start', filter: Partial<ModelEntry>) {
+  const vals = new Set(models.filter((m) => Object.entries(filter).every(([k, v]) => (m as unknown as Record<string, unknown>)[k] === v)).map((m) => m[key] as string));
+  return [...vals];
 }
 
-function cell(row: HTMLTableRowElement, text: string, cls?: string): void {
-  const td = row.insertCell();
-  td.textContent = text;
-  if (cls) td.className = cls;
+function chosenModel(start = state.start): ModelEntry | undefined {
+  return models.find((m) => m.rig === state.rig && m.technique === state.technique && m.mogen === state.mogen && m.start === start);
 }
 
-async function main(): Promise<void> {
-  const status = document.querySelector<HTMLParagraphElement>('#status')!;
-  const table = document.querySelector<HTMLTableElement>('#rigs')!;
-  try {
-    const rigs = await loadRigs();
-    const body = table.tBodies[0];
-    for (const rig of rigs) {
-      const row = body.insertRow();
-      cell(row, rig.name, 'name');
-      cell(row, String(rig.numJoints), 'num');
-      cell(row, String(rig.numDof), 'num');
-      cell(row, rig.avgBoneLength.toFixed(3), 'num');
-      cell(row, rig.height.toFixed(3), 'num');
-      cell(row, rig.description);
+function refreshOptions() {
+  const techs = options('technique', { rig: state.rig });
+  if (!techs.includes(state.technique)) state.technique = techs[0];
+  const mogens = options('mogen', { rig: state.rig, technique: state.technique as ModelEntry['technique'] });
+  if (!mogens.includes(state.mogen)) state.mogen = mogens[0];
+  const starts = options('start', { rig: state.rig, technique: state.technique as ModelEntry['technique'], mogen: state.mogen as ModelEntry['mogen'] });
+  if (!starts.includes(state.start)) state.start = (starts.includes('warm-frozen') ? 'warm-frozen' : starts[0]) as Start;
+  ctl.technique.options(Object.fromEntries(techs.map((t) => [TECHNIQUES[t] ?? t, t]))).setValue(state.technique);
+  ctl.mogen.options(mogens).setValue(state.mogen);
+  ctl.start.options(Object.fromEntries(starts.map((s) => [STARTS[s] ?? s, s]))).setValue(state.start);
+  const cmp = ['none', ...options('start', { rig: state.rig, technique: 'fe', mogen: 'moe' }).filter((s) => s !== state.start)];
+  if (!cmp.includes(state.compare)) state.compare = cmp.includes('cold') ? 'cold' : 'none';
+  ctl.compare.options(Object.fromEntries(cmp.map((s) => [s === 'none' ? 'none' : `FE-MoE ${STARTS[s] ?? s}`, s]))).setValue(state.compare);
+  for (const k of ['rig', 'technique', 'mogen', 'start', 'compare']) ctl[k].enable(state.view === 'single');
+}
+
+let applying = Promise.resolve();
+function apply() {
+  applying = applying.then(async () => {
+    refreshOptions();
+    let ids: string[];
+    if (state.view === 'all') {
+      ids = view.catalog!.manifest.default_view;
+    } else {
+      const main = chosenModel();
+      ids = main ? [main.id] : [];
+      if (state.compare !== 'none') {
+        const other = models.find((m) => m.rig === state.rig && m.technique === 'fe' && m.mogen === 'moe' && m.start === state.compare);
+        if (other && other.id !== main?.id) ids = [other.id, ...ids];
+      }
     }
-    status.textContent = `${rigs.length} rigs, parsed and validated in the browser by web/rig.ts.`;
-    table.hidden = false;
-  } catch (e) {
-    status.textContent = e instanceof Error ? e.message : String(e);
-    status.classList.add('error');
+    await view.setModels(ids);
+    buildCaptions();
+    resetPlots();
+    const q = new URLSearchParams({ view: state.view, ...(state.view === 'single' ? { rig: state.rig, technique: state.technique, mogen: state.mogen, start: state.start, compare: state.compare } : {}) });
+    history.replaceState(null, '', `?${q}`);
+  }).catch((e) => toast(String(e.message ?? e), 'error'));
+  return applying;
+}
+
+// ---- readouts ------------------------------------------------------------------------------
+const readout = $('#readout');
+const badge = $('#backend');
+let fpsFrames = 0, fpsT0 = performance.now(), fps = 0;
+view.stage.onFrame(() => {
+  fpsFrames++;
+  const now = performance.now();
+  if (now - fpsT0 > 500) {
+    fps = (1000 * fpsFrames) / (now - fpsT0);
+    fpsFrames = 0;
+    fpsT0 = now;
+  }
+});
+
+function buildCaptions() {
+  const caps = $('#captions');
+  caps.replaceChildren();
+  for (const c of view.characters()) {
+    const m = view.catalog!.models.get(c.model)!;
+    const el = document.createElement('div');
+    el.className = 'caption';
+    el.dataset.id = c.id;
+    el.innerHTML = `<b>${m.rig}</b> <span>${(TECHNIQUES[m.technique] ?? m.technique).split(' ')[0]}-${m.mogen.toUpperCase()}</span> <span class="start ${m.start}">${m.start}</span><div class="bars"></div>`;
+    caps.append(el);
   }
 }
 
-void main();
+function updateCaptions() {
+  for (const el of document.querySelectorAll<HTMLElement>('#captions .caption')) {
+    const id = el.dataset.id!;
+    let info;
+    try {
+      info = view.slotInfo(id);
+    } catch {
+      continue;
+    }
+    const [x, y] = view.screenOf(view.rootPosition(id));
+    el.style.transform = `translate(calc(${x.toFixed(1)}px - 50%), ${(y + 8).toFixed(1)}px)`;
+    const bars = el.querySelector('.bars')!;
+    const g = info.gating;
+    if (info.model.mogen !== 'moe') {
+      bars.textContent = '';
+      continue;
+    }
+    if (bars.childElementCount !== g.length) bars.replaceChildren(...Array.from(g, () => document.createElement('i')));
+    Array.from(bars.children).forEach((b, k) => ((b as HTMLElement).style.height = `${Math.round(4 + 22 * g[k])}px`));
+    bars.setAttribute('title', `MoE gating: ${Array.from(g, (v) => v.toFixed(2)).join(' ')}`);
+  }
+}
+
+// per-hand distance-to-target curves of the first character, last 5 s (uPlot)
+const PLOT_N = 300;
+const plotData: [number[], number[], number[]] = [[], [], []];
+let plot: uPlot | null = null;
+function resetPlots() {
+  plotData[0].length = plotData[1].length = plotData[2].length = 0;
+  const el = $('#plot');
+  plot?.destroy();
+  plot = new uPlot({
+    width: el.clientWidth || 320, height: 120, legend: { show: true }, cursor: { show: false },
+    scales: { x: { time: false }, y: { range: [0, 1] } },
+    axes: [{ show: false }, { size: 36, stroke: '#8a909a', grid: { stroke: 'rgba(128,128,128,0.15)' } }],
+    series: [{}, { label: 'left hand (m)', stroke: HAND_COLORS[0], width: 2 }, { label: 'right hand (m)', stroke: HAND_COLORS[1], width: 2 }],
+  }, plotData, el);
+}
+
+let lastReadout = 0;
+view.on('frame', ({ frame, stats }) => {
+  const chars = view.characters();
+  if (chars.length) {
+    const first = chars[chars.length - 1].id;
+    const d = view.slotInfo(first).dist;
+    plotData[0].push(frame);
+    plotData[1].push(d[0]);
+    plotData[2].push(d[1]);
+    if (plotData[0].length > PLOT_N) for (const a of plotData) a.shift();
+  }
+  const now = performance.now();
+  if (now - lastReadout > 250) {
+    lastReadout = now;
+    plot?.setData(plotData);
+    badge.textContent = stats.backend ?? '…';
+    badge.className = `badge ${stats.backend ?? ''}`;
+    const acc = stats.contactAccuracy === null ? '–' : `${Math.round(100 * stats.contactAccuracy)} %`;
+    readout.innerHTML = `<span>step <b>${stats.msPerStep.p50.toFixed(2)}</b> / ${stats.msPerStep.p95.toFixed(2)} ms (p50/p95)</span>`
+      + `<span><b>${fps.toFixed(0)}</b> fps</span><span>frame ${stats.framesStepped}</span><span>contact <b>${acc}</b></span>`
+      + `<span>${stats.characters} characters</span>`;
+  }
+});
+view.on('render', () => updateCaptions());
+
+// ---- keyboard -----------------------------------------------------------------------------
+addEventListener('keydown', (e) => {
+  if ((e.target as HTMLElement)?.closest?.('input, select, textarea')) return;
+  const k = e.key.toLowerCase();
+  const set = (key: keyof typeof state, v: unknown) => {
+    (state as Record<string, unknown>)[key] = v;
+    gui.controllersRecursive().forEach((c) => c.updateDisplay());
+  };
+  if (k === 'l') set('hand', 'left');
+  else if (k === 'r' && !e.shiftKey) set('hand', 'right');
+  else if (k === 'a') set('hand', 'auto');
+  else if (k === ' ') {
+    e.preventDefault();
+    set('paused', !state.paused);
+    void (state.paused ? view.pause() : view.resume());
+  } else if (k === 'n') void view.step(1);
+  else if (k === 'backspace' || (k === 'r' && e.shiftKey)) void view.reset();
+  else if (k === 'p') {
+    set('autoplay', !state.autoplay);
+    void view.autoplay(state.autoplay);
+  } else if (k === 't') {
+    set('trails', !state.trails);
+    view.setTrails(state.trails);
+  } else if (k === 'v') {
+    set('view', state.view === 'all' ? 'single' : 'all');
+    void apply();
+  } else if (/^[1-9]$/.test(k)) {
+    const rigs = [...view.catalog!.rigs.keys()];
+    const r = rigs[Number(k) - 1];
+    if (r) {
+      set('rig', r);
+      set('view', 'single');
+      void apply();
+    }
+  }
+  view.hand = state.hand;
+});
+
+// ---- start -----------------------------------------------------------------------------------
+const api = {
+  ready: view.ready.then(async () => {
+    models = [...view.catalog!.models.values()];
+    const rigs = [...view.catalog!.rigs.keys()];
+    if (!rigs.includes(state.rig)) state.rig = rigs[0];
+    ctl.view = gui.add(state, 'view', { 'all rigs': 'all', 'single rig': 'single' }).onChange(apply);
+    ctl.rig = gui.add(state, 'rig', rigs).onChange(apply);
+    ctl.technique = gui.add(state, 'technique', []).onChange(apply);
+    ctl.mogen = gui.add(state, 'mogen', []).name('MoGen').onChange(apply);
+    ctl.start = gui.add(state, 'start', []).onChange(apply);
+    ctl.compare = gui.add(state, 'compare', []).name('next to').onChange(apply);
+    gui.add(state, 'hand', { auto: 'auto', left: 'left', right: 'right' }).name('click moves').onChange((h: HandName | 'auto') => (view.hand = h));
+    gui.add(state, 'backend', { auto: 'auto', webgpu: 'webgpu', wasm: 'wasm' }).onChange((b: BackendChoice) =>
+      view.backend(b).catch((e) => toast(String(e.message ?? e), 'error')));
+    gui.add(state, 'autoplay').onChange((v: boolean) => view.autoplay(v));
+    gui.add(state, 'paused').onChange((v: boolean) => (v ? view.pause() : view.resume()));
+    gui.add(state, 'speed', 0.25, 2, 0.25).onChange((v: number) => view.speed(v));
+    gui.add(state, 'trails').name('hand trails').onChange((v: boolean) => view.setTrails(v));
+    gui.add(state, 'step').name('step one frame (N)');
+    gui.add(state, 'reset').name('reset (⇧R)');
+    if (window.innerWidth < 700) gui.close();
+    view.hand = state.hand;
+    await apply();
+    if (state.autoplay) await view.autoplay(true);
+    if (state.paused) await view.pause();
+    loading.hidden = true;
+  }).catch((e) => {
+    loading.textContent = String(e.message ?? e);
+    loading.classList.add('error');
+    throw e;
+  }),
+  characters: () => view.characters(),
+  setTarget: (id: string, hand: HandName, p: Vec3) => view.setTarget(id, hand, p),
+  handPositions: (id: string) => view.handPositions(id),
+  targets: (id: string) => view.targets(id),
+  pose: (id: string) => view.pose(id),
+  stats: () => view.stats(),
+  on: (type: 'contact' | 'frame' | 'error' | 'notice', fn: (e: unknown) => void) => view.on(type, fn),
+  pause: () => view.pause(),
+  resume: () => view.resume(),
+  step: (n = 1) => view.step(n),
+  reset: () => view.reset(),
+  autoplay: (on: boolean, seed?: number) => view.autoplay(on, seed),
+  placeAt: (x: number, y: number) => view.placeAt(x, y),
+  screenOf: (p: Vec3) => view.screenOf(p),
+  view,
+};
+(window as unknown as { oneRig: typeof api }).oneRig = api;

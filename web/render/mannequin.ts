@@ -12,7 +12,7 @@
  *             stretches Y to the current length and takes the twist (local X/Z) from the
  *             `from` joint's rotation, so it follows whatever positions it is given.
  *             Joints with no role (twist/roll joints) are spanned over, not drawn.
- *   rigid     head, hands, feet, pelvis: geometry baked in the joint's rest frame (= root
+ *   rigid     head, hands, feet, pelvis, shoulder balls: geometry baked in the joint's rest frame (= root
  *             axes, rest rotations being identity) with the joint at the origin, so update()
  *             only copies the joint's position and rotation.
  * Fingers, toes' end sites, jaws and head end sites are covered by the hand, foot and head.
@@ -53,7 +53,7 @@ export const DEFAULT_COLOR = '#c9ced6';
 
 /** Limb radii at the [from, to] ends, as fractions of rig height. */
 const LIMB_RADII: Record<Exclude<SegmentKind, 'torso'>, readonly [number, number]> = {
-  neck: [0.023, 0.021],
+  neck: [0.029, 0.026],
   clavicle: [0.024, 0.026],
   upperArm: [0.027, 0.021],
   forearm: [0.02, 0.0145],
@@ -72,6 +72,9 @@ const TORSO_WIDTH: readonly (readonly [number, number])[] = [
 const TORSO_DEPTH: readonly (readonly [number, number])[] = [
   [0, 0.7], [0.3, 0.72], [0.72, 0.66], [1, 0.95],
 ];
+
+/** Radius of the shoulder balls (fraction of H): a touch over the upper arm's, for a round deltoid. */
+const DELTOID = 0.031;
 
 const LATHE_SEGMENTS = 20;
 const CAP_STEPS = 6;
@@ -94,6 +97,8 @@ export class Mannequin {
   /** [left, right] */
   readonly feet: readonly [Mesh, Mesh];
   readonly pelvis: Mesh;
+  /** [left, right] deltoid balls on the upper-arm joints */
+  readonly shoulders: readonly [Mesh, Mesh];
   readonly rigid: readonly RigidPiece[];
   readonly materials: readonly [MeshStandardMaterial, MeshStandardMaterial];
 
@@ -129,19 +134,19 @@ export class Mannequin {
       if (kind === null) continue;
       const length = dist3(rest, a, j);
       if (length < 1e-4) continue;
-      let r0: number, r1: number, depth: number;
+      let r0: number, r1: number, d0 = 1, d1 = 1;
       if (kind === 'torso') {
         const f0 = torsoFrac.get(a) ?? 0, f1 = torsoFrac.get(j) ?? 1;
         r0 = H * piecewise(TORSO_WIDTH, f0);
         r1 = H * piecewise(TORSO_WIDTH, f1);
-        depth = 0.5 * (piecewise(TORSO_DEPTH, f0) + piecewise(TORSO_DEPTH, f1));
+        d0 = piecewise(TORSO_DEPTH, f0);
+        d1 = piecewise(TORSO_DEPTH, f1);
       } else {
         [r0, r1] = LIMB_RADII[kind].map((r) => r * H) as [number, number];
-        depth = 1;
       }
-      const geo = this.shared(`limb:${r(length)}:${r(r0)}:${r(r1)}`, () => taperedCapsule(length, r0, r1));
+      const key = `limb:${r(length)}:${r(r0)}:${r(r1)}:${r(d0)}:${r(d1)}`;
+      const geo = this.shared(key, () => taperedCapsule(length, r0, r1, d0, d1));
       const mesh = this.mesh(geo, body, `${kind}:${rig.jointNames[a]}>${rig.jointNames[j]}`);
-      mesh.scale.set(1, 1, depth);
       segs.push({ mesh, from: a, to: j, length, kind });
     }
     this.segments = segs;
@@ -170,6 +175,11 @@ export class Mannequin {
       const { key, make } = footGeometry(rig, rest, j, side, H);
       return add(j, this.shared(key, make), accent, `${side}_foot`);
     };
+    const deltoid = this.shared(`ball:${r(DELTOID * H)}`, () => new SphereGeometry(DELTOID * H, 24, 16));
+    this.shoulders = [
+      add(rig.role('left_upper_arm'), deltoid, body, 'left_shoulder'),
+      add(rig.role('right_upper_arm'), deltoid, body, 'right_shoulder'),
+    ];
     this.hands = [hand('left'), hand('right')];
     this.feet = [foot('left'), foot('right')];
     this.rigid = rigid;
@@ -338,8 +348,10 @@ function offsetOf(rig: Rig, j: number, out: Vector3): Vector3 {
  * common tangent cone, so consecutive pieces meet in a smooth joint ball. Lathe profile:
  * circle 0 from its south pole up to the tangent latitude phi, then circle 1 from phi to its
  * north pole, where sin(phi) = (r0 - r1) / length.
+ * d0, d1: depth (z) / width (x) of the section at the two ends, blended along y and baked in,
+ * so torso pieces meeting at a joint have the same section there (no ridge).
  */
-export function taperedCapsule(length: number, r0: number, r1: number): BufferGeometry {
+export function taperedCapsule(length: number, r0: number, r1: number, d0 = 1, d1 = 1): BufferGeometry {
   const s = Math.max(-0.9, Math.min(0.9, (r0 - r1) / length));
   const phi = Math.asin(s);
   const pts: Vector2[] = [];
@@ -351,7 +363,21 @@ export function taperedCapsule(length: number, r0: number, r1: number): BufferGe
     const t = phi + ((Math.PI / 2 - phi) * i) / CAP_STEPS;
     pts.push(new Vector2(Math.max(r1 * Math.cos(t), 1e-5), length + r1 * Math.sin(t)));
   }
-  return new LatheGeometry(pts, LATHE_SEGMENTS);
+  const g = new LatheGeometry(pts, LATHE_SEGMENTS);
+  if (d0 !== 1 || d1 !== 1) {
+    const p = g.attributes.position, n = g.attributes.normal;
+    for (let i = 0; i < p.count; i++) {
+      const f = Math.min(1, Math.max(0, p.getY(i) / length));
+      const d = d0 + f * (d1 - d0);
+      p.setZ(i, p.getZ(i) * d);
+      // normals take the inverse scale (ignoring d's slow change along y)
+      const nx = n.getX(i), ny = n.getY(i), nz = n.getZ(i) / d;
+      const k = 1 / Math.hypot(nx, ny, nz);
+      n.setXYZ(i, nx * k, ny * k, nz * k);
+    }
+    g.computeBoundingSphere();
+  }
+  return g;
 }
 
 /** Head: an ellipsoid above and a little in front of the head joint (the skull base). */
@@ -394,10 +420,10 @@ function handGeometry(rig: Rig, j: number, H: number): { key: string; make: () =
   if (thumb.lengthSq() < 1e-10) thumb.set(0, 0, 1).addScaledVector(along, -along.z);
   thumb.normalize();
   const palm = new Vector3().crossVectors(along, thumb); // palm normal
-  const len = 0.1 * H, width = 0.048 * H, thick = 0.021 * H;
+  const len = 0.1 * H, width = 0.05 * H, thick = 0.025 * H;
   const key = `hand:${r(H)}:${r(along.x)}:${r(along.y)}:${r(along.z)}:${r(thumb.x)}:${r(thumb.z)}`;
   const make = () => {
-    const g = new RoundedBoxGeometry(thick, len, width, 3, 0.009 * H);
+    const g = new RoundedBoxGeometry(thick, len, width, 3, 0.011 * H);
     g.translate(0, 0.5 * len - 0.012 * H, 0.004 * H);
     // local (x, y, z) = (palm normal, along the fingers, towards the thumb)
     g.applyMatrix4(new Matrix4().makeBasis(palm, along, thumb));
@@ -424,7 +450,7 @@ function footGeometry(
     if (end >= 0) tip.add(offsetOf(rig, end, tmp));
     else tip.z += 0.035 * H;
   }
-  const heel = -0.034 * H, toe = tip.z, width = 0.052 * H;
+  const heel = -0.03 * H, toe = tip.z, width = 0.05 * H;
   const hHeel = Math.max(0.04 * H, -ground + 0.012 * H), hToe = 0.022 * H;
   const xs = 0.25 * tip.x; // feet point straight ahead; a slight splay follows the toe offset
   const key = `foot:${r(H)}:${r(ground)}:${r(toe)}:${r(xs)}`;

@@ -15,7 +15,7 @@ export interface InitRequest {
   type: 'init';
   /** absolute URL of public/models/ (manifest.json and the .onnx files) */
   modelsUrl: string;
-  /** absolute URL of the folder with onnxruntime-web's .wasm/.mjs files */
+  /** folder with onnxruntime-web's .wasm/.mjs files; "" = next to the bundle (the default) */
   ortUrl: string;
   backend: BackendChoice;
   /** wasm threads (1 unless the page is cross-origin isolated) */
@@ -93,7 +93,7 @@ export function checkRequest(r: unknown): string | null {
   if (typeof m.id !== 'number') return 'request has no numeric id';
   switch (m.type) {
     case 'init':
-      return typeof m.modelsUrl === 'string' && typeof m.ortUrl === 'string' ? null : 'init needs modelsUrl and ortUrl';
+      return typeof m.modelsUrl === 'string' && typeof m.ortUrl === 'string' ? null : 'init needs modelsUrl and ortUrl (may be "")';
     case 'addGroup':
       return typeof m.group === 'string' && typeof m.model === 'string' && Number.isInteger(m.count) && (m.count as number) > 0
         ? null : 'addGroup needs group, model and a positive integer count';

@@ -8,7 +8,7 @@
  * Backend: WebGPU when the browser offers an adapter (or when asked), wasm otherwise; a WebGPU
  * failure at load or run falls back to wasm and says so with a notice.
  */
-import * as ort from 'onnxruntime-web/webgpu';
+import * as ort from 'onnxruntime-web';
 import { Autoplay } from '../core/autoplay';
 import { parseManifest, type Catalog, type ModelEntry } from '../core/manifest';
 import { Rollout, type RunStep } from '../core/rollout';
@@ -43,6 +43,8 @@ const stepMs = new Float64Array(240);
 let stepCount = 0;
 let events = 0, hits = 0; // reach events closed (touched, or replaced untouched) and touched
 let busy: Promise<void> = Promise.resolve();
+let inFlight = 0; // frame messages the page has not handed back yet
+const contacts: ContactEvent[] = [];
 
 function fps(): number {
   return catalog?.manifest.models[0]?.fps ?? 60;
@@ -111,7 +113,9 @@ async function releaseSessions(): Promise<void> {
 
 async function doInit(r: InitRequest): Promise<unknown> {
   init = r;
-  ort.env.wasm.wasmPaths = r.ortUrl;
+  // onnxruntime-web finds its .wasm next to its bundle (an asset Vite emits with the app);
+  // ortUrl relocates it (e.g. a widget host that serves the files elsewhere)
+  if (r.ortUrl) ort.env.wasm.wasmPaths = r.ortUrl;
   ort.env.wasm.numThreads = Math.max(1, r.threads);
   ort.env.logLevel = 'error';
   const res = await fetch(new URL('manifest.json', r.modelsUrl).href);
@@ -191,10 +195,9 @@ async function runGroup(g: Group) {
   }
 }
 
-/** One simulation frame for every group, then one Frame message. */
-async function stepFrame(): Promise<void> {
+/** One simulation frame for every group, then a Frame message, unless the page is behind. */
+async function stepFrame(forcePost = false): Promise<void> {
   const t0 = performance.now();
-  const contacts: ContactEvent[] = [];
   for (const g of groups.values()) {
     if (autoplayOn) {
       for (let i = 0; i < g.rollout.batch; i++) g.autoplay[i].tick(frame, (h, p) => setHand(g, i, h, p));
@@ -204,22 +207,19 @@ async function stepFrame(): Promise<void> {
   frame++;
   const dt = performance.now() - t0;
   stepMs[stepCount++ % stepMs.length] = dt;
-  const frames: GroupFrame[] = [];
-  const transfer: Transferable[] = [];
+  detectContacts();
+  // backpressure: at most two frames in flight; a page that renders slower than 60 Hz gets
+  // the latest state (contacts are kept until the next frame that goes out)
+  if (inFlight < 2 || forcePost) postFrame();
+}
+
+function detectContacts() {
   for (const g of groups.values()) {
     const r = g.rollout;
     const radius = catalog!.rigs.get(g.model.rig)!.entry.reach.contact_radius;
-    const lay = frameLayout(r.batch, r.poseWidth, r.experts);
-    let buf = g.pool.pop();
-    if (!buf || buf.length !== lay.size) buf = new Float32Array(lay.size);
-    buf.set(r.pose, lay.pose);
-    buf.set(r.targets, lay.targets);
-    buf.set(r.gating, lay.gating);
     for (let i = 0; i < r.batch; i++) {
       for (let h = 0; h < 2; h++) {
-        const d = r.handDistance(i, h as 0 | 1);
-        buf[lay.dist + 2 * i + h] = d;
-        const k = 2 * i + h, inside = d < radius ? 1 : 0;
+        const k = 2 * i + h, inside = r.handDistance(i, h as 0 | 1) < radius ? 1 : 0;
         if (inside && !g.contact[k]) {
           contacts.push({ group: g.id, index: i, hand: HANDS[h], frame });
           if (g.pending[k] && !g.reached[k]) {
@@ -231,10 +231,28 @@ async function stepFrame(): Promise<void> {
         g.contact[k] = inside;
       }
     }
+  }
+}
+
+function postFrame() {
+  const frames: GroupFrame[] = [];
+  const transfer: Transferable[] = [];
+  for (const g of groups.values()) {
+    const r = g.rollout;
+    const lay = frameLayout(r.batch, r.poseWidth, r.experts);
+    let buf = g.pool.pop();
+    if (!buf || buf.length !== lay.size) buf = new Float32Array(lay.size);
+    buf.set(r.pose, lay.pose);
+    buf.set(r.targets, lay.targets);
+    buf.set(r.gating, lay.gating);
+    for (let i = 0; i < r.batch; i++) {
+      for (let h = 0; h < 2; h++) buf[lay.dist + 2 * i + h] = r.handDistance(i, h as 0 | 1);
+    }
     frames.push({ group: g.id, count: r.batch, poseWidth: r.poseWidth, experts: r.experts, data: buf });
     transfer.push(buf.buffer);
   }
-  post({ type: 'frame', frame, groups: frames, contacts, stats: stats() }, transfer);
+  post({ type: 'frame', frame, groups: frames, contacts: contacts.splice(0), stats: stats() }, transfer);
+  inFlight++;
 }
 
 /** Serialise everything that touches the rollouts (frames, requests) through one chain. */
@@ -302,7 +320,7 @@ async function handle(r: Request): Promise<unknown> {
       restartClock();
       return null;
     case 'step':
-      for (let k = 0; k < r.frames; k++) await stepFrame();
+      for (let k = 0; k < r.frames; k++) await stepFrame(k === r.frames - 1);
       return { frame };
     case 'speed':
       speed = r.speed;
@@ -329,6 +347,7 @@ async function handle(r: Request): Promise<unknown> {
 self.onmessage = (e: MessageEvent) => {
   const msg = e.data;
   if (msg?.type === 'recycle') {
+    inFlight = Math.max(0, inFlight - 1);
     for (const b of msg.buffers as Float32Array[]) {
       for (const g of groups.values()) {
         if (g.pool.length < 3 && b.length === frameLayout(g.rollout.batch, g.rollout.poseWidth, g.rollout.experts).size) {

@@ -1,0 +1,414 @@
+/**
+ * OneRigView: characters on a stage, driven by the simulation worker. It is the public API of
+ * the demo page (window.oneRig) and of the <one-rig-reach> widget, and the only place that
+ * ties the runtime (worker protocol) to the render layer (web/render).
+ *
+ * Characters with the same model form one worker group (one batched run per frame). Targets
+ * and positions in this API are world metres; the worker works in each character's root
+ * space, and `placement` converts (a character stands at its placement, facing +Z turned by yaw).
+ */
+import { Raycaster, Vector2, Vector3, Group as ThreeGroup } from 'three';
+import type { Catalog, Manifest, ModelEntry, RigEntry } from '../core/manifest';
+import { parseManifest } from '../core/manifest';
+import { PoseToBones } from '../core/pose';
+import type { Rig } from '../rig';
+import { Mannequin } from '../render/mannequin';
+import { nearestCharacter, pickTarget } from '../render/picking';
+import { createStage, placements, type Stage } from '../render/scene';
+import { TargetGizmos } from '../render/targets';
+import { SimClient } from '../runtime/client';
+import { frameLayout, HANDS, type BackendChoice, type FrameMessage, type HandName, type Stats } from '../runtime/protocol';
+
+export type Vec3 = [number, number, number];
+
+export interface Character {
+  id: string;
+  rig: string;
+  model: string;
+}
+
+interface Slot {
+  id: string;
+  model: ModelEntry;
+  rig: Rig;
+  entry: RigEntry;
+  group: string;
+  index: number;
+  yaw: number;
+  root: ThreeGroup;
+  mannequin: Mannequin;
+  gizmos: TargetGizmos;
+  bones: PoseToBones;
+  pos: Float32Array; // [J*3] rendered joint positions, root space
+  rot: Float32Array; // [J*9]
+  pose: Float32Array; // [12J] the model's last pose, root space
+  targets: Float32Array; // [36]
+  gating: Float32Array; // [E]
+  dist: Float32Array; // [2] hand to target (m)
+  dirty: boolean;
+}
+
+export interface ViewOptions {
+  modelsUrl: string;
+  ortUrl: string;
+  backend?: BackendChoice;
+  threads?: number;
+  /** shared simulation (several views on one page use one worker) */
+  client?: SimClient;
+  catalog?: Catalog;
+  interactive?: boolean;
+  spacing?: number;
+  preserveDrawingBuffer?: boolean;
+}
+
+type Events = {
+  contact: { id: string; hand: HandName; frame: number };
+  frame: { frame: number; stats: Stats };
+  notice: { message: string };
+  error: { message: string };
+  progress: { what: string; loaded: number; total: number };
+  render: { time: number };
+};
+
+let viewCounter = 0;
+
+/** One worker per page unless told otherwise. */
+let sharedClient: SimClient | null = null;
+let sharedInit: Promise<{ backend: string; manifest: Manifest }> | null = null;
+
+export function workerClient(): SimClient {
+  if (!sharedClient) {
+    sharedClient = new SimClient(new Worker(new URL('../runtime/worker.ts', import.meta.url), { type: 'module' }));
+  }
+  return sharedClient;
+}
+
+const _ndc = new Vector2();
+const _ray = new Raycaster();
+const _v = new Vector3();
+
+export class OneRigView {
+  readonly stage: Stage;
+  readonly client: SimClient;
+  readonly ready: Promise<void>;
+  catalog: Catalog | null = null;
+  hand: HandName | 'auto' = 'auto';
+  trails = false;
+  private slots: Slot[] = [];
+  private readonly prefix = `v${++viewCounter}`;
+  private generation = 0;
+  private readonly listeners = new Map<keyof Events, Set<(e: never) => void>>();
+  private readonly offs: (() => void)[] = [];
+  private disposed = false;
+  private frameWaiters: { frame: number; resolve: () => void }[] = [];
+  private lastFrame = 0;
+  private lastStats: Stats | null = null;
+
+  constructor(readonly container: HTMLElement, readonly options: ViewOptions) {
+    this.client = options.client ?? workerClient();
+    this.stage = createStage(container, { preserveDrawingBuffer: options.preserveDrawingBuffer });
+    this.offs.push(this.client.on('frame', (m) => this.onFrame(m)));
+    this.offs.push(this.client.on('notice', (m) => this.emit('notice', { message: m.message })));
+    this.offs.push(this.client.on('error', (m) => this.emit('error', { message: m.message })));
+    this.offs.push(this.client.on('progress', (m) => this.emit('progress', m)));
+    // drawing happens once per rendered frame, however many simulation frames arrived
+    this.offs.push(this.stage.onFrame((_dt, time) => {
+      for (const s of this.slots) {
+        if (s.dirty) this.draw(s);
+        s.dirty = false;
+        s.gizmos.update(time);
+      }
+      this.emit('render', { time });
+    }));
+    if (options.interactive !== false) this.bindPointer();
+    this.ready = this.init();
+    this.stage.start();
+  }
+
+  private async init(): Promise<void> {
+    if (!sharedInit || this.options.client) {
+      const threads = this.options.threads ?? (globalThis.crossOriginIsolated ? Math.min(4, navigator.hardwareConcurrency || 1) : 1);
+      sharedInit = this.client.request({
+        type: 'init', modelsUrl: this.options.modelsUrl, ortUrl: this.options.ortUrl,
+        backend: this.options.backend ?? 'auto', threads,
+      });
+    }
+    const { manifest } = await sharedInit;
+    this.catalog = this.options.catalog ?? parseManifest(manifest);
+  }
+
+  // ---- events ---------------------------------------------------------------------------
+  on<K extends keyof Events>(type: K, fn: (e: Events[K]) => void): () => void {
+    let set = this.listeners.get(type);
+    if (!set) this.listeners.set(type, (set = new Set()));
+    set.add(fn as (e: never) => void);
+    return () => set!.delete(fn as (e: never) => void);
+  }
+
+  private emit<K extends keyof Events>(type: K, e: Events[K]): void {
+    for (const fn of this.listeners.get(type) ?? []) (fn as (x: Events[K]) => void)(e);
+  }
+
+  // ---- characters -----------------------------------------------------------------------
+  /** Replace the characters: one per model id, side by side. */
+  async setModels(modelIds: string[]): Promise<Character[]> {
+    await this.ready;
+    const cat = this.catalog!;
+    for (const id of modelIds) if (!cat.models.has(id)) throw new Error(`unknown model ${id}`);
+    await this.clear();
+    const gen = ++this.generation;
+    const xs = placements(modelIds.length, this.options.spacing ?? 1.6);
+    const byModel = new Map<string, number>();
+    const slots: Slot[] = modelIds.map((mid, i) => {
+      const model = cat.models.get(mid)!;
+      const { rig, entry } = cat.rigs.get(model.rig)!;
+      const index = byModel.get(mid) ?? 0;
+      byModel.set(mid, index + 1);
+      const root = new ThreeGroup();
+      root.position.set(xs[i], 0, 0);
+      const mannequin = new Mannequin(rig);
+      const gizmos = new TargetGizmos({ radius: 0.035 });
+      gizmos.setTrailVisible(this.trails);
+      root.add(mannequin.group, gizmos.group);
+      this.stage.scene.add(root);
+      const j = rig.numJoints;
+      return {
+        id: `c${i}`, model, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, root, mannequin, gizmos,
+        bones: new PoseToBones(rig), pos: new Float32Array(3 * j), rot: new Float32Array(9 * j),
+        pose: Float32Array.from(entry.start.pose), targets: Float32Array.from(entry.home.targets),
+        gating: new Float32Array(Math.max(1, model.experts)), dist: new Float32Array(2), dirty: true,
+      };
+    });
+    this.slots = slots;
+    for (const [mid, count] of byModel) {
+      await this.client.request({ type: 'addGroup', group: `${this.prefix}-${gen}-${mid}`, model: mid, count });
+    }
+    this.stage.frame(slots.map((s) => s.root), 1.15);
+    return this.characters();
+  }
+
+  private async clear(): Promise<void> {
+    const groups = new Set(this.slots.map((s) => s.group));
+    for (const s of this.slots) {
+      this.stage.scene.remove(s.root);
+      s.mannequin.dispose();
+      s.gizmos.dispose();
+    }
+    this.slots = [];
+    for (const g of groups) await this.client.request({ type: 'removeGroup', group: g });
+  }
+
+  characters(): Character[] {
+    return this.slots.map((s) => ({ id: s.id, rig: s.model.rig, model: s.model.id }));
+  }
+
+  private slot(id: string): Slot {
+    const s = this.slots.find((x) => x.id === id);
+    if (!s) throw new Error(`unknown character ${JSON.stringify(id)}; characters are ${this.slots.map((x) => x.id).join(', ')}`);
+    return s;
+  }
+
+  slotInfo(id: string) {
+    const s = this.slot(id);
+    return { model: s.model, entry: s.entry, gating: s.gating, dist: s.dist };
+  }
+
+  // ---- world <-> root space ---------------------------------------------------------------
+  private toRoot(s: Slot, p: ArrayLike<number>): Vec3 {
+    const dx = p[0] - s.root.position.x, dz = p[2] - s.root.position.z;
+    const c = Math.cos(s.yaw), si = Math.sin(s.yaw);
+    return [c * dx - si * dz, p[1] - s.root.position.y, si * dx + c * dz];
+  }
+
+  private toWorld(s: Slot, p: ArrayLike<number>, o = 0): Vec3 {
+    const c = Math.cos(s.yaw), si = Math.sin(s.yaw);
+    return [c * p[o] + si * p[o + 2] + s.root.position.x, p[o + 1] + s.root.position.y, -si * p[o] + c * p[o + 2] + s.root.position.z];
+  }
+
+  // ---- the public API -----------------------------------------------------------------------
+  async setTarget(id: string, hand: HandName, p: Vec3 | null): Promise<void> {
+    const s = this.slot(id);
+    if (hand !== 'left' && hand !== 'right') throw new Error(`hand must be "left" or "right", not ${JSON.stringify(hand)}`);
+    if (p && !(p.length === 3 && p.every(Number.isFinite))) throw new Error('target must be [x, y, z] in metres');
+    const root = p ? this.toRoot(s, p) : null;
+    await this.client.request({ type: 'setTarget', group: s.group, index: s.index, hand, position: root });
+    if (root) s.gizmos.setTarget(hand === 'left' ? 0 : 1, root);
+  }
+
+  /** World positions of the hands as the model predicts them: [[x, y, z] left, right]. */
+  handPositions(id: string): [Vec3, Vec3] {
+    const s = this.slot(id);
+    const k = s.entry.key;
+    return [this.toWorld(s, s.pose, 3 * k[0]), this.toWorld(s, s.pose, 3 * k[1])];
+  }
+
+  /** Where the character stands (its root on the ground), world. */
+  rootPosition(id: string): Vec3 {
+    const p = this.slot(id).root.position;
+    return [p.x, p.y, p.z];
+  }
+
+  targets(id: string): [Vec3, Vec3] {
+    const s = this.slot(id);
+    return [this.toWorld(s, s.targets, 0), this.toWorld(s, s.targets, 3)];
+  }
+
+  /** The drawn pose: joint names, world positions, and root-space rotations (row-major 3x3). */
+  pose(id: string) {
+    const s = this.slot(id);
+    const j = s.rig.numJoints;
+    return {
+      joints: s.rig.jointNames.slice(),
+      positions: Array.from({ length: j }, (_, i) => this.toWorld(s, s.pos, 3 * i)),
+      rotations: Array.from({ length: j }, (_, i) => Array.from(s.rot.subarray(9 * i, 9 * i + 9))),
+    };
+  }
+
+  async stats(): Promise<Stats> {
+    return this.client.request<Stats>({ type: 'stats' });
+  }
+
+  get latestStats(): Stats | null {
+    return this.lastStats;
+  }
+
+  pause(): Promise<void> {
+    return this.client.request({ type: 'play', playing: false });
+  }
+
+  resume(): Promise<void> {
+    return this.client.request({ type: 'play', playing: true });
+  }
+
+  /** Advance the (paused) simulation exactly n frames; resolves once they are drawn. */
+  async step(n = 1): Promise<number> {
+    const { frame } = await this.client.request<{ frame: number }>({ type: 'step', frames: n });
+    if (this.lastFrame < frame) await new Promise<void>((resolve) => this.frameWaiters.push({ frame, resolve }));
+    return frame;
+  }
+
+  reset(): Promise<void> {
+    for (const s of this.slots) s.gizmos.clearTrail();
+    return this.client.request({ type: 'reset' });
+  }
+
+  autoplay(on: boolean, seed?: number): Promise<void> {
+    return this.client.request({ type: 'autoplay', on, seed });
+  }
+
+  speed(v: number): Promise<void> {
+    return this.client.request({ type: 'speed', speed: v });
+  }
+
+  backend(b: BackendChoice): Promise<{ backend: string }> {
+    return this.client.request({ type: 'backend', backend: b });
+  }
+
+  setTrails(on: boolean): void {
+    this.trails = on;
+    for (const s of this.slots) {
+      s.gizmos.setTrailVisible(on);
+      if (!on) s.gizmos.clearTrail();
+    }
+  }
+
+  async dispose(): Promise<void> {
+    if (this.disposed) return;
+    this.disposed = true;
+    for (const off of this.offs) off();
+    await this.clear().catch(() => undefined);
+    this.stage.dispose();
+  }
+
+  // ---- frames from the worker --------------------------------------------------------------
+  private onFrame(m: FrameMessage): void {
+    for (const g of m.groups) {
+      const lay = frameLayout(g.count, g.poseWidth, g.experts);
+      for (const s of this.slots) {
+        if (s.group !== g.group) continue;
+        const i = s.index;
+        s.pose.set(g.data.subarray(lay.pose + i * g.poseWidth, lay.pose + (i + 1) * g.poseWidth));
+        s.targets.set(g.data.subarray(lay.targets + 36 * i, lay.targets + 36 * (i + 1)));
+        s.gating.set(g.data.subarray(lay.gating + g.experts * i, lay.gating + g.experts * (i + 1)));
+        s.dist.set(g.data.subarray(lay.dist + 2 * i, lay.dist + 2 * i + 2));
+        s.dirty = true;
+        if (this.trails) this.pushTrails(s);
+      }
+    }
+    for (const c of m.contacts) {
+      const s = this.slots.find((x) => x.group === c.group && x.index === c.index);
+      if (s) this.emit('contact', { id: s.id, hand: c.hand, frame: c.frame });
+    }
+    this.lastFrame = m.frame;
+    this.lastStats = m.stats;
+    this.emit('frame', { frame: m.frame, stats: m.stats });
+    this.frameWaiters = this.frameWaiters.filter((w) => {
+      if (w.frame <= m.frame) w.resolve();
+      return w.frame > m.frame;
+    });
+  }
+
+  private draw(s: Slot): void {
+    s.bones.run(s.pose, 0, s.pos, s.rot);
+    s.mannequin.update(s.pos, s.rot);
+    const radius = s.entry.reach.contact_radius;
+    for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) {
+      s.gizmos.setTarget(h, s.targets.subarray(3 * h, 3 * h + 3));
+      s.gizmos.setContact(h, s.dist[h] < radius);
+    }
+  }
+
+  /** Trails follow every simulation frame (the model's hand positions), not every render. */
+  private pushTrails(s: Slot): void {
+    const k = s.entry.key;
+    for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) s.gizmos.pushTrail(h, s.pose.subarray(3 * k[h], 3 * k[h] + 3));
+  }
+
+  // ---- click / tap to place a target ----------------------------------------------------------
+  private bindPointer(): void {
+    const el = this.stage.renderer.domElement;
+    let down: { x: number; y: number; t: number } | null = null;
+    const onDown = (e: PointerEvent) => {
+      down = { x: e.clientX, y: e.clientY, t: performance.now() };
+    };
+    const onUp = (e: PointerEvent) => {
+      if (!down) return;
+      const moved = Math.hypot(e.clientX - down.x, e.clientY - down.y);
+      down = null;
+      if (moved > 6) return; // a drag orbits the camera
+      void this.placeAt(e.clientX, e.clientY).catch((err) => this.emit('error', { message: String(err.message ?? err) }));
+    };
+    el.addEventListener('pointerdown', onDown);
+    el.addEventListener('pointerup', onUp);
+    this.offs.push(() => {
+      el.removeEventListener('pointerdown', onDown);
+      el.removeEventListener('pointerup', onUp);
+    });
+  }
+
+  /** Place a target where a click at client (x, y) points; returns what was set, or null. */
+  async placeAt(clientX: number, clientY: number): Promise<{ id: string; hand: HandName; position: Vec3 } | null> {
+    if (!this.slots.length) return null;
+    const rect = this.stage.renderer.domElement.getBoundingClientRect();
+    _ndc.set(((clientX - rect.left) / rect.width) * 2 - 1, -((clientY - rect.top) / rect.height) * 2 + 1);
+    _ray.setFromCamera(_ndc, this.stage.camera);
+    const places = this.slots.map((s) => ({ position: s.root.position, yaw: s.yaw }));
+    const i = nearestCharacter(_ray.ray.origin, _ray.ray.direction, places);
+    if (i < 0) return null;
+    const s = this.slots[i];
+    const pick = pickTarget(_ray.ray.origin, _ray.ray.direction, places[i], s.entry.reach, this.hand);
+    if (!pick) return null;
+    const world = this.toWorld(s, pick.point);
+    await this.setTarget(s.id, pick.hand, world);
+    return { id: s.id, hand: pick.hand, position: world };
+  }
+
+  /** Client (x, y) of a world point: for tests and tutorials. */
+  screenOf(p: Vec3): [number, number] {
+    _v.set(p[0], p[1], p[2]).project(this.stage.camera);
+    const rect = this.stage.renderer.domElement.getBoundingClientRect();
+    return [rect.left + ((_v.x + 1) / 2) * rect.width, rect.top + ((1 - _v.y) / 2) * rect.height];
+  }
+}
+
+export { HANDS };

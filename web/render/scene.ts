@@ -1,0 +1,321 @@
+/**
+ * The stage: renderer, camera, orbit controls, a soft studio backdrop, a shadowed ground with
+ * a faint grid, and the render loop. Knows nothing about rigs or models.
+ *
+ * Characters stand on the ground (y = 0) in a row along X, `placements(n, spacing)` apart;
+ * the shadow camera covers up to 5 characters 1.6 m apart (x in [-3.2, 3.2]) with reach room.
+ */
+import {
+  ACESFilmicToneMapping, BackSide, Box3, Color, DirectionalLight, Fog, HemisphereLight, Matrix4,
+  Mesh, MeshStandardMaterial, type Object3D, PCFShadowMap, PerspectiveCamera, PlaneGeometry,
+  Scene, ShaderMaterial, SphereGeometry, SRGBColorSpace, Vector3, WebGLRenderer,
+} from 'three';
+import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
+
+export type FrameCallback = (dt: number, time: number) => void;
+
+export interface Stage {
+  readonly renderer: WebGLRenderer;
+  readonly scene: Scene;
+  readonly camera: PerspectiveCamera;
+  readonly controls: OrbitControls;
+  /** the ground plane (y = 0), receiving shadows; its material draws the grid */
+  readonly ground: Mesh;
+  /** grid line strength, 0 (off) .. 1; default 0.22 */
+  gridOpacity: number;
+  readonly hemi: HemisphereLight;
+  readonly sun: DirectionalLight;
+  readonly fill: DirectionalLight;
+  /**
+   * Aim the camera at objects (their world bounding box) or a box, keeping the current
+   * viewing direction, at the distance where the box's corners fit the view, widened by
+   * `margin` (default 1.15).
+   */
+  frame(targets: readonly Object3D[] | Box3, margin?: number): void;
+  /** Register a per-frame callback (dt and time in seconds); returns its remover. */
+  onFrame(cb: FrameCallback): () => void;
+  start(): void;
+  stop(): void;
+  /** Render one frame now (callbacks not run). */
+  render(): void;
+  /** Match the canvas to the container (also called by the ResizeObserver). */
+  resize(): void;
+  dispose(): void;
+}
+
+export interface StageOptions {
+  /** sky colour at the zenith */
+  top?: string;
+  /** backdrop, fog and ground colour at the horizon */
+  horizon?: string;
+  ground?: string;
+  pixelRatio?: number;
+  /** keep the drawing buffer for screenshots (default false) */
+  preserveDrawingBuffer?: boolean;
+}
+
+/** x offsets of n characters `spacing` apart, centred on 0 (e.g. 3, 1.6 -> [-1.6, 0, 1.6]). */
+export function placements(n: number, spacing = 1.6): number[] {
+  return Array.from({ length: n }, (_, i) => (i - (n - 1) / 2) * spacing);
+}
+
+const SKY_VERTEX = /* glsl */ `
+  varying vec3 vDir;
+  void main() {
+    vDir = normalize((modelMatrix * vec4(position, 0.0)).xyz);
+    vec4 p = projectionMatrix * viewMatrix * vec4((modelMatrix * vec4(position, 1.0)).xyz, 1.0);
+    gl_Position = p.xyww; // on the far plane
+  }`;
+const SKY_FRAGMENT = /* glsl */ `
+  uniform vec3 top;
+  uniform vec3 horizon;
+  varying vec3 vDir;
+  void main() {
+    float h = smoothstep(-0.02, 0.55, vDir.y);
+    gl_FragColor = vec4(mix(horizon, top, h), 1.0);
+    #include <colorspace_fragment>
+  }`;
+
+/** Grid lines in the ground's own shading, so they take its light, shadow and fog. */
+export interface GridUniforms {
+  gridColor: { value: Color };
+  gridOpacity: { value: number };
+  /** minor cell size (m); every 5th line is a major line */
+  gridCell: { value: number };
+  /** lines fade out between these distances (m) from the origin */
+  gridFade: { value: [number, number] };
+}
+
+/**
+ * Ground material: MeshStandardMaterial plus an anti-aliased grid (line width from fwidth, so
+ * lines stay ~1 px at any distance and fade where cells shrink below a few pixels, which is
+ * where a GridHelper shimmers into moire bands).
+ */
+function groundMaterial(color: Color, uniforms: GridUniforms): MeshStandardMaterial {
+  const mat = new MeshStandardMaterial({ color, roughness: 1, metalness: 0 });
+  mat.onBeforeCompile = (shader) => {
+    Object.assign(shader.uniforms, uniforms);
+    shader.vertexShader = shader.vertexShader
+      .replace('#include <common>', '#include <common>\nvarying vec3 vGridPos;')
+      .replace('#include <begin_vertex>', '#include <begin_vertex>\nvGridPos = (modelMatrix * vec4(transformed, 1.0)).xyz;');
+    shader.fragmentShader = shader.fragmentShader
+      .replace('#include <common>', `#include <common>
+        varying vec3 vGridPos;
+        uniform vec3 gridColor;
+        uniform float gridOpacity;
+        uniform float gridCell;
+        uniform vec2 gridFade;
+        float gridLines(vec2 p, float cell) {
+          vec2 g = p / cell;
+          vec2 w = fwidth(g);
+          vec2 d = abs(fract(g - 0.5) - 0.5) / max(w, 1e-4);
+          float line = 1.0 - min(min(d.x, d.y), 1.0);
+          return line * (1.0 - smoothstep(0.15, 0.45, max(w.x, w.y))); // too dense: fade
+        }`)
+      .replace('#include <color_fragment>', `#include <color_fragment>
+        float gridA = max(0.55 * gridLines(vGridPos.xz, gridCell), gridLines(vGridPos.xz, 5.0 * gridCell));
+        gridA *= gridOpacity * (1.0 - smoothstep(gridFade.x, gridFade.y, length(vGridPos.xz)));
+        diffuseColor.rgb = mix(diffuseColor.rgb, gridColor, gridA);`);
+  };
+  return mat;
+}
+
+const _box = new Box3();
+const _centre = new Vector3();
+const _dir = new Vector3();
+const _corner = new Vector3();
+const _view = new Matrix4();
+
+export function createStage(container: HTMLElement, options: StageOptions = {}): Stage {
+  const top = new Color(options.top ?? '#c9d3df');
+  const horizon = new Color(options.horizon ?? '#eceae5');
+  const groundColour = new Color(options.ground ?? '#e4e2dc');
+
+  const renderer = new WebGLRenderer({
+    antialias: true, preserveDrawingBuffer: options.preserveDrawingBuffer ?? false,
+  });
+  renderer.setPixelRatio(options.pixelRatio ?? Math.min(window.devicePixelRatio, 2));
+  renderer.outputColorSpace = SRGBColorSpace;
+  renderer.toneMapping = ACESFilmicToneMapping;
+  renderer.toneMappingExposure = 1.0;
+  renderer.shadowMap.enabled = true;
+  renderer.shadowMap.type = PCFShadowMap; // soft via shadow.radius (PCFSoft is gone in r18x)
+  renderer.domElement.style.display = 'block';
+  container.appendChild(renderer.domElement);
+
+  const scene = new Scene();
+  scene.background = horizon;
+  scene.fog = new Fog(horizon, 9, 34);
+
+  // backdrop: a gradient dome drawn at the far plane, horizon colour = fog colour (no seam)
+  const skyGeo = new SphereGeometry(1, 32, 16);
+  const skyMat = new ShaderMaterial({
+    uniforms: { top: { value: top }, horizon: { value: horizon } },
+    vertexShader: SKY_VERTEX, fragmentShader: SKY_FRAGMENT,
+    side: BackSide, depthWrite: false, depthTest: false, fog: false,
+    // not tone-mapped: three applies fog after tone mapping, so the fogged far ground shows
+    // the horizon colour exactly as given, and so does the dome's horizon
+    toneMapped: false,
+  });
+  const sky = new Mesh(skyGeo, skyMat);
+  sky.name = 'sky';
+  sky.renderOrder = -1;
+  sky.frustumCulled = false;
+  scene.add(sky);
+
+  const camera = new PerspectiveCamera(35, 1, 0.05, 200);
+  camera.position.set(0, 1.7, 7.5);
+
+  const controls = new OrbitControls(camera, renderer.domElement);
+  controls.target.set(0, 1, 0);
+  controls.enableDamping = true;
+  controls.dampingFactor = 0.08;
+  controls.maxPolarAngle = Math.PI * 0.495; // stay above the ground
+  controls.minDistance = 0.5;
+  controls.maxDistance = 40;
+  controls.update();
+
+  const groundGeo = new PlaneGeometry(120, 120);
+  groundGeo.rotateX(-Math.PI / 2);
+  const gridUniforms: GridUniforms = {
+    gridColor: { value: new Color('#8d929b') },
+    gridOpacity: { value: 0.22 },
+    gridCell: { value: 0.5 },
+    gridFade: { value: [6, 16] },
+  };
+  const groundMat = groundMaterial(groundColour, gridUniforms);
+  const ground = new Mesh(groundGeo, groundMat);
+  ground.name = 'ground';
+  ground.receiveShadow = true;
+  scene.add(ground);
+
+  const hemi = new HemisphereLight('#f4f6fb', '#a9a397', 1.7);
+  scene.add(hemi);
+
+  const sun = new DirectionalLight('#fff6ea', 2.6);
+  sun.position.set(2, 8, 4);
+  sun.target.position.set(0, 0.8, 0);
+  sun.castShadow = true;
+  sun.shadow.mapSize.set(2048, 2048);
+  sun.shadow.radius = 6;
+  sun.shadow.intensity = 0.85;
+  sun.shadow.bias = -0.0004;
+  sun.shadow.normalBias = 0.02;
+  const sc = sun.shadow.camera; // light-space box around x in [-4.2, 4.2], y in [0, 2.2]
+  sc.left = -5.2;
+  sc.right = 5.2;
+  sc.top = 3.6;
+  sc.bottom = -3.2;
+  sc.near = 1;
+  sc.far = 20;
+  sc.updateProjectionMatrix();
+  scene.add(sun, sun.target);
+
+  // a cool, shadowless fill from the back-left lifts the shaded side and outlines limbs
+  const fill = new DirectionalLight('#dfe8ff', 0.7);
+  fill.position.set(-4, 3, -3);
+  scene.add(fill);
+
+  const callbacks: FrameCallback[] = [];
+  let last = -1;
+
+  function render(): void {
+    sky.position.copy(camera.position);
+    renderer.render(scene, camera);
+  }
+
+  function loop(ms: number): void {
+    const t = ms / 1000;
+    const dt = last < 0 ? 0 : Math.min(0.1, t - last);
+    last = t;
+    for (let i = 0; i < callbacks.length; i++) callbacks[i](dt, t);
+    controls.update(dt);
+    render();
+  }
+
+  function resize(): void {
+    const w = Math.max(1, container.clientWidth), h = Math.max(1, container.clientHeight);
+    renderer.setSize(w, h);
+    camera.aspect = w / h;
+    camera.updateProjectionMatrix();
+  }
+  const observer = new ResizeObserver(resize);
+  observer.observe(container);
+  resize();
+
+  function frame(targets: readonly Object3D[] | Box3, margin = 1.15): void {
+    if (targets instanceof Box3) {
+      _box.copy(targets);
+    } else {
+      _box.makeEmpty();
+      for (const o of targets) {
+        o.updateWorldMatrix(true, true);
+        _box.expandByObject(o, true);
+      }
+    }
+    if (_box.isEmpty()) return;
+    _box.getCenter(_centre);
+    _dir.subVectors(camera.position, controls.target);
+    if (_dir.lengthSq() < 1e-8) _dir.set(0, 0.25, 1);
+    _dir.normalize();
+    // exact fit for a camera on the ray centre + d * dir looking at the centre: a corner at
+    // view-space (x, y, z) (z towards the camera) needs d >= z + |x| / tan(hfov/2), same for y
+    _view.lookAt(_dir, _corner.set(0, 0, 0), camera.up).invert(); // world -> view rotation
+    const tanV = Math.tan((camera.fov * Math.PI) / 360);
+    const tanH = tanV * camera.aspect;
+    let dist = 0;
+    for (let i = 0; i < 8; i++) {
+      _corner.set(
+        i & 1 ? _box.max.x : _box.min.x, i & 2 ? _box.max.y : _box.min.y, i & 4 ? _box.max.z : _box.min.z,
+      ).sub(_centre).applyMatrix4(_view);
+      dist = Math.max(dist, _corner.z + (Math.abs(_corner.x) * margin) / tanH,
+        _corner.z + (Math.abs(_corner.y) * margin) / tanV);
+    }
+    controls.target.copy(_centre);
+    camera.position.copy(_centre).addScaledVector(_dir, dist);
+    camera.near = Math.max(0.01, dist / 100);
+    camera.far = Math.max(200, dist * 10);
+    camera.updateProjectionMatrix();
+    controls.update();
+  }
+
+  return {
+    renderer, scene, camera, controls, ground, hemi, sun, fill,
+    get gridOpacity() {
+      return gridUniforms.gridOpacity.value;
+    },
+    set gridOpacity(v: number) {
+      gridUniforms.gridOpacity.value = v;
+    },
+    frame,
+    onFrame(cb) {
+      callbacks.push(cb);
+      return () => {
+        const i = callbacks.indexOf(cb);
+        if (i >= 0) callbacks.splice(i, 1);
+      };
+    },
+    start() {
+      last = -1;
+      renderer.setAnimationLoop(loop);
+    },
+    stop() {
+      renderer.setAnimationLoop(null);
+    },
+    render,
+    resize,
+    dispose() {
+      renderer.setAnimationLoop(null);
+      observer.disconnect();
+      controls.dispose();
+      callbacks.length = 0;
+      skyGeo.dispose();
+      skyMat.dispose();
+      groundGeo.dispose();
+      groundMat.dispose();
+      sun.shadow.dispose();
+      renderer.dispose();
+      renderer.domElement.remove();
+    },
+  };
+}
