@@ -39,7 +39,11 @@ const view = new OneRigView(stageEl, {
   ...(params.get('threads') ? { threads: Number(params.get('threads')) } : {}),
 });
 view.on('error', (e) => toast(e.message, 'error'));
-view.on('notice', (e) => toast(e.message));
+const notices: string[] = [];
+view.on('notice', (e) => {
+  notices.push(e.message);
+  toast(e.message);
+});
 view.on('progress', (p) => {
   loading.textContent = `Loading ${p.what}… ${p.total ? Math.round((100 * p.loaded) / p.total) : Math.round(p.loaded / 1e3)}${p.total ? ' %' : ' kB'}`;
 });
@@ -292,6 +296,8 @@ const api = {
   reset: () => view.reset(),
   autoplay: (on: boolean, seed?: number) => view.autoplay(on, seed),
   placeAt: (x: number, y: number) => view.placeAt(x, y),
+  /** every notice shown so far (e.g. a WebGPU fallback) */
+  notices: () => notices.slice(),
   screenOf: (p: Vec3) => view.screenOf(p),
   view,
 };

@@ -171,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--runs", default="runs")
     s.add_argument("--seed", type=int, default=2021)
     s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--clusters", nargs="+", choices=["rbf", "vae", "dec"],
+                   help="clustering layers to train and compare for FC-CAT (default: all three)")
     s.set_defaults(func=cmd_train_set)
 
     s = sub.add_parser("eval", help="closed-loop evaluation of a run (or of the ground truth) to a metrics JSON")

@@ -232,7 +232,10 @@ export class OneRigView {
     if (p && !(p.length === 3 && p.every(Number.isFinite))) throw new Error('target must be [x, y, z] in metres');
     const root = p ? this.toRoot(s, p) : null;
     await this.client.request({ type: 'setTarget', group: s.group, index: s.index, hand, position: root });
-    if (root) s.gizmos.setTarget(hand === 'left' ? 0 : 1, root);
+    // reflect it now (the worker's next frame brings the orientation too)
+    const h = hand === 'left' ? 0 : 1;
+    s.targets.set(root ?? s.entry.home.targets.slice(3 * h, 3 * h + 3), 3 * h);
+    s.gizmos.setTarget(h, s.targets.subarray(3 * h, 3 * h + 3));
   }
 
   /** World positions of the hands as the model predicts them: [[x, y, z] left, right]. */

@@ -37,17 +37,17 @@ def stage0(base: TrainConfig) -> list[TrainConfig]:
     return [_ae(base, "R1"), _ae(base, "R1", "fs-moe")]
 
 
-def stage1(base: TrainConfig) -> list[TrainConfig]:
-    models = ["fe-moe", "fs-moe", "fe-lstm"] + [f"fc-cat-{c}-moe" for c in CLUSTER_CHOICES]
+def stage1(base: TrainConfig, clusters=CLUSTER_CHOICES) -> list[TrainConfig]:
+    models = ["fe-moe", "fs-moe", "fe-lstm"] + [f"fc-cat-{c}-moe" for c in clusters]
     e1 = [dataclasses.replace(base, model=m, rig="R1", experiment="E1",
                               ae_from=_folder(_ae(base, "R1", "fs-moe" if m == "fs-moe" else "fe-moe")))
           for m in models]
     return e1 + [_ae(base, rig) for rig in TARGET_RIGS]
 
 
-def best_cluster(base: TrainConfig) -> str:
+def best_cluster(base: TrainConfig, clusters=CLUSTER_CHOICES) -> str:
     scores = {}
-    for c in CLUSTER_CHOICES:
+    for c in clusters:
         cfg = dataclasses.replace(base, model=f"fc-cat-{c}-moe", rig="R1", experiment="E1").resolved()
         m = json.loads((Path(base.runs) / cfg.run_name() / "metrics.json").read_text())
         scores[c] = m["final"]["val_recon"]
@@ -88,13 +88,15 @@ def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
 def train_set_cli(args) -> int:
     base = TrainConfig(profile=args.profile, data=args.data, runs=args.runs, seed=args.seed)
     run_stage(stage0(base), args.workers)
-    run_stage(stage1(base), args.workers)
-    cluster = best_cluster(base)
+    clusters = tuple(args.clusters or CLUSTER_CHOICES)
+    run_stage(stage1(base, clusters), args.workers)
+    cluster = best_cluster(base, clusters)
     print(f"clustering layer for fc-cat: {cluster} (lowest validation reconstruction on R1)", file=sys.stderr)
     run_stage(stage2(base, cluster), args.workers)
     (Path(args.runs) / "demo-set.json").write_text(json.dumps({"profile": args.profile, "fc_cat_cluster": cluster,
                                                                "runs": [c.resolved().run_name() for c in
-                                                                        stage1(base) + stage2(base, cluster)
-                                                                        if c.experiment != "E0"]},
+                                                                        stage1(base, clusters) + stage2(base, cluster)
+                                                                        if c.experiment != "E0"],
+                                                               "clusters_compared": list(clusters)},
                                                               indent=1) + "\n")
     return 0

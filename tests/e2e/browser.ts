@@ -1,0 +1,61 @@
+/**
+ * Shared setup of the browser tests: the built app (dist/) served by `vite preview` on
+ * 127.0.0.1 and Debian's Chromium driven by playwright-core (no downloaded browsers).
+ */
+import { execFileSync } from 'node:child_process';
+import { mkdirSync } from 'node:fs';
+import { join } from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { chromium, type Browser, type Page } from 'playwright-core';
+import { preview, type PreviewServer } from 'vite';
+
+export const ROOT = fileURLToPath(new URL('../..', import.meta.url));
+export const ARTIFACTS = join(ROOT, 'test-results');
+mkdirSync(ARTIFACTS, { recursive: true });
+
+const BASE_ARGS = ['--no-sandbox', '--disable-quic', '--no-first-run', '--disable-background-networking',
+  '--disable-component-update', '--disable-sync', '--use-angle=swiftshader', '--enable-unsafe-swiftshader'];
+/** WebGPU on a software adapter (SwiftShader): correct but slow, for correctness only. */
+export const WEBGPU_ARGS = ['--enable-unsafe-webgpu', '--enable-features=Vulkan', '--use-vulkan=swiftshader'];
+
+export function chromiumPath(): string {
+  const p = process.env.CHROMIUM ?? execFileSync('sh', ['-c', 'command -v chromium || command -v chromium-browser'], { encoding: 'utf8' }).trim();
+  if (!p) throw new Error('Chromium not found: install it (apt-get install -y chromium) or set CHROMIUM');
+  return p;
+}
+
+export async function launch(extra: string[] = []): Promise<Browser> {
+  return chromium.launch({ executablePath: chromiumPath(), args: [...BASE_ARGS, ...extra] });
+}
+
+/** Serve dist/ (built by the test script) at http://127.0.0.1:PORT/<basePath>. */
+export async function serve(basePath = '/'): Promise<{ server: PreviewServer; url: string }> {
+  const server = await preview({
+    root: ROOT, base: basePath, logLevel: 'error',
+    preview: { host: '127.0.0.1', port: 0, strictPort: false, open: false },
+  });
+  const address = server.httpServer.address();
+  if (!address || typeof address === 'string') throw new Error('preview server has no port');
+  return { server, url: `http://127.0.0.1:${address.port}${basePath}` };
+}
+
+/** Console errors, page errors and failed requests of a page, collected as they happen. */
+export function watch(page: Page): string[] {
+  const problems: string[] = [];
+  page.on('console', (m) => {
+    if (m.type() === 'error') problems.push(`console: ${m.text()}`);
+  });
+  page.on('pageerror', (e) => problems.push(`page error: ${e.message}`));
+  page.on('requestfailed', (r) => problems.push(`request failed: ${r.url()} ${r.failure()?.errorText ?? ''}`));
+  page.on('response', (r) => {
+    if (r.status() >= 400) problems.push(`HTTP ${r.status()}: ${r.url()}`);
+  });
+  return problems;
+}
+
+/** Open the demo and wait for window.oneRig.ready. */
+export async function openDemo(page: Page, url: string): Promise<void> {
+  await page.goto(url);
+  await page.waitForFunction(() => (window as unknown as { oneRig?: unknown }).oneRig, null, { timeout: 30_000 });
+  await page.evaluate(() => (window as unknown as { oneRig: { ready: Promise<unknown> } }).oneRig.ready);
+}

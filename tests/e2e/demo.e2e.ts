@@ -1,0 +1,144 @@
+/**
+ * The demo page in Chromium: loads clean, a click places a target that the hand reaches,
+ * the screenshot is not blank, and the WebGPU path agrees with wasm (or falls back to it).
+ */
+import { writeFileSync } from 'node:fs';
+import { join } from 'node:path';
+import type { Browser, Page } from 'playwright-core';
+import { PNG } from 'pngjs';
+import { afterAll, beforeAll, describe, expect, it } from 'vitest';
+import { ARTIFACTS, launch, openDemo, serve, watch, WEBGPU_ARGS } from './browser';
+
+/* eslint-disable @typescript-eslint/no-explicit-any */
+type Vec3 = [number, number, number];
+let browser: Browser;
+let url: string;
+let close: () => Promise<void>;
+
+beforeAll(async () => {
+  const s = await serve('/');
+  url = s.url;
+  close = () => s.server.close();
+  browser = await launch();
+});
+afterAll(async () => {
+  await browser?.close();
+  await close?.();
+});
+
+/** A reachable point in front of character `id`'s chest, on its left side, world space. */
+async function frontPoint(page: Page, id: string): Promise<Vec3> {
+  return page.evaluate((cid) => {
+    const r = (window as any).oneRig;
+    const [left] = r.handPositions(cid) as Vec3[];
+    const root = r.view.rootPosition(cid) as Vec3;
+    return [left[0] + 0.05, left[1] + 0.25, root[2] + 0.45] as Vec3;
+  }, id);
+}
+
+describe('demo page', () => {
+  it('loads with no console errors, places a target by click, and the hand reaches it', async () => {
+    const page = await browser.newPage({ viewport: { width: 1280, height: 720 } });
+    const problems = watch(page);
+    await openDemo(page, `${url}?view=single&rig=R1&start=reference&compare=none&backend=wasm&paused=1`);
+    const chars = await page.evaluate(() => (window as any).oneRig.characters());
+    expect(chars).toEqual([{ id: 'c0', rig: 'R1', model: 'R1-fe-moe-E1' }]);
+    await page.evaluate(() => (window as any).oneRig.step(10));
+
+    // click where a point in front of the character appears on screen
+    const want = await frontPoint(page, 'c0');
+    const before = await page.evaluate(() => (window as any).oneRig.targets('c0')) as Vec3[];
+    const [sx, sy] = await page.evaluate((p) => (window as any).oneRig.screenOf(p), want);
+    await page.mouse.click(sx, sy);
+    const dist = (a: Vec3, b: Vec3) => Math.hypot(a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+    await expect.poll(async () => {
+      const now = await page.evaluate(() => (window as any).oneRig.targets('c0')) as Vec3[];
+      return Math.max(dist(now[0], before[0]), dist(now[1], before[1]));
+    }, { timeout: 10_000 }).toBeGreaterThan(0.05);
+    const [lt, rt] = await page.evaluate(() => (window as any).oneRig.targets('c0')) as Vec3[];
+    const moved = dist(lt, before[0]) > 0.05 ? 'left' : 'right';
+    expect(moved, 'a click on the character\'s left side moves the left hand').toBe('left');
+    const target = moved === 'left' ? lt : rt;
+    // the click ray hits the reach cylinder around the projected point, on the same side
+    expect(Math.abs(target[0] - want[0]) < 0.5 && Math.abs(target[1] - want[1]) < 0.3, `target ${target} for click at ${want}`).toBe(true);
+
+    // 2 s of simulated time: the hand comes within 0.1 m at some frame
+    let best = Infinity;
+    for (let k = 0; k < 24; k++) {
+      const hands = await page.evaluate(async () => {
+        await (window as any).oneRig.step(5);
+        return (window as any).oneRig.handPositions('c0');
+      }) as Vec3[];
+      const h = hands[moved === 'left' ? 0 : 1];
+      best = Math.min(best, Math.hypot(h[0] - target[0], h[1] - target[1], h[2] - target[2]));
+    }
+    expect(best, `closest ${moved} hand distance to the clicked target in 2 s`).toBeLessThan(0.1);
+
+    await page.evaluate(() => (window as any).oneRig.resume());
+    await page.waitForTimeout(1500);
+    const shot = await page.screenshot();
+    writeFileSync(join(ARTIFACTS, 'demo.png'), shot);
+    const png = PNG.sync.read(shot);
+    let min = 255, max = 0;
+    for (let i = 0; i < png.data.length; i += 4 * 97) {
+      const v = (png.data[i] + png.data[i + 1] + png.data[i + 2]) / 3;
+      min = Math.min(min, v);
+      max = Math.max(max, v);
+    }
+    expect(max - min, 'screenshot has contrast (not blank)').toBeGreaterThan(60);
+    const stats = await page.evaluate(() => (window as any).oneRig.stats());
+    expect(stats.backend).toBe('wasm');
+    expect(stats.framesStepped).toBeGreaterThan(120);
+    expect(problems).toEqual([]);
+    await page.close();
+  });
+
+  it('falls back to wasm when WebGPU is asked for but unavailable', async () => {
+    const page = await browser.newPage();
+    const problems = watch(page);
+    await openDemo(page, `${url}?view=single&rig=R1&start=reference&compare=none&backend=webgpu&paused=1`);
+    const stats = await page.evaluate(() => (window as any).oneRig.stats());
+    expect(stats.backend).toBe('wasm');
+    expect((await page.evaluate(() => (window as any).oneRig.notices())).join(' ')).toContain('WebGPU is not available');
+    expect(problems).toEqual([]);
+    await page.close();
+  });
+});
+
+describe('WebGPU (software adapter)', () => {
+  let gpu: Browser;
+  beforeAll(async () => {
+    gpu = await launch(WEBGPU_ARGS);
+  });
+  afterAll(async () => gpu?.close());
+
+  it('runs a short rollout whose poses agree with wasm within 1e-3 m', async () => {
+    const run = async (b: Browser, backend: string) => {
+      const page = await b.newPage({ viewport: { width: 640, height: 400 } });
+      await openDemo(page, `${url}?view=single&rig=R1&start=reference&compare=none&backend=${backend}&paused=1`);
+      const used = (await page.evaluate(() => (window as any).oneRig.stats())).backend;
+      const poses = await page.evaluate(async () => {
+        const r = (window as any).oneRig;
+        await r.setTarget('c0', 'left', [0.35, 1.2, 0.45]);
+        const out: number[][][] = [];
+        for (let k = 0; k < 3; k++) {
+          await r.step(2);
+          out.push(r.pose('c0').positions);
+        }
+        return out;
+      });
+      await page.close();
+      return { used, poses };
+    };
+    const a = await run(gpu, 'webgpu');
+    const b = await run(browser, 'wasm');
+    expect(a.used).toBe('webgpu');
+    expect(b.used).toBe('wasm');
+    let worst = 0;
+    a.poses.forEach((frame, f) => frame.forEach((p, j) => {
+      const q = b.poses[f][j];
+      worst = Math.max(worst, Math.hypot(p[0] - q[0], p[1] - q[1], p[2] - q[2]));
+    }));
+    expect(worst, 'largest joint difference webgpu vs wasm (m)').toBeLessThan(1e-3);
+  });
+});

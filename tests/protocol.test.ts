@@ -1,0 +1,74 @@
+/** The worker protocol's request checks and frame layout, and the seeded autoplay. */
+import { describe, expect, it } from 'vitest';
+import { Autoplay, rng, spawnPoint } from '../web/core/autoplay';
+import { checkRequest, frameLayout } from '../web/runtime/protocol';
+
+describe('checkRequest', () => {
+  it('accepts well-formed requests', () => {
+    expect(checkRequest({ id: 1, type: 'init', modelsUrl: 'http://x/models/', ortUrl: '', backend: 'auto', threads: 1 })).toBeNull();
+    expect(checkRequest({ id: 2, type: 'addGroup', group: 'g', model: 'R1-fe-moe-E1', count: 3 })).toBeNull();
+    expect(checkRequest({ id: 3, type: 'setTarget', group: 'g', index: 0, hand: 'left', position: [0, 1, 0.5] })).toBeNull();
+    expect(checkRequest({ id: 4, type: 'setTarget', group: 'g', index: 0, hand: 'right', position: null })).toBeNull();
+    expect(checkRequest({ id: 5, type: 'step', frames: 0 })).toBeNull();
+  });
+
+  it('rejects malformed ones with a message naming the problem', () => {
+    expect(checkRequest(null)).toMatch(/not an object/);
+    expect(checkRequest({ type: 'stats' })).toMatch(/numeric id/);
+    expect(checkRequest({ id: 1, type: 'nope' })).toMatch(/unknown request type "nope"/);
+    expect(checkRequest({ id: 1, type: 'addGroup', group: 'g', model: 'm', count: 0 })).toMatch(/positive integer count/);
+    expect(checkRequest({ id: 1, type: 'setTarget', group: 'g', index: 0, hand: 'middle', position: [0, 0, 0] })).toMatch(/hand/);
+    expect(checkRequest({ id: 1, type: 'setTarget', group: 'g', index: 0, hand: 'left', position: [0, NaN, 0] })).toMatch(/position/);
+    expect(checkRequest({ id: 1, type: 'speed', speed: 0 })).toMatch(/speed/);
+    expect(checkRequest({ id: 1, type: 'backend', backend: 'webgl' })).toMatch(/backend/);
+  });
+
+  it('lays out a group frame without overlap', () => {
+    const l = frameLayout(3, 372, 4);
+    expect([l.pose, l.targets, l.gating, l.dist, l.size]).toEqual([0, 3 * 372, 3 * 372 + 3 * 36, 3 * 372 + 3 * 36 + 12, 3 * 372 + 3 * 36 + 12 + 6]);
+  });
+});
+
+describe('autoplay', () => {
+  const reach = { centre: [0, 1, 0] as [number, number, number], radii: [0.7, 0.35], height: [0.65, 1.35] as [number, number],
+    levels: 5, points_per_level: 8, contact_radius: 0.1, reach_time: [0.4, 0.6] as [number, number] };
+
+  it('places spawn points on the cylinder like the training data', () => {
+    const p = [0, 0, 0];
+    spawnPoint(reach, 0, 0.7, p); // level 0, straight ahead
+    expect(p[0]).toBeCloseTo(0, 12);
+    expect(p[1]).toBeCloseTo(0.65, 12);
+    expect(p[2]).toBeCloseTo(0.7, 12);
+    spawnPoint(reach, 4 * 8 + 2, 0.35, p); // top level, 90 degrees to the left (+X)
+    expect(p[0]).toBeCloseTo(0.35, 12);
+    expect(p[1]).toBeCloseTo(1.35, 12);
+    expect(p[2]).toBeCloseTo(0, 12);
+  });
+
+  it('is reproducible from its seed, frontal, and gives the left hand the point further left', () => {
+    const runOnce = (seed: number) => {
+      const a = new Autoplay(reach, 60, seed);
+      const log: (number[] | null)[][] = [];
+      for (let f = 0; f < 600; f++) {
+        const spawned: (number[] | null)[] = [];
+        a.tick(f, (_h, p) => spawned.push(p ? Array.from(p) : null));
+        if (spawned.length) log.push(spawned);
+      }
+      return log;
+    };
+    const a = runOnce(7), b = runOnce(7), c = runOnce(8);
+    expect(a).toEqual(b);
+    expect(a).not.toEqual(c);
+    expect(a.length).toBeGreaterThan(2);
+    for (const [l, r] of a) {
+      if (!l || !r) continue;
+      expect(l[0]).toBeGreaterThanOrEqual(r[0]);
+      expect(l[2]).toBeGreaterThanOrEqual(-1e-9);
+      expect(r[2]).toBeGreaterThanOrEqual(-1e-9);
+    }
+    const u = rng(1);
+    const xs = Array.from({ length: 1000 }, u);
+    expect(Math.min(...xs)).toBeGreaterThanOrEqual(0);
+    expect(Math.max(...xs)).toBeLessThan(1);
+  });
+});
