@@ -105,7 +105,7 @@ export default defineConfig({
   resolve: { conditions: ['onnxruntime-web-use-extern-wasm', ...defaultClientConditions] },
   worker: { format: 'es' },
   optimizeDeps: {
-    entries: ['index.html'],
+    entries: ['index.html', 'docs.html', 'embed.html'],
     exclude: ['onnxruntime-web'],
   },
   server: {
@@ -117,7 +117,15 @@ export default defineConfig({
     },
   },
   preview: { headers: CROSS_ORIGIN_ISOLATION },
-  build: { outDir: 'dist', emptyOutDir: true, target: 'es2022' },
+  build: {
+    outDir: 'dist', emptyOutDir: true, target: 'es2022',
+    rollupOptions: {
+      // the demo, the docs page, the iframe embed page, and the widget as its own module
+      input: { index: 'index.html', docs: 'docs.html', embed: 'embed.html', 'one-rig-reach': 'web/widget/one-rig-reach.ts' },
+      output: { entryFileNames: (c) => (c.name === 'one-rig-reach' ? 'one-rig-reach.js' : 'assets/[name]-[hash].js') },
+      preserveEntrySignatures: 'exports-only',
+    },
+  },
   test: {
     include: ['tests/**/*.test.ts'],
     environment: 'node',

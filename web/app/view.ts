@@ -93,6 +93,7 @@ export class OneRigView {
   readonly ready: Promise<void>;
   catalog: Catalog | null = null;
   hand: HandName | 'auto' = 'auto';
+  private autoplayOn = false;
   trails = false;
   private slots: Slot[] = [];
   private readonly prefix = `v${++viewCounter}`;
@@ -183,6 +184,7 @@ export class OneRigView {
     for (const [mid, count] of byModel) {
       await this.client.request({ type: 'addGroup', group: `${this.prefix}-${gen}-${mid}`, model: mid, count });
     }
+    if (this.autoplayOn) await this.autoplay(true);
     this.stage.frame(slots.map((s) => s.root), 1.15);
     return this.characters();
   }
@@ -290,13 +292,15 @@ export class OneRigView {
     return frame;
   }
 
-  reset(): Promise<void> {
+  async reset(): Promise<void> {
     for (const s of this.slots) s.gizmos.clearTrail();
-    return this.client.request({ type: 'reset' });
+    for (const g of new Set(this.slots.map((s) => s.group))) await this.client.request({ type: 'reset', group: g });
   }
 
-  autoplay(on: boolean, seed?: number): Promise<void> {
-    return this.client.request({ type: 'autoplay', on, seed });
+  /** Autoplay for this view's characters (shared worker: other views keep their own). */
+  async autoplay(on: boolean, seed?: number): Promise<void> {
+    this.autoplayOn = on;
+    for (const g of new Set(this.slots.map((s) => s.group))) await this.client.request({ type: 'autoplay', on, seed, group: g });
   }
 
   speed(v: number): Promise<void> {
@@ -305,6 +309,13 @@ export class OneRigView {
 
   backend(b: BackendChoice): Promise<{ backend: string }> {
     return this.client.request({ type: 'backend', backend: b });
+  }
+
+  /** Stop (or restart) rendering and simulating this view's characters, e.g. off screen. */
+  async hold(held: boolean): Promise<void> {
+    if (held) this.stage.stop();
+    else this.stage.start();
+    for (const g of new Set(this.slots.map((s) => s.group))) await this.client.request({ type: 'hold', group: g, held });
   }
 
   setTrails(on: boolean): void {

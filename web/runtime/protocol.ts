@@ -32,13 +32,16 @@ export interface ResetRequest { type: 'reset'; group?: string }
 export interface PlayRequest { type: 'play'; playing: boolean }
 export interface StepRequest { type: 'step'; frames: number }
 export interface SpeedRequest { type: 'speed'; speed: number }
-export interface AutoplayRequest { type: 'autoplay'; on: boolean; seed?: number }
+/** Autoplay for one group, or (no group) for all groups and the ones added later. */
+export interface AutoplayRequest { type: 'autoplay'; on: boolean; seed?: number; group?: string }
 export interface BackendRequest { type: 'backend'; backend: BackendChoice }
 export interface StatsRequest { type: 'stats' }
+/** Hold one group (e.g. a widget scrolled out of view): it is not stepped until resumed. */
+export interface HoldRequest { type: 'hold'; group: string; held: boolean }
 
 export type Request = (
   | InitRequest | AddGroupRequest | RemoveGroupRequest | SetTargetRequest | ResetRequest | PlayRequest
-  | StepRequest | SpeedRequest | AutoplayRequest | BackendRequest | StatsRequest
+  | StepRequest | SpeedRequest | AutoplayRequest | BackendRequest | StatsRequest | HoldRequest
 ) & { id: number };
 
 export interface Stats {
@@ -115,6 +118,8 @@ export function checkRequest(r: unknown): string | null {
       return typeof m.on === 'boolean' ? null : 'autoplay needs on: boolean';
     case 'backend':
       return m.backend === 'auto' || m.backend === 'wasm' || m.backend === 'webgpu' ? null : 'backend must be auto|wasm|webgpu';
+    case 'hold':
+      return typeof m.group === 'string' && typeof m.held === 'boolean' ? null : 'hold needs group and held: boolean';
     case 'reset':
     case 'stats':
       return null;

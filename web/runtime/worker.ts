@@ -27,6 +27,8 @@ interface Group {
   pending: Uint8Array; // [B*2] a reach event is open (a target was placed away from home)
   autoplay: Autoplay[];
   pool: Float32Array[];
+  held: boolean;
+  autoplayOn: boolean;
 }
 
 const post = (m: WorkerMessage, transfer: Transferable[] = []) => (self as unknown as Worker).postMessage(m, transfer);
@@ -159,7 +161,7 @@ async function addGroup(id: string, modelId: string, count: number) {
   const autoplay = Array.from({ length: count }, (_, i) => new Autoplay(rig.reach, model.fps, autoplaySeed + 7919 * i));
   groups.set(id, {
     id, model, rollout: new Rollout(model, rig, count), contact: new Uint8Array(2 * count),
-    reached: new Uint8Array(2 * count), pending: new Uint8Array(2 * count), autoplay, pool: [],
+    reached: new Uint8Array(2 * count), pending: new Uint8Array(2 * count), autoplay, pool: [], held: false, autoplayOn,
   });
   return { group: id, model: modelId, rig: model.rig, count };
 }
@@ -199,7 +201,8 @@ async function runGroup(g: Group) {
 async function stepFrame(forcePost = false): Promise<void> {
   const t0 = performance.now();
   for (const g of groups.values()) {
-    if (autoplayOn) {
+    if (g.held) continue;
+    if (g.autoplayOn) {
       for (let i = 0; i < g.rollout.batch; i++) g.autoplay[i].tick(frame, (h, p) => setHand(g, i, h, p));
     }
     await runGroup(g);
@@ -327,8 +330,21 @@ async function handle(r: Request): Promise<unknown> {
       restartClock();
       return null;
     case 'autoplay':
-      autoplayOn = r.on;
-      if (r.seed !== undefined) autoplaySeed = r.seed;
+      if (r.group) {
+        const g = groups.get(r.group);
+        if (!g) throw new Error(`unknown group ${r.group}`);
+        g.autoplayOn = r.on;
+      } else {
+        autoplayOn = r.on;
+        for (const g of groups.values()) g.autoplayOn = r.on;
+      }
+      if (r.seed !== undefined) {
+        autoplaySeed = r.seed;
+        for (const g of groups.values()) {
+          const rig = catalog!.rigs.get(g.model.rig)!.entry;
+          g.autoplay = g.autoplay.map((_, i) => new Autoplay(rig.reach, g.model.fps, r.seed! + 7919 * i));
+        }
+      }
       return null;
     case 'backend': {
       const next = await chooseBackend(r.backend);
@@ -341,6 +357,11 @@ async function handle(r: Request): Promise<unknown> {
     }
     case 'stats':
       return stats();
+    case 'hold': {
+      const g = groups.get(r.group);
+      if (g) g.held = r.held;
+      return null;
+    }
   }
 }
 
