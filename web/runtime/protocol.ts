@@ -53,6 +53,8 @@ export interface Stats {
   contactAccuracy: number | null;
   groups: number;
   characters: number;
+  /** onnxruntime sessions alive (one per model in use) */
+  sessions: number;
 }
 
 export interface Reply { type: 'reply'; id: number; ok: boolean; result?: unknown; error?: string }

@@ -181,6 +181,7 @@ function stats(): Stats {
   return {
     backend, msPerStep: { p50: percentile(s, 0.5), p95: percentile(s, 0.95) }, framesStepped: frame,
     contactAccuracy: events > 0 ? hits / events : null, groups: groups.size, characters: chars,
+    sessions: sessions.size,
   };
 }
 
