@@ -140,6 +140,15 @@ def validate_manifest(manifest: dict, where: str) -> None:
 
 def export_all(checkpoints: Path, data: Path, out: Path, fixtures: Path, metrics_dir: Path,
                only: list[str] | None = None) -> dict:
+    stage_models, stage_fix = out.with_name(out.name + ".tmp"), fixtures.with_name(fixtures.name + ".tmp")
+    try:
+        return _export_all(checkpoints, data, out, fixtures, metrics_dir, only, stage_models, stage_fix)
+    finally:  # nothing half-written: the staging folders go, whatever happened
+        for d in (stage_models, stage_fix):
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def _export_all(checkpoints, data, out, fixtures, metrics_dir, only, stage_models, stage_fix) -> dict:
     from onerig.export.fixtures import feature_fixture, rollout_fixture, step_fixture
 
     files = sorted(checkpoints.glob("*.pt"))
@@ -147,7 +156,6 @@ def export_all(checkpoints: Path, data: Path, out: Path, fixtures: Path, metrics
         files = [f for f in files if model_id(json.loads(torch.load(f, weights_only=True)["train_config"])) in only]
     if not files:
         raise ExportError(f"{checkpoints}: no packed checkpoints (*.pt); run `python -m onerig pack`")
-    stage_models, stage_fix = out.with_name(out.name + ".tmp"), fixtures.with_name(fixtures.name + ".tmp")
     for d in (stage_models, stage_fix):
         shutil.rmtree(d, ignore_errors=True)
         (d / "steps").mkdir(parents=True) if d is stage_fix else d.mkdir(parents=True)

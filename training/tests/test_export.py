@@ -1,0 +1,126 @@
+"""Export: ONNX step graphs, the manifest and the parity fixtures, on a tiny packed model."""
+import json
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from onerig.data.dataset import generate_rig, save_dataset
+from onerig.data.reaching import ReachConfig
+from onerig.export import ExportError, export_all, validate_manifest
+from onerig.export.fixtures import rollout_fixture, step_fixture
+from onerig.export.step_graph import export_step
+from onerig.models import build
+from onerig.rigs import load_rig
+from onerig.train.pack import pack_tensor, unpack_state
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    save_dataset(d / "R4.npz", generate_rig(load_rig("R4"), ReachConfig(clips=40, frames=300)))
+    return d
+
+
+def packed_model(name="fe-moe", rig="R4", seed=0):
+    """A random model, packed and unpacked the way shipped checkpoints are."""
+    torch.manual_seed(seed)
+    r = load_rig(rig)
+    m = build(name, r.num_joints, r.selected_joints, r.key_joints).eval()
+    state, scales = {}, {}
+    for k, v in m.state_dict().items():
+        state[k], s = pack_tensor(k, v)
+        if s is not None:
+            scales[k] = s
+    m.load_state_dict(unpack_state(state, scales))
+    return m, state, scales
+
+
+def test_int8_packing_is_close_and_exactly_what_the_model_uses():
+    m, state, scales = packed_model()
+    w = m.mogen.layers[0].w
+    assert state["mogen.layers.0.w"].dtype == torch.int8
+    assert torch.equal(w, state["mogen.layers.0.w"].float() * scales["mogen.layers.0.w"].float())
+    torch.manual_seed(0)  # the same weights before packing
+    r = load_rig("R4")
+    fresh = build("fe-moe", r.num_joints, r.selected_joints, r.key_joints)
+    rel = (fresh.mogen.layers[0].w - w).abs().max() / fresh.mogen.layers[0].w.abs().max()
+    assert 0 < rel < 1 / 200  # int8 rounding: at most half a step of 1/127 of the row maximum
+
+
+@pytest.mark.parametrize("name", ["fe-moe", "fe-lstm", "fc-cat-dec-moe", "fs-moe"])
+def test_step_fixture_matches_an_independent_onnxruntime_run(data_dir, name):
+    x = np.load(data_dir / "R4.npz")
+    test = x["X"][x["split"] == 2]
+    m, state, scales = packed_model(name)
+    graph = export_step(m, state, scales, test[0, :3], test[1, 5:10])
+    fx = step_fixture(m, test, 4)
+    sess = ort.InferenceSession(graph, providers=["CPUExecutionProvider"])
+    feeds = {k: np.array(v["data"], dtype=np.float32).reshape(v["shape"]) for k, v in fx["inputs"].items()}
+    got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, feeds)))
+    for k, v in fx["outputs"].items():
+        err = np.abs(got[k].ravel() - np.array(v["data"])).max()
+        assert err <= fx["tolerance"][k] / 5, (k, err)
+
+
+def test_rollout_fixture_matches_a_loop_over_the_onnx_graph(data_dir):
+    from onerig.data.features import K, costs_from_pose
+    x = np.load(data_dir / "R4.npz")
+    test = x["X"][x["split"] == 2]
+    m, state, scales = packed_model("fe-moe")
+    sess = ort.InferenceSession(export_step(m, state, scales, test[0, :3], test[1, 5:10]),
+                                providers=["CPUExecutionProvider"])
+    fx = rollout_fixture(m, test, 120)
+    sl, j, key = m.sl, m.cfg.joints, m.cfg.key
+    phase, pose = np.array([fx["phase"]], np.float32), np.array([fx["pose"]], np.float32)
+    targets = np.zeros((1, 9 * K), np.float32)
+    changes = {c["frame"]: c["data"] for c in fx["targets"]}
+    worst = 0.0
+    for t in range(fx["frames"]):
+        if t in changes:
+            targets[0] = changes[t]
+        if t > 0:
+            pos = pose[0, :3 * j].reshape(j, 3)[key].ravel()
+            worst = max(worst, float(np.abs(pos - np.array(fx["key_positions"][t])).max()))
+        if t + 1 < fx["frames"]:
+            ctrl = np.concatenate([targets, np.zeros((1, 6 * K), np.float32)], 1)
+            cost = costs_from_pose(torch.from_numpy(pose), torch.from_numpy(ctrl), j, key).numpy()
+            ctrl[:, 9 * K:] = cost
+            phase, pose = sess.run(["next_phase", "next_pose"], {"phase": phase, "pose": pose, "control": ctrl})
+    assert worst < 1e-4, worst
+    assert sl["V"].stop - sl["V"].start == 15 * K
+
+
+def test_export_fails_loudly_when_onnxruntime_disagrees(data_dir, monkeypatch):
+    import onerig.export.step_graph as sg
+    x = np.load(data_dir / "R4.npz")
+    test = x["X"][x["split"] == 2]
+    m, state, scales = packed_model()
+    monkeypatch.setattr(sg, "TOLERANCE", 0.0)
+    with pytest.raises(ExportError, match="onnxruntime differs from PyTorch"):
+        sg.export_step(m, state, scales, test[0, :3], test[1, 5:10])
+
+
+def test_export_all_writes_a_valid_manifest_or_nothing(data_dir, tmp_path):
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    m, state, scales = packed_model()
+    tcfg = {"rig": "R4", "model": "fe-moe", "experiment": "E2", "profile": "tiny", "epochs": 1, "seed": 0}
+    torch.save({"model_config": json.dumps(m.cfg.to_dict()), "train_config": json.dumps(tcfg), "core_from": "",
+                "commit": "abc", "state": state, "scales": scales}, ck / "R4-fe-moe-E2-tiny-s0.pt")
+    out, fix = tmp_path / "models", tmp_path / "fixtures"
+    manifest = export_all(ck, data_dir, out, fix, tmp_path / "none")
+    assert [x["id"] for x in manifest["models"]] == ["R4-fe-moe-E2"]
+    assert manifest["models"][0]["start"] == "cold" and manifest["models"][0]["training"]["commit"] == "abc"
+    validate_manifest(json.loads((out / "manifest.json").read_text()), "manifest.json")
+    assert (out / "R4-fe-moe-E2.onnx").exists() and (fix / "rollouts" / "R4-fe-moe-E2.json").exists()
+    bad = json.loads((out / "manifest.json").read_text())
+    del bad["models"][0]["layout"]
+    with pytest.raises(ExportError, match="does not validate"):
+        validate_manifest(bad, "manifest.json")
+    # a failing export leaves the previous output untouched
+    before = (out / "manifest.json").read_text()
+    with pytest.raises(ExportError, match="missing"):
+        export_all(ck, tmp_path / "no-data", out, fix, tmp_path / "none")
+    assert (out / "manifest.json").read_text() == before
