@@ -150,15 +150,33 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
 
 
 def complexity(model: OMG) -> dict:
-    """Learnable parameters and FLOPs of one step for one character (torch's FLOP counter)."""
+    """Learnable parameters, FLOPs of one step for one character (torch's FLOP counter), and
+    memory: weights (float32) and the bytes of every tensor the step creates (an upper bound
+    on its peak activation memory; counted with a dispatch mode, since torch has no CPU peak
+    allocator statistic)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
     from torch.utils.flop_counter import FlopCounterMode
+
+    class Bytes(TorchDispatchMode):
+        total = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            for t in (out if isinstance(out, (tuple, list)) else [out]):
+                if isinstance(t, torch.Tensor):
+                    Bytes.total += t.numel() * t.element_size()
+            return out
+
     f = model.mean.numel()
     x = torch.zeros(1, f)
     sl = model.sl
     with FlopCounterMode(display=False) as fc, torch.no_grad():
         model.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])
-    return {"parameters": sum(p.numel() for p in model.parameters()),
-            "flops_per_step": int(fc.get_total_flops())}
+    with Bytes(), torch.no_grad():
+        model.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])
+    params = sum(p.numel() for p in model.parameters())
+    return {"parameters": params, "flops_per_step": int(fc.get_total_flops()),
+            "weight_bytes": 4 * params, "activation_bytes_per_step": Bytes.total}
 
 
 def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_clips: int | None = None) -> dict:
