@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing as mp
+import signal
 import sys
 from pathlib import Path
 
@@ -79,7 +80,14 @@ def _run(cfg: TrainConfig) -> str:
     return f"{done.parent.name}: trained"
 
 
+def _exit_on_sigterm(signum, frame):
+    raise SystemExit(f"stopped by signal {signum}")
+
+
 def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
+    # a `kill` of this command must not leave its workers training on (they would race the
+    # resumed run on the same checkpoints): SIGTERM exits the `with`, which terminates the pool
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     with mp.get_context("spawn").Pool(workers) as pool:
         for i, msg in enumerate(pool.imap_unordered(_run, cfgs), 1):
             print(f"[{i}/{len(cfgs)}] {msg}", file=sys.stderr, flush=True)
