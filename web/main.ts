@@ -6,7 +6,7 @@
  * URL parameters (all optional): view=all|single, rig=R2, technique=fe|fc-cat|fs, mogen=moe|lstm,
  * start=reference|cold|warm-frozen|warm-tuned, compare=none|cold|warm-frozen|warm-tuned|reference,
  * backend=auto|wasm|webgpu, threads=N (wasm threads; default: up to 4 when cross-origin isolated),
- * autoplay=1, paused=1.
+ * autoplay=1, paused=1, render=0 (no drawing: for benchmarks).
  */
 import GUI from 'lil-gui';
 import uPlot from 'uplot';
@@ -277,6 +277,7 @@ const api = {
     await apply();
     if (state.autoplay) await view.autoplay(true);
     if (state.paused) await view.pause();
+    if (params.get('render') === '0') view.stage.stop(); // benchmarks: time the simulation alone
     loading.hidden = true;
   }).catch((e) => {
     loading.textContent = String(e.message ?? e);
