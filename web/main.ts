@@ -274,9 +274,9 @@ const api = {
     gui.add(state, 'reset').name('reset (⇧R)');
     if (window.innerWidth < 700) gui.close();
     view.hand = state.hand;
+    if (state.paused) await view.pause(); // before any character exists: frame 0 is the start pose
     await apply();
     if (state.autoplay) await view.autoplay(true);
-    if (state.paused) await view.pause();
     if (params.get('render') === '0') view.stage.stop(); // benchmarks: time the simulation alone
     loading.hidden = true;
   }).catch((e) => {

@@ -119,6 +119,7 @@ describe('WebGPU (software adapter)', () => {
       const used = (await page.evaluate(() => (window as any).oneRig.stats())).backend;
       const poses = await page.evaluate(async () => {
         const r = (window as any).oneRig;
+        await r.reset();
         await r.setTarget('c0', 'left', [0.35, 1.2, 0.45]);
         const out: number[][][] = [];
         for (let k = 0; k < 3; k++) {

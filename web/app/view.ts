@@ -45,7 +45,8 @@ interface Slot {
   targets: Float32Array; // [36]
   gating: Float32Array; // [E]
   dist: Float32Array; // [2] hand to target (m)
-  dirty: boolean;
+  dirty: boolean; // new pose since the last draw
+  stale: boolean; // new pose since pos/rot were computed
 }
 
 export interface ViewOptions {
@@ -94,6 +95,8 @@ export class OneRigView {
   catalog: Catalog | null = null;
   hand: HandName | 'auto' = 'auto';
   private autoplayOn = false;
+  private dragDetach: (() => void) | null = null;
+  private dragSlot: Slot | null = null;
   trails = false;
   private slots: Slot[] = [];
   private readonly prefix = `v${++viewCounter}`;
@@ -177,7 +180,7 @@ export class OneRigView {
         id: `c${i}`, model, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, root, mannequin, gizmos,
         bones: new PoseToBones(rig), pos: new Float32Array(3 * j), rot: new Float32Array(9 * j),
         pose: Float32Array.from(entry.start.pose), targets: Float32Array.from(entry.home.targets),
-        gating: new Float32Array(Math.max(1, model.experts)), dist: new Float32Array(2), dirty: true,
+        gating: new Float32Array(Math.max(1, model.experts)), dist: new Float32Array(2), dirty: true, stale: true,
       };
     });
     this.slots = slots;
@@ -190,6 +193,8 @@ export class OneRigView {
   }
 
   private async clear(): Promise<void> {
+    this.dragDetach?.();
+    this.dragDetach = this.dragSlot = null;
     const groups = new Set(this.slots.map((s) => s.group));
     for (const s of this.slots) {
       this.stage.scene.remove(s.root);
@@ -260,7 +265,7 @@ export class OneRigView {
 
   /** The drawn pose: joint names, world positions, and root-space rotations (row-major 3x3). */
   pose(id: string) {
-    const s = this.slot(id);
+    const s = this.bonesOf(this.slot(id));
     const j = s.rig.numJoints;
     return {
       joints: s.rig.jointNames.slice(),
@@ -345,7 +350,7 @@ export class OneRigView {
         s.targets.set(g.data.subarray(lay.targets + 36 * i, lay.targets + 36 * (i + 1)));
         s.gating.set(g.data.subarray(lay.gating + g.experts * i, lay.gating + g.experts * (i + 1)));
         s.dist.set(g.data.subarray(lay.dist + 2 * i, lay.dist + 2 * i + 2));
-        s.dirty = true;
+        s.dirty = s.stale = true;
         if (this.trails) this.pushTrails(s);
       }
     }
@@ -362,8 +367,15 @@ export class OneRigView {
     });
   }
 
+  /** pos/rot from the latest pose (forward kinematics with the rig's own bone lengths). */
+  private bonesOf(s: Slot): Slot {
+    if (s.stale) s.bones.run(s.pose, 0, s.pos, s.rot);
+    s.stale = false;
+    return s;
+  }
+
   private draw(s: Slot): void {
-    s.bones.run(s.pose, 0, s.pos, s.rot);
+    this.bonesOf(s);
     s.mannequin.update(s.pos, s.rot);
     const radius = s.entry.reach.contact_radius;
     for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) {
@@ -390,6 +402,7 @@ export class OneRigView {
       const moved = Math.hypot(e.clientX - down.x, e.clientY - down.y);
       down = null;
       if (moved > 6) return; // a drag orbits the camera
+      if (this.slots.some((s) => s.gizmos.busy)) return; // or moves a target's handles
       void this.placeAt(e.clientX, e.clientY).catch((err) => this.emit('error', { message: String(err.message ?? err) }));
     };
     el.addEventListener('pointerdown', onDown);
@@ -414,7 +427,22 @@ export class OneRigView {
     if (!pick) return null;
     const world = this.toWorld(s, pick.point);
     await this.setTarget(s.id, pick.hand, world);
+    this.dragHandles(s, pick.hand);
     return { id: s.id, hand: pick.hand, position: world };
+  }
+
+  /** TransformControls on the target just placed, so it can be dragged (one character at a time). */
+  private dragHandles(s: Slot, hand: HandName): void {
+    if (this.dragSlot !== s) {
+      this.dragDetach?.();
+      this.dragSlot = s;
+      this.dragDetach = s.gizmos.attachDrag(this.stage.camera, this.stage.renderer.domElement, this.stage.controls,
+        (h, p) => {
+          void this.setTarget(s.id, h === 0 ? 'left' : 'right', this.toWorld(s, [p.x, p.y, p.z]))
+            .catch((err) => this.emit('error', { message: String(err.message ?? err) }));
+        });
+    }
+    s.gizmos.select(hand === 'left' ? 0 : 1);
   }
 
   /** Client (x, y) of a world point: for tests and tutorials. */

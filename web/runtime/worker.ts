@@ -266,17 +266,26 @@ function serial<T>(fn: () => Promise<T> | T): Promise<T> {
   return p;
 }
 
+let ticking = false; // a batch of frames is queued or running
+
 function tick() {
-  if (playing && groups.size && catalog) {
+  if (playing && !ticking && groups.size && catalog) {
     const due = Math.floor(((performance.now() - clockStart) / 1000) * fps() * speed);
-    // at most 4 frames per tick: a slow machine slows down rather than spiralling
+    // at most 4 frames per tick, and nothing new until they are done: a slow machine (or a
+    // software WebGPU adapter) runs in slow motion instead of queueing a backlog that would
+    // hold up every request behind it
     const todo = Math.min(4, due - clockFrames);
     if (todo > 0) {
-      serial(async () => {
-        for (let k = 0; k < todo; k++) await stepFrame();
-      }).catch((e) => post({ type: 'error', message: String((e as Error).message ?? e) }));
+      ticking = true;
       clockFrames += todo;
-      if (due - clockFrames > 30) restartClock();
+      serial(async () => {
+        for (let k = 0; k < todo && playing; k++) await stepFrame();
+      }).catch((e) => post({ type: 'error', message: String((e as Error).message ?? e) }))
+        .finally(() => {
+          ticking = false;
+          const behind = Math.floor(((performance.now() - clockStart) / 1000) * fps() * speed) - clockFrames;
+          if (behind > 8) restartClock();
+        });
     }
   }
   setTimeout(tick, 4);
