@@ -188,7 +188,7 @@ export class OneRigView {
       await this.client.request({ type: 'addGroup', group: `${this.prefix}-${gen}-${mid}`, model: mid, count });
     }
     if (this.autoplayOn) await this.autoplay(true);
-    this.stage.frame(slots.map((s) => s.root), 1.15);
+    this.stage.frame(slots.map((s) => s.root), slots.length === 1 ? 1.7 : 1.3); // room for the reach and the panels
     return this.characters();
   }
 
