@@ -114,6 +114,7 @@ function apply() {
       }
     }
     await view.setModels(ids);
+    view.linkTargets = state.view === 'single'; // a cold and a warm model reach for the same targets
     buildCaptions();
     resetPlots();
     const q = new URLSearchParams({ view: state.view, ...(state.view === 'single' ? { rig: state.rig, technique: state.technique, mogen: state.mogen, start: state.start, compare: state.compare } : {}) });

@@ -94,6 +94,8 @@ export class OneRigView {
   readonly ready: Promise<void>;
   catalog: Catalog | null = null;
   hand: HandName | 'auto' = 'auto';
+  /** a click moves the same hand's target of every character (same root-space point) */
+  linkTargets = false;
   private autoplayOn = false;
   private dragDetach: (() => void) | null = null;
   private dragSlot: Slot | null = null;
@@ -427,6 +429,9 @@ export class OneRigView {
     if (!pick) return null;
     const world = this.toWorld(s, pick.point);
     await this.setTarget(s.id, pick.hand, world);
+    if (this.linkTargets) {
+      for (const o of this.slots) if (o !== s) await this.setTarget(o.id, pick.hand, this.toWorld(o, pick.point));
+    }
     this.dragHandles(s, pick.hand);
     return { id: s.id, hand: pick.hand, position: world };
   }
