@@ -116,16 +116,14 @@ def io_spec(model: OMG) -> tuple[list[dict], list[dict]]:
 
 
 def headline(metrics_dir: Path, run: str) -> dict | None:
-    """Closed-loop test metrics of the run (results/runs/<run>.json), if evaluated."""
+    """Closed-loop test metrics of the run (results/runs/<run>.json, from `onerig results`)."""
     path = metrics_dir / f"{run}.json"
     if not path.exists():
         return None
-    m = json.loads(path.read_text())
-    keys = ("contact_accuracy", "recon", "pos_error", "rot_error", "foot_skating", "bone_length_error")
-    out = {k: m["closed_loop"][k] for k in keys if k in m.get("closed_loop", {})}
-    if "ground_truth" in m:
-        out["ground_truth_contact_accuracy"] = m["ground_truth"].get("contact_accuracy")
-    return out
+    m = json.loads(path.read_text()).get("closed_loop", {})
+    keys = ("contact_accuracy", "contact_accuracy_ground_truth", "reconstruction", "position_error_m",
+            "rotation_error_rad", "foot_skating", "bone_length_error_m", "hand_jerk_m_s3")
+    return {k: m[k] for k in keys if isinstance(m.get(k), (int, float))}
 
 
 def validate_manifest(manifest: dict, where: str) -> None:
