@@ -84,6 +84,8 @@ function ortPlugin(): Plugin {
         const name = path.slice(path.lastIndexOf('/') + 1);
         if (!/\/ort\//.test(path) || !ORT_FILES.includes(name)) return next();
         res.setHeader('Content-Type', name.endsWith('.wasm') ? 'application/wasm' : 'text/javascript');
+        // wasm threads start workers from the .mjs: under COEP a worker script needs it too
+        for (const [k, v] of Object.entries(CROSS_ORIGIN_ISOLATION)) res.setHeader(k, v);
         res.end(readFileSync(join(ORT_DIR, name)));
       });
     },
