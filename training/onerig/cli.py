@@ -87,6 +87,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             res["stability"] = stability(model, Path(args.data) / f"{cfg['rig']}.npz", args.stability)
             print(f"stability: {res['stability']}")
         out = Path(args.out or ck.parent / f"eval-{args.split}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1) + "\n")
     cl = res["closed_loop"]
     print(f"{out}: contact accuracy {cl['contact_accuracy']:.3f} (ground truth {cl['contact_accuracy_ground_truth']:.3f}), "
