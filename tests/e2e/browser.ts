@@ -7,6 +7,7 @@ import { mkdirSync } from 'node:fs';
 import { join } from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { chromium, type Browser, type Page } from 'playwright-core';
+import { afterAll, beforeAll } from 'vitest';
 import { preview, type PreviewServer } from 'vite';
 
 export const ROOT = fileURLToPath(new URL('../..', import.meta.url));
@@ -58,4 +59,21 @@ export async function openDemo(page: Page, url: string): Promise<void> {
   await page.goto(url);
   await page.waitForFunction(() => (window as unknown as { oneRig?: unknown }).oneRig, null, { timeout: 30_000 });
   await page.evaluate(() => (window as unknown as { oneRig: { ready: Promise<unknown> } }).oneRig.ready);
+}
+
+/** The built site served at `basePath` and one Chromium, for the tests of a file. */
+export function useSite(basePath = '/'): { readonly url: string; readonly browser: Browser } {
+  const site = { url: '', browser: null as unknown as Browser };
+  let server: PreviewServer | null = null;
+  beforeAll(async () => {
+    const s = await serve(basePath);
+    server = s.server;
+    site.url = s.url;
+    site.browser = await launch();
+  });
+  afterAll(async () => {
+    await site.browser?.close();
+    await server?.close();
+  });
+  return site;
 }

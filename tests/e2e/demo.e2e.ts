@@ -7,24 +7,11 @@ import { join } from 'node:path';
 import type { Browser, Page } from 'playwright-core';
 import { PNG } from 'pngjs';
 import { afterAll, beforeAll, describe, expect, it } from 'vitest';
-import { ARTIFACTS, launch, openDemo, serve, watch, WEBGPU_ARGS } from './browser';
+import { ARTIFACTS, WEBGPU_ARGS, launch, openDemo, useSite, watch } from './browser';
 
 /* eslint-disable @typescript-eslint/no-explicit-any */
 type Vec3 = [number, number, number];
-let browser: Browser;
-let url: string;
-let close: () => Promise<void>;
-
-beforeAll(async () => {
-  const s = await serve('/');
-  url = s.url;
-  close = () => s.server.close();
-  browser = await launch();
-});
-afterAll(async () => {
-  await browser?.close();
-  await close?.();
-});
+const site = useSite('/');
 
 /** A reachable point in front of character `id`'s chest, on its left side, world space. */
 async function frontPoint(page: Page, id: string): Promise<Vec3> {
@@ -38,9 +25,9 @@ async function frontPoint(page: Page, id: string): Promise<Vec3> {
 
 describe('demo page', () => {
   it('loads with no console errors, places a target by click, and the hand reaches it', async () => {
-    const page = await browser.newPage({ viewport: { width: 1280, height: 720 } });
+    const page = await site.browser.newPage({ viewport: { width: 1280, height: 720 } });
     const problems = watch(page);
-    await openDemo(page, `${url}?view=single&rig=R1&start=reference&compare=none&backend=wasm&paused=1`);
+    await openDemo(page, `${site.url}?view=single&rig=R1&start=reference&compare=none&backend=wasm&paused=1`);
     const chars = await page.evaluate(() => (window as any).oneRig.characters());
     expect(chars).toEqual([{ id: 'c0', rig: 'R1', model: 'R1-fe-moe-E1' }]);
     await page.evaluate(() => (window as any).oneRig.step(10));
@@ -94,9 +81,9 @@ describe('demo page', () => {
   });
 
   it('falls back to wasm when WebGPU is asked for but unavailable', async () => {
-    const page = await browser.newPage();
+    const page = await site.browser.newPage();
     const problems = watch(page);
-    await openDemo(page, `${url}?view=single&rig=R1&start=reference&compare=none&backend=webgpu&paused=1`);
+    await openDemo(page, `${site.url}?view=single&rig=R1&start=reference&compare=none&backend=webgpu&paused=1`);
     const stats = await page.evaluate(() => (window as any).oneRig.stats());
     expect(stats.backend).toBe('wasm');
     expect((await page.evaluate(() => (window as any).oneRig.notices())).join(' ')).toContain('WebGPU is not available');
@@ -115,7 +102,7 @@ describe('WebGPU (software adapter)', () => {
   it('runs a short rollout whose poses agree with wasm within 1e-3 m', async () => {
     const run = async (b: Browser, backend: string) => {
       const page = await b.newPage({ viewport: { width: 640, height: 400 } });
-      await openDemo(page, `${url}?view=single&rig=R1&start=reference&compare=none&backend=${backend}&paused=1`);
+      await openDemo(page, `${site.url}?view=single&rig=R1&start=reference&compare=none&backend=${backend}&paused=1`);
       const used = (await page.evaluate(() => (window as any).oneRig.stats())).backend;
       const poses = await page.evaluate(async () => {
         const r = (window as any).oneRig;
@@ -132,7 +119,7 @@ describe('WebGPU (software adapter)', () => {
       return { used, poses };
     };
     const a = await run(gpu, 'webgpu');
-    const b = await run(browser, 'wasm');
+    const b = await run(site.browser, 'wasm');
     expect(a.used).toBe('webgpu');
     expect(b.used).toBe('wasm');
     let worst = 0;

@@ -3,25 +3,12 @@
  * changes, inline errors, no leaks over add/remove cycles, a strict CSP, and dist/ served from
  * a sub-path with no 404s or console errors.
  */
-import type { Browser, Page } from 'playwright-core';
-import { afterAll, beforeAll, describe, expect, it } from 'vitest';
-import { launch, serve, watch } from './browser';
+import type { Page } from 'playwright-core';
+import { describe, expect, it } from 'vitest';
+import { useSite, watch } from './browser';
 
 /* eslint-disable @typescript-eslint/no-explicit-any */
-let browser: Browser;
-let url: string;
-let close: () => Promise<void>;
-
-beforeAll(async () => {
-  const s = await serve('/some/sub/path/');
-  url = s.url;
-  close = () => s.server.close();
-  browser = await launch();
-});
-afterAll(async () => {
-  await browser?.close();
-  await close?.();
-});
+const site = useSite('/some/sub/path/');
 
 const TWO = `<!doctype html><html><head><meta charset="utf-8"><title>two widgets</title>
 <script type="module" src="./one-rig-reach.js"></script></head><body>
@@ -31,15 +18,15 @@ const TWO = `<!doctype html><html><head><meta charset="utf-8"><title>two widgets
 
 /** Serve `html` at `path` under the site (optionally with headers), then open it. */
 async function openHtml(page: Page, path: string, html: string, headers: Record<string, string> = {}) {
-  await page.route(`${url}${path}`, (route) => route.fulfill({ status: 200, contentType: 'text/html', body: html, headers }));
-  await page.goto(`${url}${path}`);
+  await page.route(`${site.url}${path}`, (route) => route.fulfill({ status: 200, contentType: 'text/html', body: html, headers }));
+  await page.goto(`${site.url}${path}`);
 }
 
 const readyAll = (page: Page) => page.evaluate(() => Promise.all([...document.querySelectorAll('one-rig-reach')].map((e: any) => e.ready)));
 
 describe('<one-rig-reach>', () => {
   it('two widgets animate; changing rig on one leaves the other alone; bad attributes fail inline', async () => {
-    const page = await browser.newPage({ viewport: { width: 800, height: 700 } });
+    const page = await site.browser.newPage({ viewport: { width: 800, height: 700 } });
     const problems = watch(page);
     await openHtml(page, 'two.html', TWO);
     await readyAll(page);
@@ -86,7 +73,7 @@ describe('<one-rig-reach>', () => {
   });
 
   it('frees its characters and sessions when removed (20 add/remove cycles)', async () => {
-    const page = await browser.newPage({ viewport: { width: 600, height: 500 } });
+    const page = await site.browser.newPage({ viewport: { width: 600, height: 500 } });
     const problems = watch(page);
     await openHtml(page, 'cycles.html', '<!doctype html><html><head><meta charset="utf-8"><title>cycles</title>'
       + '<script type="module" src="./one-rig-reach.js"></script></head><body></body></html>');
@@ -114,7 +101,7 @@ describe('<one-rig-reach>', () => {
   });
 
   it('runs under a strict Content-Security-Policy', async () => {
-    const page = await browser.newPage({ viewport: { width: 600, height: 500 } });
+    const page = await site.browser.newPage({ viewport: { width: 600, height: 500 } });
     const problems = watch(page);
     const csp = "default-src 'self'; script-src 'self' 'wasm-unsafe-eval'; style-src 'self'; worker-src 'self'; img-src 'self' data: blob:; connect-src 'self'";
     const violations: string[] = [];
@@ -139,9 +126,9 @@ describe('<one-rig-reach>', () => {
 
 describe('dist/ from a sub-path', () => {
   it.each(['index.html', 'docs.html', 'embed.html?rig=R3&start=warm-frozen&autoplay=1'])('%s loads with no 404s and no console errors', async (path) => {
-    const page = await browser.newPage({ viewport: { width: 900, height: 700 } });
+    const page = await site.browser.newPage({ viewport: { width: 900, height: 700 } });
     const problems = watch(page);
-    await page.goto(`${url}${path}`);
+    await page.goto(`${site.url}${path}`);
     if (path === 'index.html') {
       await page.waitForFunction(() => (window as any).oneRig);
       await page.evaluate(() => (window as any).oneRig.ready);
