@@ -182,7 +182,7 @@ function resetPlots() {
   const el = $('#plot');
   plot?.destroy();
   plot = new uPlot({
-    width: el.clientWidth || 320, height: 120, legend: { show: true }, cursor: { show: false },
+    width: el.clientWidth || 300, height: 84, legend: { show: true }, cursor: { show: false },
     scales: { x: { time: false }, y: { range: [0, 1] } },
     axes: [{ show: false }, { size: 36, stroke: '#8a909a', grid: { stroke: 'rgba(128,128,128,0.15)' } }],
     series: [{}, { label: 'left hand (m)', stroke: HAND_COLORS[0], width: 2 }, { label: 'right hand (m)', stroke: HAND_COLORS[1], width: 2 }],
