@@ -10,6 +10,7 @@
 import { Raycaster, Vector2, Vector3, Group as ThreeGroup } from 'three';
 import type { Catalog, Manifest, ModelEntry, RigEntry } from '../core/manifest';
 import { parseManifest } from '../core/manifest';
+import { fromRootSpace, toRootSpace } from '../core/kinematics';
 import { PoseToBones } from '../core/pose';
 import type { Rig } from '../rig';
 import { Mannequin } from '../render/mannequin';
@@ -35,6 +36,8 @@ interface Slot {
   group: string;
   index: number;
   yaw: number;
+  rootPos: Float64Array; // [3] the placement as a root frame, for toRootSpace / fromRootSpace
+  rootRot: Float64Array; // [9] its yaw
   root: ThreeGroup;
   mannequin: Mannequin;
   gizmos: TargetGizmos;
@@ -85,6 +88,13 @@ export function workerClient(): SimClient {
 }
 
 const _ndc = new Vector2();
+const _p3 = new Float64Array(3);
+
+/** Row-major rotation about +Y by yaw (radians). */
+function yawMatrix(yaw: number): Float64Array {
+  const c = Math.cos(yaw), si = Math.sin(yaw);
+  return Float64Array.of(c, 0, si, 0, 1, 0, -si, 0, c);
+}
 const _ray = new Raycaster();
 const _v = new Vector3();
 
@@ -179,7 +189,7 @@ export class OneRigView {
       this.stage.scene.add(root);
       const j = rig.numJoints;
       return {
-        id: `c${i}`, model, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, root, mannequin, gizmos,
+        id: `c${i}`, model, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, rootPos: Float64Array.of(xs[i], 0, 0), rootRot: yawMatrix(0), root, mannequin, gizmos,
         bones: new PoseToBones(rig), pos: new Float32Array(3 * j), rot: new Float32Array(9 * j),
         pose: Float32Array.from(entry.start.pose), targets: Float32Array.from(entry.home.targets),
         gating: new Float32Array(Math.max(1, model.experts)), dist: new Float32Array(2), dirty: true, stale: true,
@@ -222,16 +232,16 @@ export class OneRigView {
     return { model: s.model, entry: s.entry, gating: s.gating, dist: s.dist };
   }
 
-  // ---- world <-> root space ---------------------------------------------------------------
+  // ---- world <-> root space (the placement is the character's root frame) -------------------
   private toRoot(s: Slot, p: ArrayLike<number>): Vec3 {
-    const dx = p[0] - s.root.position.x, dz = p[2] - s.root.position.z;
-    const c = Math.cos(s.yaw), si = Math.sin(s.yaw);
-    return [c * dx - si * dz, p[1] - s.root.position.y, si * dx + c * dz];
+    toRootSpace(p, null, 1, s.rootPos, s.rootRot, _p3, null);
+    return [_p3[0], _p3[1], _p3[2]];
   }
 
-  private toWorld(s: Slot, p: ArrayLike<number>, o = 0): Vec3 {
-    const c = Math.cos(s.yaw), si = Math.sin(s.yaw);
-    return [c * p[o] + si * p[o + 2] + s.root.position.x, p[o + 1] + s.root.position.y, -si * p[o] + c * p[o + 2] + s.root.position.z];
+  /** The point at p[o..o+3], root space -> world. */
+  private toWorld(s: Slot, p: Float32Array | number[], o = 0): Vec3 {
+    fromRootSpace(o ? (p as Float32Array).subarray(o, o + 3) : p, null, 1, s.rootPos, s.rootRot, _p3, null);
+    return [_p3[0], _p3[1], _p3[2]];
   }
 
   // ---- the public API -----------------------------------------------------------------------

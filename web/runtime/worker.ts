@@ -29,6 +29,8 @@ interface Group {
   pool: Float32Array[];
   held: boolean;
   autoplayOn: boolean;
+  radius: number; // contact radius of the rig (m)
+  frameSize: number; // floats in one GroupFrame.data
 }
 
 const post = (m: WorkerMessage, transfer: Transferable[] = []) => (self as unknown as Worker).postMessage(m, transfer);
@@ -159,9 +161,11 @@ async function addGroup(id: string, modelId: string, count: number) {
   await session(model);
   const rig = catalog.rigs.get(model.rig)!.entry;
   const autoplay = Array.from({ length: count }, (_, i) => new Autoplay(rig.reach, model.fps, autoplaySeed + 7919 * i));
+  const rollout = new Rollout(model, rig, count);
   groups.set(id, {
-    id, model, rollout: new Rollout(model, rig, count), contact: new Uint8Array(2 * count),
+    id, model, rollout, contact: new Uint8Array(2 * count),
     reached: new Uint8Array(2 * count), pending: new Uint8Array(2 * count), autoplay, pool: [], held: false, autoplayOn,
+    radius: rig.reach.contact_radius, frameSize: frameLayout(count, rollout.poseWidth, rollout.experts).size,
   });
   return { group: id, model: modelId, rig: model.rig, count };
 }
@@ -219,8 +223,7 @@ async function stepFrame(forcePost = false): Promise<void> {
 
 function detectContacts() {
   for (const g of groups.values()) {
-    const r = g.rollout;
-    const radius = catalog!.rigs.get(g.model.rig)!.entry.reach.contact_radius;
+    const r = g.rollout, radius = g.radius;
     for (let i = 0; i < r.batch; i++) {
       for (let h = 0; h < 2; h++) {
         const k = 2 * i + h, inside = r.handDistance(i, h as 0 | 1) < radius ? 1 : 0;
@@ -244,8 +247,7 @@ function postFrame() {
   for (const g of groups.values()) {
     const r = g.rollout;
     const lay = frameLayout(r.batch, r.poseWidth, r.experts);
-    let buf = g.pool.pop();
-    if (!buf || buf.length !== lay.size) buf = new Float32Array(lay.size);
+    const buf = g.pool.pop() ?? new Float32Array(g.frameSize);
     buf.set(r.pose, lay.pose);
     buf.set(r.targets, lay.targets);
     buf.set(r.gating, lay.gating);
@@ -381,7 +383,7 @@ self.onmessage = (e: MessageEvent) => {
     inFlight = Math.max(0, inFlight - 1);
     for (const b of msg.buffers as Float32Array[]) {
       for (const g of groups.values()) {
-        if (g.pool.length < 3 && b.length === frameLayout(g.rollout.batch, g.rollout.poseWidth, g.rollout.experts).size) {
+        if (g.pool.length < 3 && b.length === g.frameSize) {
           g.pool.push(b);
           break;
         }
