@@ -10,7 +10,7 @@ import torch
 from onerig.data.dataset import generate_rig, save_dataset
 from onerig.data.features import costs_from_pose
 from onerig.data.reaching import ReachConfig
-from onerig.eval import closed_loop, evaluate, metrics, target_events
+from onerig.eval import closed_loop, delayed, evaluate, metrics, target_events
 from onerig.models import build
 from onerig.rigs import load_rig
 
@@ -39,6 +39,16 @@ def test_ground_truth_scores_perfectly_against_itself(data):
     assert cl["reconstruction"] == 0 and cl["position_error_m"] == 0
     assert cl["targets"] > 0 and cl["contact_accuracy"] == cl["contact_accuracy_ground_truth"] > 0.3
     assert cl["foot_skating"] == 0 and cl["bone_length_error_m"] < 1e-6
+    assert cl["closest_approach_m"] < 0.1  # the median target is touched
+    late = res["contact_accuracy_when_late"]  # on time scores the same; far too late cannot touch
+    assert late["0"] == cl["contact_accuracy"] and late["15"] < 0.5 * late["0"]
+
+
+def test_delayed_clips_are_the_clip_late():
+    x = np.arange(2 * 6 * 3, dtype=np.float32).reshape(2, 6, 3)
+    y = delayed(x, 2)
+    assert np.array_equal(y[:, 2:], x[:, :4]) and np.array_equal(y[:, :2], x[:, :1].repeat(2, 1))
+    assert delayed(x, 0) is x
 
 
 def test_closed_loop_feeds_back_recomputed_costs(data):
@@ -94,3 +104,14 @@ def test_eval_cli_on_a_trained_tiny_run(data, tmp_path):
     st = res["stability"]
     assert st["frames"] == 300 and st["finite"] and st["target_blocks"] >= 1
     assert "one_step" in res and res["one_step"]["reconstruction"] < res["closed_loop"]["reconstruction"] * 10
+
+
+def test_flop_count_includes_the_lstm():
+    """The FLOP counter must see the LSTM's matmuls (oneDNN's fused kernel hides them): FE-LSTM
+    counts at least 2 * 4h * (in + h) per layer plus its output layer."""
+    from onerig.eval import complexity
+    rig = load_rig("R1")
+    m = build("fe-lstm", rig.num_joints, rig.selected_joints, rig.key_joints)
+    h, n_in = 256, 8 + 256 + 128  # phase + latent + CostEnc output
+    lstm_flops = 2 * 4 * h * ((n_in + h) + 3 * (h + h)) + 2 * h * m.mogen.out.out_features
+    assert complexity(m)["flops_per_step"] >= lstm_flops

@@ -10,6 +10,7 @@ clip's targets (as the browser runs it).
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -112,10 +113,12 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
     home = truth[0, 0, sl["V"]][:3 * K].reshape(K, 3)[:2]  # hand targets at frame 0 are home
     tp = truth[..., sl["V"]][..., :3 * K].reshape(truth.shape[:2] + (K, 3))[..., :2, :]
     ev = target_events(tp, home)
-    hit_p, hit_t = [], []
+    hit_p, hit_t, closest = [], [], []
     for c, h, a, b in ev:
-        hit_p.append((np.linalg.norm(p_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1) < CONTACT_M).any())
+        dist = np.linalg.norm(p_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1)
+        hit_p.append((dist < CONTACT_M).any())
         hit_t.append((np.linalg.norm(t_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1) < CONTACT_M).any())
+        closest.append(dist.min())
     hits = np.full((pred.shape[0], 2), 0.0)
     for (c, _, _, _), hp in zip(ev, hit_p):
         hits[c] += (float(hp), 1.0)
@@ -138,6 +141,9 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
         "contact_accuracy": float(np.mean(hit_p)) if ev else None,
         "contact_accuracy_ground_truth": float(np.mean(hit_t)) if ev else None,
         "targets": len(ev),
+        # the hand's closest approach to each spawned target while it is up (median, m): unlike
+        # contact accuracy, not a cliff at the 0.1 m threshold and the despawn time
+        "closest_approach_m": float(np.median(closest)) if ev else None,
         "cost_sum": float(np.abs(cost[..., :3 * K]).sum(-1).mean() + cost[..., 3 * K:].sum(-1).mean()),
         "foot_skating": skate,
         "hand_jerk_m_s3": jerk,
@@ -170,13 +176,30 @@ def complexity(model: OMG) -> dict:
     f = model.mean.numel()
     x = torch.zeros(1, f)
     sl = model.sl
-    with FlopCounterMode(display=False) as fc, torch.no_grad():
-        model.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])
+    # oneDNN's fused LSTM kernel (aten.mkldnn_rnn_layer) has no FLOP formula and would count
+    # as 0; without oneDNN the same LSTM maths runs as matmuls the counter sees
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # toggling oneDNN warns about an unrelated TF32 setting
+        with FlopCounterMode(display=False) as fc, torch.no_grad(), torch.backends.mkldnn.flags(enabled=False):
+            model.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])
     with Bytes(), torch.no_grad():
         model.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])
     params = sum(p.numel() for p in model.parameters())
     return {"parameters": params, "flops_per_step": int(fc.get_total_flops()),
             "weight_bytes": 4 * params, "activation_bytes_per_step": Bytes.total}
+
+
+LATE_FRAMES = (0, 2, 4, 6, 8, 10, 15)
+
+
+def delayed(x: np.ndarray, k: int) -> np.ndarray:
+    """Clips x [N, T, F] with every feature k frames late (the first frame held): the ground
+    truth's motion against the clip's own target schedule. A target despawns a few frames after
+    the data's hand touched it, so contact accuracy measures timing as much as reaching; this
+    shows how much (reported with the ground truth's metrics)."""
+    if k == 0:
+        return x
+    return np.concatenate([np.repeat(x[:, :1], k, 1), x[:, :-k]], 1)
 
 
 def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_clips: int | None = None) -> dict:
@@ -189,7 +212,8 @@ def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_
     def score(pred):
         return metrics(rig, pred, x, d["target_pos"][idx], fps, d["mean"], d["std"])
     if model is None:  # the ground truth evaluated by the same code
-        return {"rig": rig.name, "model": "ground-truth", "split": split, "closed_loop": score(x)}
+        return {"rig": rig.name, "model": "ground-truth", "split": split, "closed_loop": score(x),
+                "contact_accuracy_when_late": {str(k): score(delayed(x, k))["contact_accuracy"] for k in LATE_FRAMES}}
     xt = torch.from_numpy(x)
     return {"rig": rig.name, "split": split, "closed_loop": score(closed_loop(model, xt).numpy()),
             "one_step": score(one_step(model, xt).numpy()), **complexity(model)}
