@@ -52,7 +52,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(model=args.model, rig=args.rig, experiment=args.experiment, profile=args.profile,
                       data=args.data, runs=args.runs, warm_from=args.warm_from, ae_from=args.ae_from, seed=args.seed,
                       epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
-                      lr=args.lr, ae_weight=args.ae_weight, ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
+                      lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align,
+                      ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
     try:
         run = train(cfg)
     except (TrainError, ValueError) as e:
@@ -90,6 +91,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1) + "\n")
     cl = res["closed_loop"]
+    if "contact_accuracy_when_late" in res:
+        print("contact accuracy of the data itself, k frames late: " + ", ".join(
+            f"{k}: {v:.3f}" for k, v in res["contact_accuracy_when_late"].items()))
     print(f"{out}: contact accuracy {cl['contact_accuracy']:.3f} (ground truth {cl['contact_accuracy_ground_truth']:.3f}), "
           f"reconstruction {cl['reconstruction']:.4f}, position error {cl['position_error_m']:.3f} m")
     return 0
@@ -164,6 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="epochs at which the autoregression probability rises by 0.5 (default: the profile's)")
     s.add_argument("--ae-weight", type=float, default=1.0, help="weight of the autoencoder reconstruction loss")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
+    s.add_argument("--align", type=float, default=0.0, metavar="WEIGHT",
+                   help="E3/E4: weight of the latent alignment with the source rig's paired clips (0: the thesis)")
     s.set_defaults(func=cmd_train)
 
     s = sub.add_parser("train-set", help="retrain every model the demo ships (resumable; re-run to resume)")

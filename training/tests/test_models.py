@@ -122,25 +122,24 @@ def test_checkpoint_loads_without_pickle(data_dir, tmp_path):
 
 
 def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
-    import shutil
     import subprocess
     import sys
     d2 = tmp_path / "data"  # all five rigs, tiny
     d2.mkdir()
-    shutil.copy(data_dir / "R1.npz", d2 / "R1.npz")
-    for r in ("R2", "R3", "R4", "R5"):
+    for r in ("R1", "R2", "R3", "R4", "R5"):  # the same clip settings: the alignment study pairs them
         save_dataset(d2 / f"{r}.npz", generate_rig(load_rig(r), ReachConfig(clips=8, frames=30)))
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
                         "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads((tmp_path / "runs" / "demo-set.json").read_text())
     assert len(summary["runs"]) == 6 + 4 * 5 and summary["fc_cat_cluster"] in ("rbf", "vae", "dec")
-    for name in summary["runs"]:
+    assert [n.split("-E3")[1] for n in summary["studies"]] == ["-align-tiny-s2021"] * 4
+    for name in summary["runs"] + summary["studies"]:
         assert (tmp_path / "runs" / name / "metrics.json").exists(), name
     # re-running skips everything
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
                         "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
-    assert r.stderr.count("already trained") == 26 + 6  # and the six E0 autoencoder runs
+    assert r.stderr.count("already trained") == 26 + 6 + 4  # and the six E0 autoencoders, the four studies
     cfg = json.loads((tmp_path / "runs" / "R3-fe-moe-E3-tiny-s2021" / "config.json").read_text())["train"]
     assert cfg["ae_from"].endswith("R3-fe-moe-E0-sub16-tiny-s2021") and cfg["warm_from"].endswith("R1-fe-moe-E1-tiny-s2021")
     assert (tmp_path / "runs" / "R3-fe-moe-E0-sub16-tiny-s2021" / "metrics.json").exists()
@@ -149,9 +148,12 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
                         "--out", str(tmp_path / "results")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     rows = json.loads((tmp_path / "results" / "transfer.json").read_text())
-    assert {(x["rig"], x["model"], x["experiment"]) for x in rows} >= {("R3", "fe-moe", "E3"), ("R5", "fs-moe", "E3")}
-    assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 26
-    assert "| R2 |" in (tmp_path / "results" / "transfer.md").read_text()
+    assert {(x["rig"], x["model"], x["experiment"]) for x in rows} >= {
+        ("R3", "fe-moe", "E3"), ("R5", "fs-moe", "E3"), ("R4", "fe-moe", "E3+align")}
+    assert all(x["p_one_step_recon"] is None or 0 <= x["p_one_step_recon"] <= 1 for x in rows)
+    assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 30
+    md = (tmp_path / "results" / "transfer.md").read_text()
+    assert md.count("| R2 |") == 2 and "Teacher-forced one-step" in md
     # compact checkpoints: fp16, the E3 core stored once, loading gives the trained model back
     r = subprocess.run([sys.executable, "-m", "onerig", "pack", "--runs", str(tmp_path / "runs"),
                         "--out", str(tmp_path / "ck")], capture_output=True, text=True)
@@ -186,3 +188,23 @@ def test_e0_trains_only_the_autoencoder_and_e1_starts_from_it(data_dir, tmp_path
     e1 = model_from_checkpoint(train(_cfg(data_dir, tmp_path, epochs=1, lr=0.0, ae_from=str(e0),
                                           discriminator=False), progress=False) / CHECKPOINT)
     assert same(e1.enc, ae.enc) and same(e1.dec, ae.dec) and same(e1.mogen, init.mogen)
+
+
+def test_aligned_e3_pulls_the_latent_to_the_source_and_keeps_the_core(data_dir, tmp_path):
+    from onerig.train.loop import align_loss, source_pairs
+    src = train(_cfg(data_dir, tmp_path), progress=False)
+    kw = dict(rig="R4", experiment="E3", warm_from=str(src), epochs=4, discriminator=False)
+    plain = train(_cfg(data_dir, tmp_path, **kw), progress=False)
+    cfg = _cfg(data_dir, tmp_path, align_weight=10.0, **kw)
+    aligned = train(cfg, progress=False)
+    assert aligned.name.endswith("-align-tiny-s2021") and aligned != plain
+    assert "align" in (aligned / "loss.csv").read_text().splitlines()[0]
+    source, poses = source_pairs(cfg.resolved())
+    x = torch.from_numpy(np.load(data_dir / "R4.npz")["X"][:4])
+    m_plain, m_aligned = model_from_checkpoint(plain / CHECKPOINT), model_from_checkpoint(aligned / CHECKPOINT)
+    sl = m_plain.sl
+    with torch.no_grad():
+        err = [float(align_loss(m, source, x[..., sl["S"]], poses[:4])) for m in (m_plain, m_aligned)]
+    assert err[1] < 0.75 * err[0], err  # the same clips on R1 and R4 now meet in one latent
+    for a, b in zip(source.mogen.state_dict().values(), m_aligned.mogen.state_dict().values()):
+        assert torch.equal(a, b)  # still E3: the core is frozen

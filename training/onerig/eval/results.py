@@ -3,8 +3,10 @@
 Evaluates every run of the demo set (runs/demo-set.json) closed-loop on its rig's test clips,
 copies each run's metrics JSON to results/runs/, and writes results/transfer.md and
 results/transfer.json: for R2-R5, FE-MoE E2 (cold) vs E3 (warm, frozen core) vs E4 (warm,
-tuned), and FC-CAT / FS E3 beside them, with contact accuracy and reconstruction error and
-one-sided Mann-Whitney U p-values over test clips (scipy) for "warm beats cold".
+tuned), FC-CAT / FS E3 and the alignment study (FE-MoE E3 + latent alignment) beside them,
+with closed-loop contact accuracy and reconstruction error and the teacher-forced one-step
+reconstruction, each with one-sided Mann-Whitney U p-values over test clips (scipy) for "warm
+beats cold".
 """
 from __future__ import annotations
 
@@ -17,7 +19,8 @@ from scipy.stats import mannwhitneyu
 from onerig.eval import evaluate
 from onerig.train.loop import CHECKPOINT, model_from_checkpoint
 
-COLUMNS = (("fe-moe", "E2"), ("fe-moe", "E3"), ("fe-moe", "E4"), ("fc-cat", "E3"), ("fs-moe", "E3"))
+COLUMNS = (("fe-moe", "E2"), ("fe-moe", "E3"), ("fe-moe", "E4"), ("fc-cat", "E3"), ("fs-moe", "E3"),
+           ("fe-moe", "E3+align"))
 
 
 def run_metrics(run: Path, data: str) -> dict:
@@ -46,38 +49,49 @@ def results_cli(args) -> int:
     out = Path(args.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     by = {}
-    for name in summary["runs"]:
+    for name in summary["runs"] + summary.get("studies", []):
         m = run_metrics(runs / name, args.data)
         shutil.copy(runs / name / "eval-test.json", out / "runs" / f"{name}.json")
         t = m["train"]
         fam = "fc-cat" if t["model"].startswith("fc-cat") else t["model"]
-        by[(t["rig"], fam, t["experiment"])] = m
+        by[(t["rig"], fam, t["experiment"] + ("+align" if t.get("align_weight") else ""))] = m
     rows, table = [], []
-    head = "| rig | " + " | ".join(f"{f} {e}" for f, e in COLUMNS) + " |"
+    head = ["| rig | " + " | ".join(f"{f} {e}" for f, e in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     table += [f"Contact accuracy on test clips (closed loop; ground truth in brackets) and reconstruction "
               f"error; p: one-sided Mann-Whitney U over test clips against FE-MoE E2 (cold start), seed "
-              f"{summary.get('seed', 2021)}, profile {summary['profile']}, FC-CAT layer {summary['fc_cat_cluster']}.", "",
-              head, "|---" * (len(COLUMNS) + 1) + "|"]
+              f"{summary.get('seed', 2021)}, profile {summary['profile']}, FC-CAT layer {summary['fc_cat_cluster']}.",
+              "", *head]
+    one_step = ["", "Teacher-forced one-step reconstruction error on the same test clips (each frame predicted "
+                "from the true previous frame); p: one-sided Mann-Whitney U against FE-MoE E2.", "", *head]
     for rig in ("R2", "R3", "R4", "R5"):
         cold = by.get((rig, "fe-moe", "E2"))
-        cells = []
+        cells, cells_1 = [], []
         for fam, e in COLUMNS:
             m = by.get((rig, fam, e))
             if m is None:
                 cells.append("-")
+                cells_1.append("-")
                 continue
-            cl = m["closed_loop"]
+            cl, os_ = m["closed_loop"], m["one_step"]
             cell = f"{cl['contact_accuracy']:.3f} ({cl['contact_accuracy_ground_truth']:.3f}), {cl['reconstruction']:.3f}"
+            cell_1 = f"{os_['reconstruction']:.4f}"
             if cold is not None and (fam, e) != ("fe-moe", "E2"):
                 pc = _p(cl["per_clip_contact_accuracy"], cold["closed_loop"]["per_clip_contact_accuracy"], True)
                 pr = _p(cl["per_clip_reconstruction"], cold["closed_loop"]["per_clip_reconstruction"], False)
+                p1 = _p(os_["per_clip_reconstruction"], cold["one_step"]["per_clip_reconstruction"], False)
                 cell += f"; p {pc:.2g} / {pr:.2g}" if pc is not None and pr is not None else ""
+                cell_1 += f"; p {p1:.2g}" if p1 is not None else ""
                 rows.append({"rig": rig, "model": fam, "experiment": e, "p_contact": pc, "p_recon": pr,
-                             "contact": cl["contact_accuracy"], "recon": cl["reconstruction"],
+                             "p_one_step_recon": p1, "contact": cl["contact_accuracy"], "recon": cl["reconstruction"],
+                             "one_step_recon": os_["reconstruction"],
                              "cold_contact": cold["closed_loop"]["contact_accuracy"],
-                             "cold_recon": cold["closed_loop"]["reconstruction"]})
+                             "cold_recon": cold["closed_loop"]["reconstruction"],
+                             "cold_one_step_recon": cold["one_step"]["reconstruction"]})
             cells.append(cell)
+            cells_1.append(cell_1)
         table.append(f"| {rig} | " + " | ".join(cells) + " |")
+        one_step.append(f"| {rig} | " + " | ".join(cells_1) + " |")
+    table += one_step
     (out / "transfer.md").write_text("\n".join(table) + "\n")
     (out / "transfer.json").write_text(json.dumps(rows, indent=1) + "\n")
     print("\n".join(table))

@@ -62,6 +62,11 @@ class TrainConfig:
     discriminator: bool = True
     phase_blend: float = 0.9
     ae_weight: float = 1.0  # autoencoder reconstruction of each input pose (the thesis's E0, folded in)
+    # E3/E4: latent alignment with the source rig (0 = the thesis's protocol). The IK data is
+    # paired: clip c of every rig reaches for the same (scaled) targets on the same schedule, so
+    # the new rig's encoder is pulled to where the source encoder puts the source rig's pose of
+    # the same clip frame, and the new decoder learns to decode those source latents
+    align_weight: float = 0.0
     model_overrides: dict = field(default_factory=dict)
 
     def resolved(self) -> "TrainConfig":
@@ -89,8 +94,13 @@ class TrainConfig:
     def warm(self) -> bool:
         return self.experiment in ("E3", "E4")
 
+    @property
+    def aligned(self) -> bool:
+        return self.warm and self.align_weight > 0
+
     def run_name(self) -> str:
         sub = "-sub16" if self.subset and self.experiment in ("E0", "E1") else ""
+        sub += "-align" if self.aligned else ""
         return f"{self.rig}-{self.model}-{self.experiment}{sub}-{self.profile}-s{self.seed}"
 
     def ar_probability(self, epoch: int) -> float:

@@ -38,20 +38,51 @@ class TrainError(ValueError):
     pass
 
 
+def _dataset(data: str, rig: str) -> tuple[Path, dict]:
+    path = Path(data) / f"{rig}.npz"
+    if not path.exists():
+        raise TrainError(f"{path}: no dataset (run `python -m onerig data --rig {rig}` first)")
+    return path, load_dataset(path)
+
+
+def train_indices(cfg: TrainConfig, d: dict) -> np.ndarray:
+    """The clip indices cfg trains on (the same on every rig: splits and subsets are by clip)."""
+    train = np.nonzero(d["subset16"] if cfg.clips == "subset16" else d["split"] == 0)[0]
+    return train[:cfg.max_clips] if cfg.max_clips else train
+
+
 def load_clips(cfg: TrainConfig):
     """The rig's dataset: (rig, train clips [N, T, F], val clips, mean, std)."""
-    path = Path(cfg.data) / f"{cfg.rig}.npz"
-    if not path.exists():
-        raise TrainError(f"{path}: no dataset (run `python -m onerig data --rig {cfg.rig}` first)")
-    d = load_dataset(path)
-    sel = d["subset16"] if cfg.clips == "subset16" else d["split"] == 0
-    train = np.nonzero(sel)[0]
-    if cfg.max_clips:
-        train = train[:cfg.max_clips]
+    path, d = _dataset(cfg.data, cfg.rig)
     val = np.nonzero(d["split"] == 1)[0][:max(4, (cfg.max_clips or 10 ** 9) // 4)]
     x = d["X"]
-    return (parse_rig(d["schema"]["rig"], str(path)), torch.from_numpy(x[train]),
+    return (parse_rig(d["schema"]["rig"], str(path)), torch.from_numpy(x[train_indices(cfg, d)]),
             torch.from_numpy(x[val]), d["mean"], d["std"])
+
+
+def source_pairs(cfg: TrainConfig):
+    """For latent alignment: (source model, its rig's poses of cfg's training clips [N, T, 12J'])."""
+    src_cfg = json.loads((Path(cfg.warm_from) / "config.json").read_text())["train"]
+    path, d = _dataset(cfg.data, src_cfg["rig"])
+    _, mine = _dataset(cfg.data, cfg.rig)
+    if d["X"].shape[:2] != mine["X"].shape[:2] or not np.array_equal(d["subset16"], mine["subset16"]):
+        raise TrainError(f"{path}: {d['X'].shape[0]} clips of {d['X'].shape[1]} frames, {cfg.rig} has "
+                         f"{mine['X'].shape[0]} of {mine['X'].shape[1]}; alignment needs datasets generated with the "
+                         "same clip settings")
+    x = d["X"][train_indices(cfg, d)]
+    src = model_from_checkpoint(Path(cfg.warm_from) / CHECKPOINT)
+    for p in src.parameters():
+        p.requires_grad_(False)
+    return src, torch.from_numpy(x[..., src.sl["S"]])
+
+
+def align_loss(model: OMG, src: OMG, pose: torch.Tensor, src_pose: torch.Tensor) -> torch.Tensor:
+    """pose [..., 12J] of this rig and src_pose [..., 12J'] of the same clip frames on the source
+    rig: the encoder regresses the source latent, the decoder decodes it to this rig's pose."""
+    with torch.no_grad():
+        z_src = src.encode(src_pose)
+    return (F.mse_loss(model.encode(pose), z_src)
+            + F.mse_loss(model.dec(z_src), model.normalise(pose, "S")))
 
 
 def model_for(cfg: TrainConfig, rig, mean, std) -> OMG:
@@ -150,6 +181,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
         if not cfg.warm_from:
             raise TrainError(f"{cfg.experiment} needs --warm-from (the R1 E1 run folder)")
         warm_start(model, cfg.warm_from, freeze=cfg.freeze_core)
+    src, src_poses = source_pairs(cfg) if cfg.aligned else (None, None)
     if cfg.experiment == "E0":  # only the autoencoder trains
         for p in model.parameters():
             p.requires_grad_(False)
@@ -198,6 +230,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
             else:
                 w = windows(train_x[idx], cfg.window)
                 recon, reg, fakes = rollout_window(model, w, p_ar, gen, cfg.ae_weight)
+                if src is not None:
+                    reg["align"] = cfg.align_weight * align_loss(
+                        model, src, w[..., model.sl["S"]], windows(src_poses[idx], cfg.window))
                 size = w.shape[0] * (w.shape[1] - 1)
             loss = recon + sum(reg.values(), torch.zeros(()))
             opt.zero_grad(set_to_none=True)
