@@ -37,6 +37,10 @@ def test_every_registry_model_runs_forward_and_backward(name):
     grads = [p.grad for p in m.parameters() if p.requires_grad]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
     assert parse_name(name)["mogen"] in name
+    # a clustering layer's KL / orthogonality term is a training loss: present while training only
+    assert bool(out["reg"]) == (m.cluster is not None)
+    with torch.no_grad():
+        assert m.eval().step(torch.randn(b, 8), torch.randn(b, 12 * rig.num_joints), torch.randn(b, 60))["reg"] == {}
 
 
 def test_moe_summed_experts_equal_blended_weights():

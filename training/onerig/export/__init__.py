@@ -122,7 +122,7 @@ def headline(metrics_dir: Path, run: str) -> dict | None:
         return None
     m = json.loads(path.read_text()).get("closed_loop", {})
     keys = ("contact_accuracy", "contact_accuracy_ground_truth", "reconstruction", "position_error_m",
-            "rotation_error_rad", "foot_skating", "bone_length_error_m", "hand_jerk_m_s3")
+            "rotation_error_rad", "foot_skating", "bone_length_error_m", "hand_jerk_m_s3", "closest_approach_m")
     return {k: m[k] for k in keys if isinstance(m.get(k), (int, float))}
 
 

@@ -104,9 +104,10 @@ class RBFLayer(nn.Module):
     def forward(self, z):
         d = torch.cdist(z, self.mu)  # [B, C]
         psi = torch.exp(-(self.log_sigma.exp() * d) ** 2)
+        if not self.training:  # a training loss only (and, as C x C x latent, most of the step's FLOPs)
+            return psi, {}
         eye = torch.eye(len(self.mu), device=z.device)
-        reg = {"ortho": 0.1 * (self.mu @ self.mu.T - eye).abs().mean()}
-        return psi, reg
+        return psi, {"ortho": 0.1 * (self.mu @ self.mu.T - eye).abs().mean()}
 
 
 class VAELayer(nn.Module):
@@ -119,9 +120,10 @@ class VAELayer(nn.Module):
 
     def forward(self, z):
         mu, lv = self.mu(z), self.logvar(z).clamp(-10, 10)
-        psi = mu + torch.exp(0.5 * lv) * torch.randn_like(mu) if self.training else mu
-        kl = (-0.5 * (1 + lv - mu ** 2 - lv.exp()).sum(-1)).mean()
-        return psi, {"kl": kl}
+        if not self.training:
+            return mu, {}
+        psi = mu + torch.exp(0.5 * lv) * torch.randn_like(mu)
+        return psi, {"kl": (-0.5 * (1 + lv - mu ** 2 - lv.exp()).sum(-1)).mean()}
 
 
 class DECLayer(nn.Module):
@@ -136,6 +138,8 @@ class DECLayer(nn.Module):
     def forward(self, z):
         q = (1 + torch.cdist(z, self.mu) ** 2 / self.alpha) ** (-(self.alpha + 1) / 2)
         q = q / q.sum(-1, keepdim=True)
+        if not self.training:
+            return q, {}
         with torch.no_grad():
             p = q ** 2 / q.sum(0, keepdim=True)
             p = p / p.sum(-1, keepdim=True)
