@@ -40,8 +40,18 @@ def test_ground_truth_scores_perfectly_against_itself(data):
     assert cl["targets"] > 0 and cl["contact_accuracy"] == cl["contact_accuracy_ground_truth"] > 0.3
     assert cl["foot_skating"] == 0 and cl["bone_length_error_m"] < 1e-6
     assert cl["closest_approach_m"] < 0.1  # the median target is touched
+    # a hand frozen at its first pose misses what it never approaches
+    x = load_dataset_x(d / "R4.npz")
+    still = np.repeat(x[:, :1], x.shape[1], 1)
+    ms = metrics(rig, still, x, None, 60.0, np.zeros(x.shape[-1]), np.ones(x.shape[-1]))
+    assert ms["contact_accuracy"] < cl["contact_accuracy"] and ms["missed_while_approaching"] < 0.2
     late = res["contact_accuracy_when_late"]  # on time scores the same; far too late cannot touch
     assert late["0"] == cl["contact_accuracy"] and late["15"] < 0.5 * late["0"]
+
+
+def load_dataset_x(path):
+    from onerig.data.dataset import load_dataset
+    return load_dataset(path)["X"]
 
 
 def test_delayed_clips_are_the_clip_late():

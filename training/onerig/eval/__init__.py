@@ -113,12 +113,13 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
     home = truth[0, 0, sl["V"]][:3 * K].reshape(K, 3)[:2]  # hand targets at frame 0 are home
     tp = truth[..., sl["V"]][..., :3 * K].reshape(truth.shape[:2] + (K, 3))[..., :2, :]
     ev = target_events(tp, home)
-    hit_p, hit_t, closest = [], [], []
+    hit_p, hit_t, closest, approaching = [], [], [], []
     for c, h, a, b in ev:
         dist = np.linalg.norm(p_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1)
         hit_p.append((dist < CONTACT_M).any())
         hit_t.append((np.linalg.norm(t_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1) < CONTACT_M).any())
         closest.append(dist.min())
+        approaching.append(bool(dist.argmin() >= len(dist) - 3))  # closest in the last 3 frames up
     hits = np.full((pred.shape[0], 2), 0.0)
     for (c, _, _, _), hp in zip(ev, hit_p):
         hits[c] += (float(hp), 1.0)
@@ -144,6 +145,10 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
         # the hand's closest approach to each spawned target while it is up (median, m): unlike
         # contact accuracy, not a cliff at the 0.1 m threshold and the despawn time
         "closest_approach_m": float(np.median(closest)) if ev else None,
+        # of the targets missed, the fraction the hand was still closing in on when they despawned
+        # (too slow rather than elsewhere)
+        "missed_while_approaching": (float(np.mean([a for a, hp in zip(approaching, hit_p) if not hp]))
+                                     if ev and not all(hit_p) else None),
         "cost_sum": float(np.abs(cost[..., :3 * K]).sum(-1).mean() + cost[..., 3 * K:].sum(-1).mean()),
         "foot_skating": skate,
         "hand_jerk_m_s3": jerk,
