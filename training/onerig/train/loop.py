@@ -5,7 +5,8 @@ frame by frame; with the scheduled autoregression probability p each window's ne
 the model's own output, fed back exactly as the closed-loop rollout does (the phase and pose
 from the model, the targets from the data, the costs recomputed from the decoded pose).
 Loss: MSE of the normalised prediction (phase, pose, cost) plus the clustering layer's KL or
-orthogonality term. An LSGAN discriminator learns real vs generated pose windows on the side;
+orthogonality term (and, for aligned E3/E4 runs, the latent alignment with the source rig's
+paired clips, `align_loss`). An LSGAN discriminator learns real vs generated pose windows on the side;
 its losses are reported only.
 
 Run folder runs/<rig>-<model>-<experiment>-<profile>-s<seed>/: config.json, checkpoint.pt
