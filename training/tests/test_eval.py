@@ -45,6 +45,7 @@ def test_ground_truth_scores_perfectly_against_itself(data):
     still = np.repeat(x[:, :1], x.shape[1], 1)
     ms = metrics(rig, still, x, None, 60.0, np.zeros(x.shape[-1]), np.ones(x.shape[-1]))
     assert ms["contact_accuracy"] < cl["contact_accuracy"] and ms["missed_while_approaching"] < 0.2
+    assert all(v[0] == v[1] < 1 for v in cl["distance_left_after_frames"].values())  # the hands approach
     late = res["contact_accuracy_when_late"]  # on time scores the same; far too late cannot touch
     assert late["0"] == cl["contact_accuracy"] and late["15"] < 0.5 * late["0"]
 

@@ -24,6 +24,7 @@ from onerig.models.omg import N_COST, OMG, feature_slices
 from onerig.rigs import Rig, parse_rig
 
 CONTACT_M = 0.1
+LEFT_AFTER = (10, 20, 30)  # frames after a spawn at which the distance still to go is reported
 
 
 @torch.no_grad()
@@ -114,12 +115,17 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
     tp = truth[..., sl["V"]][..., :3 * K].reshape(truth.shape[:2] + (K, 3))[..., :2, :]
     ev = target_events(tp, home)
     hit_p, hit_t, closest, approaching = [], [], [], []
+    left = {k: [] for k in LEFT_AFTER}  # (model, data) distance left k frames after a spawn / at the spawn
     for c, h, a, b in ev:
         dist = np.linalg.norm(p_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1)
         hit_p.append((dist < CONTACT_M).any())
         hit_t.append((np.linalg.norm(t_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1) < CONTACT_M).any())
         closest.append(dist.min())
         approaching.append(bool(dist.argmin() >= len(dist) - 3))  # closest in the last 3 frames up
+        d_true = np.linalg.norm(t_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1)
+        for k in LEFT_AFTER:
+            if k < b - a:
+                left[k].append((dist[k] / d_true[0], d_true[k] / d_true[0]))
     hits = np.full((pred.shape[0], 2), 0.0)
     for (c, _, _, _), hp in zip(ev, hit_p):
         hits[c] += (float(hp), 1.0)
@@ -147,6 +153,8 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
         "closest_approach_m": float(np.median(closest)) if ev else None,
         # of the targets missed, the fraction the hand was still closing in on when they despawned
         # (too slow rather than elsewhere)
+        # median fraction of the distance at a spawn that is left k frames later: [model, data]
+        "distance_left_after_frames": {str(k): np.median(np.array(v), 0).tolist() for k, v in left.items() if v},
         "missed_while_approaching": (float(np.mean([a for a, hp in zip(approaching, hit_p) if not hp]))
                                      if ev and not all(hit_p) else None),
         "cost_sum": float(np.abs(cost[..., :3 * K]).sum(-1).mean() + cost[..., 3 * K:].sum(-1).mean()),
