@@ -10,8 +10,8 @@ Experiments:
       rig, so it is transferred and frozen too: only the decoder trains)
   E4  like E3 with everything trainable
 Profiles scale epochs and data: `paper` is the thesis (E1 51 epochs, autoregression +0.5 at
-epochs 20 and 40; E2-E4 31 epochs, +0.5 at 10 and 20); `cpu` fits the demo set on 2 cores;
-`tiny` is for tests.
+epochs 20 and 40; E2-E4 31 epochs, +0.5 at 10 and 20); `cpu` fits the demo set on 2 cores (an
+entry "E1:<model>" gives one model's reference run its own epochs); `tiny` is for tests.
 """
 from __future__ import annotations
 
@@ -28,7 +28,10 @@ PROFILES = {
     # two at a time) fits about 75 minutes. Early
     # autoregression raised R1's closed-loop contact accuracy from 0.127 (milestones 12/24)
     # to 0.312 (4/8) and 0.382 (1/2) in measured runs (docs/training.md).
-    "cpu": {"E0": (40, (), None), "E1": (20, (1, 2), None), "E2": (20, (1, 2), None)},
+    "cpu": {"E0": (40, (), None), "E1": (20, (1, 2), None), "E2": (20, (1, 2), None),
+            # the core every demo rig runs on gets twice the epochs: measured on R1, 40 epochs
+            # raised closed-loop contact accuracy from 0.292 to 0.459 (docs/training.md)
+            "E1:fe-moe": (40, (1, 2), None)},
     "tiny": {"E0": (2, (), 4), "E1": (2, (1,), 4), "E2": (2, (1,), 4)},
 }
 # learning rate per profile: the thesis's 1e-4, or 1e-3 where the step budget is small
@@ -76,7 +79,8 @@ class TrainConfig:
         if self.profile not in PROFILES:
             raise ValueError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
         group = self.experiment if self.experiment in ("E0", "E1") else "E2"
-        epochs, ms, max_clips = PROFILES[self.profile][group]
+        prof = PROFILES[self.profile]
+        epochs, ms, max_clips = prof.get(f"{group}:{self.model}", prof[group])
         lr = self.lr if self.lr is not None else PROFILE_LR[self.profile]
         return dataclasses.replace(self, epochs=self.epochs or epochs, lr=lr,
                                    ar_milestones=tuple(self.ar_milestones or ms),
