@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from onerig.data.dataset import generate_rig, save_dataset
+from onerig.data.dataset import generate_rig, load_dataset, save_dataset
 from onerig.data.reaching import ReachConfig
 from onerig.models import REGISTRY, build, parse_name
 from onerig.models.layers import MoE
@@ -203,7 +203,7 @@ def test_aligned_e3_pulls_the_latent_to_the_source_and_keeps_the_core(data_dir, 
     aligned = train(cfg, progress=False)
     assert aligned.name.endswith("-align-tiny-s2021") and aligned != plain
     assert "align" in (aligned / "loss.csv").read_text().splitlines()[0]
-    source, poses = source_pairs(cfg.resolved())
+    source, poses = source_pairs(cfg.resolved(), load_dataset(data_dir / "R4.npz"))
     x = torch.from_numpy(np.load(data_dir / "R4.npz")["X"][:4])
     m_plain, m_aligned = model_from_checkpoint(plain / CHECKPOINT), model_from_checkpoint(aligned / CHECKPOINT)
     sl = m_plain.sl

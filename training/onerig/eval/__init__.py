@@ -118,11 +118,11 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
     left = {k: [] for k in LEFT_AFTER}  # (model, data) distance left k frames after a spawn / at the spawn
     for c, h, a, b in ev:
         dist = np.linalg.norm(p_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1)
+        d_true = np.linalg.norm(t_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1)
         hit_p.append((dist < CONTACT_M).any())
-        hit_t.append((np.linalg.norm(t_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1) < CONTACT_M).any())
+        hit_t.append((d_true < CONTACT_M).any())
         closest.append(dist.min())
         approaching.append(bool(dist.argmin() >= len(dist) - 3))  # closest in the last 3 frames up
-        d_true = np.linalg.norm(t_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1)
         for k in LEFT_AFTER:
             if k < b - a:
                 left[k].append((dist[k] / d_true[0], d_true[k] / d_true[0]))
@@ -151,10 +151,10 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
         # the hand's closest approach to each spawned target while it is up (median, m): unlike
         # contact accuracy, not a cliff at the 0.1 m threshold and the despawn time
         "closest_approach_m": float(np.median(closest)) if ev else None,
-        # of the targets missed, the fraction the hand was still closing in on when they despawned
-        # (too slow rather than elsewhere)
         # median fraction of the distance at a spawn that is left k frames later: [model, data]
         "distance_left_after_frames": {str(k): np.median(np.array(v), 0).tolist() for k, v in left.items() if v},
+        # of the targets missed, the fraction the hand was still closing in on when they despawned
+        # (too slow rather than elsewhere)
         "missed_while_approaching": (float(np.mean([a for a, hp in zip(approaching, hit_p) if not hp]))
                                      if ev and not all(hit_p) else None),
         "cost_sum": float(np.abs(cost[..., :3 * K]).sum(-1).mean() + cost[..., 3 * K:].sum(-1).mean()),

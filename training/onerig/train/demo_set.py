@@ -75,7 +75,8 @@ def stage2(base: TrainConfig, cluster: str) -> list[TrainConfig]:
 
 
 def studies(base: TrainConfig) -> list[TrainConfig]:
-    return [dataclasses.replace(r, align_weight=ALIGN_WEIGHT) for r in stage2(base, "rbf")
+    # FE-MoE's stage-2 runs do not depend on the FC-CAT clustering layer, so any one will do here
+    return [dataclasses.replace(r, align_weight=ALIGN_WEIGHT) for r in stage2(base, CLUSTER_CHOICES[0])
             if r.model == "fe-moe" and r.experiment == "E3"]
 
 

@@ -53,19 +53,19 @@ def train_indices(cfg: TrainConfig, d: dict) -> np.ndarray:
 
 
 def load_clips(cfg: TrainConfig):
-    """The rig's dataset: (rig, train clips [N, T, F], val clips, mean, std)."""
+    """The rig's dataset: (rig, train clips [N, T, F], val clips, mean, std, the whole dataset)."""
     path, d = _dataset(cfg.data, cfg.rig)
     val = np.nonzero(d["split"] == 1)[0][:max(4, (cfg.max_clips or 10 ** 9) // 4)]
     x = d["X"]
     return (parse_rig(d["schema"]["rig"], str(path)), torch.from_numpy(x[train_indices(cfg, d)]),
-            torch.from_numpy(x[val]), d["mean"], d["std"])
+            torch.from_numpy(x[val]), d["mean"], d["std"], d)
 
 
-def source_pairs(cfg: TrainConfig):
-    """For latent alignment: (source model, its rig's poses of cfg's training clips [N, T, 12J'])."""
+def source_pairs(cfg: TrainConfig, mine: dict):
+    """For latent alignment: (source model, its rig's poses of cfg's training clips [N, T, 12J']).
+    mine: cfg's own rig's dataset (load_dataset), whose clips the source's must pair with."""
     src_cfg = json.loads((Path(cfg.warm_from) / "config.json").read_text())["train"]
     path, d = _dataset(cfg.data, src_cfg["rig"])
-    _, mine = _dataset(cfg.data, cfg.rig)
     if d["X"].shape[:2] != mine["X"].shape[:2] or not np.array_equal(d["subset16"], mine["subset16"]):
         raise TrainError(f"{path}: {d['X'].shape[0]} clips of {d['X'].shape[1]} frames, {cfg.rig} has "
                          f"{mine['X'].shape[0]} of {mine['X'].shape[1]}; alignment needs datasets generated with the "
@@ -168,7 +168,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
 
     cfg = cfg.resolved()
     torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
-    rig, train_x, val_x, mean, std = load_clips(cfg)
+    rig, train_x, val_x, mean, std, dataset = load_clips(cfg)
     run = Path(cfg.runs) / cfg.run_name()
     run.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
@@ -182,7 +182,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
         if not cfg.warm_from:
             raise TrainError(f"{cfg.experiment} needs --warm-from (the R1 E1 run folder)")
         warm_start(model, cfg.warm_from, freeze=cfg.freeze_core)
-    src, src_poses = source_pairs(cfg) if cfg.aligned else (None, None)
+    src, src_poses = source_pairs(cfg, dataset) if cfg.aligned else (None, None)
     if cfg.experiment == "E0":  # only the autoencoder trains
         for p in model.parameters():
             p.requires_grad_(False)
