@@ -52,7 +52,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(model=args.model, rig=args.rig, experiment=args.experiment, profile=args.profile,
                       data=args.data, runs=args.runs, warm_from=args.warm_from, ae_from=args.ae_from, seed=args.seed,
                       epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
-                      lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align,
+                      lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align, window_fraction=args.window_fraction,
                       ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
     try:
         run = train(cfg)
@@ -101,8 +101,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_train_set(args: argparse.Namespace) -> int:
     from onerig.train.demo_set import train_set_cli
+    from onerig.train.loop import TrainError
 
-    return train_set_cli(args)
+    try:
+        return train_set_cli(args)
+    except (TrainError, ValueError) as e:
+        raise RigError(str(e)) from None
 
 
 def cmd_results(args: argparse.Namespace) -> int:
@@ -167,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ar-milestones", type=int, nargs="+", metavar="EPOCH",
                    help="epochs at which the autoregression probability rises by 0.5 (default: the profile's)")
     s.add_argument("--ae-weight", type=float, default=1.0, help="weight of the autoencoder reconstruction loss")
+    s.add_argument("--window-fraction", type=float, default=1.0,
+                   help="share of each batch's windows that train, drawn at random (1: the thesis, all)")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
     s.add_argument("--align", type=float, default=0.0, metavar="WEIGHT",
                    help="E3/E4: weight of the latent alignment with the source rig's paired clips (0: the thesis)")

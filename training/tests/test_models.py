@@ -11,7 +11,7 @@ from onerig.models import REGISTRY, build, parse_name
 from onerig.models.layers import MoE
 from onerig.rigs import load_rig
 from onerig.train.config import TrainConfig
-from onerig.train.loop import CHECKPOINT, load_checkpoint, model_from_checkpoint, train
+from onerig.train.loop import CHECKPOINT, kept_windows, load_checkpoint, model_from_checkpoint, train, windows
 
 
 @pytest.fixture(scope="module")
@@ -80,9 +80,10 @@ def _cfg(data_dir, tmp_path, **kw):
     return TrainConfig(**base)
 
 
-def test_resumed_run_continues_exactly(data_dir, tmp_path):
-    straight = train(_cfg(data_dir, tmp_path / "a", epochs=3), progress=False)
-    cut = _cfg(data_dir, tmp_path / "b", epochs=3)
+@pytest.mark.parametrize("fraction", [1.0, 0.5])
+def test_resumed_run_continues_exactly(data_dir, tmp_path, fraction):
+    straight = train(_cfg(data_dir, tmp_path / "a", epochs=3, window_fraction=fraction), progress=False)
+    cut = _cfg(data_dir, tmp_path / "b", epochs=3, window_fraction=fraction)
     train(cut, progress=False, stop_after_epoch=1)
     assert load_checkpoint(tmp_path / "b" / "runs" / cut.run_name() / CHECKPOINT)["epoch"] == 1
     resumed = train(cut, progress=False)
@@ -93,6 +94,17 @@ def test_resumed_run_continues_exactly(data_dir, tmp_path):
     rows = (resumed / "loss.csv").read_text().splitlines()
     assert len(rows) == 4  # header + 3 epochs, none repeated or lost
     assert json.loads((resumed / "metrics.json").read_text())["final"]["epoch"] == 3
+
+
+def test_window_fraction_trains_a_random_share_of_the_windows():
+    clips = torch.arange(3 * 27, dtype=torch.float32).reshape(3, 27, 1)  # 3 clips x 2 windows of 13
+    n = len(windows(clips, 13))
+    assert n == 6
+    assert kept_windows(3, 27, TrainConfig(), torch.Generator()) == slice(None)
+    gen = torch.Generator().manual_seed(0)
+    half = [kept_windows(3, 27, TrainConfig(window_fraction=0.5), gen) for _ in range(20)]
+    assert all(len(k) == 3 and len(set(k.tolist())) == 3 and 0 <= int(k.min()) and int(k.max()) < n for k in half)
+    assert len({tuple(k.tolist()) for k in half}) > 1  # drawn anew per batch
 
 
 @pytest.mark.parametrize("model", ["fe-moe", "fs-moe", "fc-cat-rbf-moe"])
@@ -114,6 +126,15 @@ def test_e3_freezes_the_core_and_e4_trains_it(data_dir, tmp_path, model):
                                                         getattr(e4, part).state_dict().values())), part
     # the new rig's decoder trained in both
     assert e3.dec.l3.weight.shape[0] == 12 * load_rig("R4").num_joints
+
+
+def test_config_differences_names_fields_and_fills_new_ones():
+    from onerig.train.loop import config_differences
+    cfg = TrainConfig(epochs=3)
+    stored = cfg.to_dict()
+    del stored["window_fraction"]  # a run written before the field existed
+    assert config_differences(json.loads(json.dumps(stored)), cfg) == ""
+    assert config_differences(stored, TrainConfig(epochs=4)) == "epochs 3 -> 4"
 
 
 def test_checkpoint_loads_without_pickle(data_dir, tmp_path):
@@ -147,6 +168,17 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     cfg = json.loads((tmp_path / "runs" / "R3-fe-moe-E3-tiny-s2021" / "config.json").read_text())["train"]
     assert cfg["ae_from"].endswith("R3-fe-moe-E0-sub16-tiny-s2021") and cfg["warm_from"].endswith("R1-fe-moe-E1-tiny-s2021")
     assert (tmp_path / "runs" / "R3-fe-moe-E0-sub16-tiny-s2021" / "metrics.json").exists()
+    # a finished run trained with other settings is not taken as done
+    stale = tmp_path / "runs" / "R2-fe-moe-E2-tiny-s2021" / "config.json"
+    kept = stale.read_text()
+    c = json.loads(kept)
+    c["train"]["epochs"] = 7
+    stale.write_text(json.dumps(c))
+    r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
+                        "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
+    assert r.returncode != 0 and "R2-fe-moe-E2-tiny-s2021" in r.stderr.strip().splitlines()[-1], r.stderr[-2000:]
+    assert "epochs 7 -> 2" in r.stderr
+    stale.write_text(kept)
     # and the results table over them
     r = subprocess.run([sys.executable, "-m", "onerig", "results", "--runs", str(tmp_path / "runs"), "--data", str(d2),
                         "--out", str(tmp_path / "results")], capture_output=True, text=True)

@@ -56,6 +56,9 @@ class TrainConfig:
     max_clips: int | None = None
     batch_clips: int = 32
     window: int = 13
+    # share of each batch's 13-frame windows that train (drawn at random per batch); 1 = the
+    # thesis, every window of the 32 clips. Below 1 buys optimiser steps for the same compute
+    window_fraction: float = 1.0
     lr: float | None = None  # None: the profile's
     weight_decay: float = 0.01
     betas: tuple = (0.9, 0.999)

@@ -16,6 +16,7 @@ loss.csv, loss.png, metrics.json. Starting a run whose folder has a checkpoint r
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import time
@@ -86,6 +87,15 @@ def align_loss(model: OMG, src: OMG, pose: torch.Tensor, src_pose: torch.Tensor)
             + F.mse_loss(model.dec(z_src), model.normalise(pose, "S")))
 
 
+def config_differences(stored: dict, cfg: TrainConfig) -> str:
+    """'' if a run's stored train config is cfg (fields added since it was written take their
+    defaults), else the differing fields as 'name stored -> wanted'."""
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    old = json.loads(json.dumps(TrainConfig(**{k: v for k, v in stored.items() if k in known}).to_dict()))
+    new = json.loads(json.dumps(cfg.to_dict()))
+    return ", ".join(f"{k} {old[k]!r} -> {new[k]!r}" for k in new if old[k] != new[k])
+
+
 def model_for(cfg: TrainConfig, rig, mean, std) -> OMG:
     model = build(cfg.model, rig.num_joints, rig.selected_joints, rig.key_joints, phase_blend=cfg.phase_blend,
                   **cfg.model_overrides)
@@ -128,6 +138,15 @@ def windows(clips: torch.Tensor, length: int) -> torch.Tensor:
     """[B, T, F] -> [B * (T-1) // length, length, F] (the thesis's 32 x 299 -> 736 x 13)."""
     n = (clips.shape[1] - 1) // length
     return clips[:, :n * length].reshape(-1, length, clips.shape[-1])
+
+
+def kept_windows(clips: int, frames: int, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor | slice:
+    """Indices of the windows of `clips` clips of `frames` frames that train this batch: all of
+    them, or a random cfg.window_fraction of them (drawn from gen, so a resumed run draws the same)."""
+    n = clips * ((frames - 1) // cfg.window)
+    if cfg.window_fraction >= 1:
+        return slice(None)
+    return torch.randperm(n, generator=gen)[:max(1, round(cfg.window_fraction * n))]
 
 
 def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generator | None, ae_weight: float = 0.0):
@@ -199,8 +218,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
     ck_path = run / CHECKPOINT
     if ck_path.exists():
         ck = load_checkpoint(ck_path)
-        if json.loads(ck["config"]) != json.loads(json.dumps(cfg.to_dict())):
-            raise TrainError(f"{ck_path}: existing run has a different config; use another --runs folder")
+        diff = config_differences(json.loads(ck["config"]), cfg)
+        if diff:
+            raise TrainError(f"{ck_path}: existing run has a different config ({diff}); use another --runs folder")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
         sched.load_state_dict(ck["sched"])
@@ -229,11 +249,12 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
                 target = model.normalise(poses[idx], "S")
                 recon, reg, fakes, size = F.mse_loss(model.dec(model.encode(poses[idx])), target), {}, None, len(idx)
             else:
-                w = windows(train_x[idx], cfg.window)
+                keep = kept_windows(len(train_x[idx]), train_x.shape[1], cfg, gen)
+                w = windows(train_x[idx], cfg.window)[keep]
                 recon, reg, fakes = rollout_window(model, w, p_ar, gen, cfg.ae_weight)
                 if src is not None:
                     reg["align"] = cfg.align_weight * align_loss(
-                        model, src, w[..., model.sl["S"]], windows(src_poses[idx], cfg.window))
+                        model, src, w[..., model.sl["S"]], windows(src_poses[idx], cfg.window)[keep])
                 size = w.shape[0] * (w.shape[1] - 1)
             loss = recon + sum(reg.values(), torch.zeros(()))
             opt.zero_grad(set_to_none=True)
