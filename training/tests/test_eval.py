@@ -126,3 +126,22 @@ def test_flop_count_includes_the_lstm():
     h, n_in = 256, 8 + 256 + 128  # phase + latent + CostEnc output
     lstm_flops = 2 * 4 * h * ((n_in + h) + 3 * (h + h)) + 2 * h * m.mogen.out.out_features
     assert complexity(m)["flops_per_step"] >= lstm_flops
+
+
+def test_results_cache_follows_the_checkpoint(data, tmp_path):
+    from onerig.eval.results import run_metrics
+    from onerig.train.config import TrainConfig
+    from onerig.train.loop import CHECKPOINT, train
+    d, rig = data
+    run = train(TrainConfig(rig="R4", profile="tiny", data=str(d), runs=str(tmp_path)), progress=False)
+    first = run_metrics(run, str(d))
+    cached = json.loads((run / "eval-test.json").read_text())
+    cached["closed_loop"]["contact_accuracy"] = -1.0  # a marker: read back only while the checkpoint is unchanged
+    (run / "eval-test.json").write_text(json.dumps(cached))
+    assert run_metrics(run, str(d))["closed_loop"]["contact_accuracy"] == -1.0
+    ck = torch.load(run / CHECKPOINT, weights_only=True)
+    ck["model"]["dec.l3.bias"] += 0.5  # "retrained"
+    torch.save(ck, run / CHECKPOINT)
+    again = run_metrics(run, str(d))
+    assert again["closed_loop"]["contact_accuracy"] >= 0
+    assert again["closed_loop"]["reconstruction"] != first["closed_loop"]["reconstruction"]

@@ -10,6 +10,7 @@ beats cold".
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -24,13 +25,18 @@ COLUMNS = (("fe-moe", "E2"), ("fe-moe", "E3"), ("fe-moe", "E4"), ("fc-cat", "E3"
 
 
 def run_metrics(run: Path, data: str) -> dict:
-    """The run's test metrics, computed once and cached as eval-test.json in its folder."""
+    """The run's test metrics, cached as eval-test.json in its folder for its checkpoint's
+    content (a retrained run is evaluated again)."""
     cached = run / "eval-test.json"
+    digest = hashlib.sha256((run / CHECKPOINT).read_bytes()).hexdigest()
     if cached.exists():
-        return json.loads(cached.read_text())
+        res = json.loads(cached.read_text())
+        if res.get("checkpoint_sha256") == digest:
+            return res
     cfg = json.loads((run / "config.json").read_text())["train"]
     res = evaluate(model_from_checkpoint(run / CHECKPOINT), Path(data) / f"{cfg['rig']}.npz", "test")
-    res.update(run=run.name, train=cfg, final=json.loads((run / "metrics.json").read_text())["final"])
+    res.update(run=run.name, train=cfg, final=json.loads((run / "metrics.json").read_text())["final"],
+               checkpoint_sha256=digest)
     cached.write_text(json.dumps(res, indent=1) + "\n")
     return res
 
