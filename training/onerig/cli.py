@@ -171,8 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ar-milestones", type=int, nargs="+", metavar="EPOCH",
                    help="epochs at which the autoregression probability rises by 0.5 (default: the profile's)")
     s.add_argument("--ae-weight", type=float, default=1.0, help="weight of the autoencoder reconstruction loss")
-    s.add_argument("--window-fraction", type=float, default=1.0,
-                   help="share of each batch's windows that train, drawn at random (1: the thesis, all)")
+    s.add_argument("--window-fraction", type=float,
+                   help="share of each batch's windows that train, drawn at random (default: the profile's; 1: the thesis, all)")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
     s.add_argument("--align", type=float, default=0.0, metavar="WEIGHT",
                    help="E3/E4: weight of the latent alignment with the source rig's paired clips (0: the thesis)")

@@ -130,11 +130,12 @@ def test_e3_freezes_the_core_and_e4_trains_it(data_dir, tmp_path, model):
 
 def test_config_differences_names_fields_and_fills_new_ones():
     from onerig.train.loop import config_differences
-    cfg = TrainConfig(epochs=3)
+    cfg = TrainConfig(epochs=3, window_fraction=1.0)
     stored = cfg.to_dict()
-    del stored["window_fraction"]  # a run written before the field existed
+    del stored["window_fraction"]  # a run written before the field existed used every window
     assert config_differences(json.loads(json.dumps(stored)), cfg) == ""
-    assert config_differences(stored, TrainConfig(epochs=4)) == "epochs 3 -> 4"
+    assert config_differences(stored, TrainConfig(epochs=3, window_fraction=0.5)) == "window_fraction 1.0 -> 0.5"
+    assert config_differences(stored, TrainConfig(epochs=4, window_fraction=1.0, runs="elsewhere")) == "epochs 3 -> 4"
 
 
 def test_checkpoint_loads_without_pickle(data_dir, tmp_path):

@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 EXPERIMENTS = ("E0", "E1", "E2", "E3", "E4")
 
 PROFILES = {
-    # experiment group -> (epochs, autoregression milestones, max train clips or None)
+    # experiment group -> (epochs, autoregression milestones, max train clips or None[,
+    # window fraction, default 1])
     "paper": {"E0": (200, (), None), "E1": (51, (20, 40), None), "E2": (31, (10, 20), None)},
     # cpu: ~1.4 s per 32-clip batch on one core; E1 20 epochs x 24 batches (768 clips), E2-E4
     # 20 epochs x 5 batches (154 clips), E0 40 epochs of 4096 poses, so the demo set (32 runs,
@@ -57,8 +58,9 @@ class TrainConfig:
     batch_clips: int = 32
     window: int = 13
     # share of each batch's 13-frame windows that train (drawn at random per batch); 1 = the
-    # thesis, every window of the 32 clips. Below 1 buys optimiser steps for the same compute
-    window_fraction: float = 1.0
+    # thesis, every window of the 32 clips. Below 1 buys optimiser steps for the same compute.
+    # None: the profile's
+    window_fraction: float | None = None
     lr: float | None = None  # None: the profile's
     weight_decay: float = 0.01
     betas: tuple = (0.9, 0.999)
@@ -83,9 +85,10 @@ class TrainConfig:
             raise ValueError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
         group = self.experiment if self.experiment in ("E0", "E1") else "E2"
         prof = PROFILES[self.profile]
-        epochs, ms, max_clips = prof.get(f"{group}:{self.model}", prof[group])
+        epochs, ms, max_clips, *rest = prof.get(f"{group}:{self.model}", prof[group])
         lr = self.lr if self.lr is not None else PROFILE_LR[self.profile]
-        return dataclasses.replace(self, epochs=self.epochs or epochs, lr=lr,
+        wf = self.window_fraction if self.window_fraction is not None else (rest[0] if rest else 1.0)
+        return dataclasses.replace(self, epochs=self.epochs or epochs, lr=lr, window_fraction=wf,
                                    ar_milestones=tuple(self.ar_milestones or ms),
                                    max_clips=self.max_clips if self.max_clips is not None else max_clips)
 

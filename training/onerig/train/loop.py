@@ -87,13 +87,19 @@ def align_loss(model: OMG, src: OMG, pose: torch.Tensor, src_pose: torch.Tensor)
             + F.mse_loss(model.dec(z_src), model.normalise(pose, "S")))
 
 
+# what a run written before a field existed was trained with
+LEGACY_DEFAULTS = {"window_fraction": 1.0}
+
+
 def config_differences(stored: dict, cfg: TrainConfig) -> str:
     """'' if a run's stored train config is cfg (fields added since it was written take their
     defaults), else the differing fields as 'name stored -> wanted'."""
     known = {f.name for f in dataclasses.fields(TrainConfig)}
-    old = json.loads(json.dumps(TrainConfig(**{k: v for k, v in stored.items() if k in known}).to_dict()))
+    stored = {**LEGACY_DEFAULTS, **{k: v for k, v in stored.items() if k in known}}
+    old = json.loads(json.dumps(TrainConfig(**stored).to_dict()))
     new = json.loads(json.dumps(cfg.to_dict()))
-    return ", ".join(f"{k} {old[k]!r} -> {new[k]!r}" for k in new if old[k] != new[k])
+    # `runs` only says where the folder was written; a run folder moved elsewhere is the same run
+    return ", ".join(f"{k} {old[k]!r} -> {new[k]!r}" for k in new if old[k] != new[k] and k != "runs")
 
 
 def model_for(cfg: TrainConfig, rig, mean, std) -> OMG:
@@ -144,7 +150,7 @@ def kept_windows(clips: int, frames: int, cfg: TrainConfig, gen: torch.Generator
     """Indices of the windows of `clips` clips of `frames` frames that train this batch: all of
     them, or a random cfg.window_fraction of them (drawn from gen, so a resumed run draws the same)."""
     n = clips * ((frames - 1) // cfg.window)
-    if cfg.window_fraction >= 1:
+    if cfg.window_fraction is None or cfg.window_fraction >= 1:
         return slice(None)
     return torch.randperm(n, generator=gen)[:max(1, round(cfg.window_fraction * n))]
 
