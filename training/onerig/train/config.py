@@ -25,14 +25,16 @@ PROFILES = {
     # window fraction, default 1])
     "paper": {"E0": (200, (), None), "E1": (51, (20, 40), None), "E2": (31, (10, 20), None)},
     # cpu: ~1.4 s per 32-clip batch on one core; E1 20 epochs x 24 batches (768 clips), E2-E4
-    # 20 epochs x 5 batches (154 clips), E0 40 epochs of 4096 poses, so the demo set (32 runs,
-    # two at a time) fits about 75 minutes. Early
+    # 40 epochs x 5 batches (154 clips) of half the windows (the compute of 20 full epochs), E0
+    # 40 epochs of 4096 poses; the demo set's measured time is in docs/training.md. Early
     # autoregression raised R1's closed-loop contact accuracy from 0.127 (milestones 12/24)
     # to 0.312 (4/8) and 0.382 (1/2) in measured runs (docs/training.md).
-    "cpu": {"E0": (40, (), None), "E1": (20, (1, 2), None), "E2": (20, (1, 2), None),
-            # the core every demo rig runs on gets twice the epochs: measured on R1, 40 epochs
-            # raised closed-loop contact accuracy from 0.292 to 0.459 (docs/training.md)
-            "E1:fe-moe": (40, (1, 2), None)},
+    "cpu": {"E0": (40, (), None), "E1": (20, (1, 2), None), "E2": (40, (1, 2), None, 0.5),
+            # the core every demo rig runs on gets twice the compute, spent on optimiser steps:
+            # 160 epochs of a quarter of the windows (3840 steps). Measured on R1, closed-loop
+            # contact accuracy 0.292 at 20 epochs, 0.459 at 40, 0.571 at 80 x 1/2 and 0.621
+            # at 160 x 1/4 (the same compute as 40), 0.603 at 80 (twice it) (docs/training.md)
+            "E1:fe-moe": (160, (1, 2), None, 0.25)},
     "tiny": {"E0": (2, (), 4), "E1": (2, (1,), 4), "E2": (2, (1,), 4)},
 }
 # learning rate per profile: the thesis's 1e-4, or 1e-3 where the step budget is small
