@@ -100,9 +100,9 @@ def test_window_fraction_trains_a_random_share_of_the_windows():
     clips = torch.arange(3 * 27, dtype=torch.float32).reshape(3, 27, 1)  # 3 clips x 2 windows of 13
     n = len(windows(clips, 13))
     assert n == 6
-    assert kept_windows(3, 27, TrainConfig(), torch.Generator()) == slice(None)
+    assert kept_windows(n, TrainConfig(window_fraction=1.0), torch.Generator()) == slice(None)
     gen = torch.Generator().manual_seed(0)
-    half = [kept_windows(3, 27, TrainConfig(window_fraction=0.5), gen) for _ in range(20)]
+    half = [kept_windows(n, TrainConfig(window_fraction=0.5), gen) for _ in range(20)]
     assert all(len(k) == 3 and len(set(k.tolist())) == 3 and 0 <= int(k.min()) and int(k.max()) < n for k in half)
     assert len({tuple(k.tolist()) for k in half}) > 1  # drawn anew per batch
 

@@ -11,7 +11,7 @@ Experiments:
   E4  like E3 with everything trainable
 Profiles scale epochs and data: `paper` is the thesis (E1 51 epochs, autoregression +0.5 at
 epochs 20 and 40; E2-E4 31 epochs, +0.5 at 10 and 20); `cpu` fits the demo set on 2 cores (an
-entry "E1:<model>" gives one model's reference run its own epochs); `tiny` is for tests.
+entry "E1:<model>" gives one model's reference run its own epochs and window fraction); `tiny` is for tests.
 """
 from __future__ import annotations
 

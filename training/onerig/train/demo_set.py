@@ -82,10 +82,11 @@ def studies(base: TrainConfig) -> list[TrainConfig]:
 
 def _run(cfg: TrainConfig) -> str:
     from onerig.train.loop import TrainError, config_differences, train
-    done = Path(cfg.runs) / cfg.resolved().run_name() / "metrics.json"
+    resolved = cfg.resolved()
+    done = Path(cfg.runs) / resolved.run_name() / "metrics.json"
     if done.exists():
         # a finished run counts only if it was trained with today's profile and options
-        diff = config_differences(json.loads((done.parent / "config.json").read_text())["train"], cfg.resolved())
+        diff = config_differences(json.loads((done.parent / "config.json").read_text())["train"], resolved)
         if diff:
             raise TrainError(f"{done.parent}: trained with a different config ({diff}); "
                              "move it away to retrain it, or use another --runs folder")

@@ -92,8 +92,8 @@ LEGACY_DEFAULTS = {"window_fraction": 1.0}
 
 
 def config_differences(stored: dict, cfg: TrainConfig) -> str:
-    """'' if a run's stored train config is cfg (fields added since it was written take their
-    defaults), else the differing fields as 'name stored -> wanted'."""
+    """'' if a run's stored train config is cfg (fields added since it was written take
+    LEGACY_DEFAULTS, else the dataclass's), else the differing fields as 'name stored -> wanted'."""
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     stored = {**LEGACY_DEFAULTS, **{k: v for k, v in stored.items() if k in known}}
     old = json.loads(json.dumps(TrainConfig(**stored).to_dict()))
@@ -146,10 +146,9 @@ def windows(clips: torch.Tensor, length: int) -> torch.Tensor:
     return clips[:, :n * length].reshape(-1, length, clips.shape[-1])
 
 
-def kept_windows(clips: int, frames: int, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor | slice:
-    """Indices of the windows of `clips` clips of `frames` frames that train this batch: all of
-    them, or a random cfg.window_fraction of them (drawn from gen, so a resumed run draws the same)."""
-    n = clips * ((frames - 1) // cfg.window)
+def kept_windows(n: int, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor | slice:
+    """Indices of a batch's n windows that train: all of them, or a random cfg.window_fraction
+    of them (drawn from gen, so a resumed run draws the same)."""
     if cfg.window_fraction is None or cfg.window_fraction >= 1:
         return slice(None)
     return torch.randperm(n, generator=gen)[:max(1, round(cfg.window_fraction * n))]
@@ -255,8 +254,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
                 target = model.normalise(poses[idx], "S")
                 recon, reg, fakes, size = F.mse_loss(model.dec(model.encode(poses[idx])), target), {}, None, len(idx)
             else:
-                keep = kept_windows(len(train_x[idx]), train_x.shape[1], cfg, gen)
-                w = windows(train_x[idx], cfg.window)[keep]
+                w = windows(train_x[idx], cfg.window)
+                keep = kept_windows(len(w), cfg, gen)
+                w = w[keep]
                 recon, reg, fakes = rollout_window(model, w, p_ar, gen, cfg.ae_weight)
                 if src is not None:
                     reg["align"] = cfg.align_weight * align_loss(
