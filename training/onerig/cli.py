@@ -53,6 +53,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       data=args.data, runs=args.runs, warm_from=args.warm_from, ae_from=args.ae_from, seed=args.seed,
                       epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
                       lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align, window_fraction=args.window_fraction,
+                      lr_step=args.lr_step, cost_weight=args.cost_weight,
                       ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
     try:
         run = train(cfg)
@@ -173,6 +174,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ae-weight", type=float, default=1.0, help="weight of the autoencoder reconstruction loss")
     s.add_argument("--window-fraction", type=float,
                    help="share of each batch's windows that train, drawn at random (default: the profile's; 1: the thesis, all)")
+    s.add_argument("--lr-step", type=int, metavar="STEPS",
+                   help="optimiser steps between x0.9 learning-rate decays (default: the profile's; thesis 80)")
+    s.add_argument("--cost-weight", type=float, default=0.0, metavar="WEIGHT",
+                   help="weight of the costs recomputed from the decoded pose against the data's (0: the thesis)")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
     s.add_argument("--align", type=float, default=0.0, metavar="WEIGHT",
                    help="E3/E4: weight of the latent alignment with the source rig's paired clips (0: the thesis)")
@@ -186,6 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=2)
     s.add_argument("--clusters", nargs="+", choices=["rbf", "vae", "dec"],
                    help="clustering layers to train and compare for FC-CAT (default: all three)")
+    s.add_argument("--studies", action="store_true",
+                   help="also train the latent-alignment study (FE-MoE E3 + alignment on R2-R5; evaluated, not shipped)")
     s.set_defaults(func=cmd_train_set)
 
     s = sub.add_parser("eval", help="closed-loop evaluation of a run (or of the ground truth) to a metrics JSON")
@@ -217,6 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--runs", default="runs")
     s.add_argument("--data", default="data")
     s.add_argument("--out", default="results")
+    s.add_argument("--workers", type=int, default=2, help="runs evaluated at a time (default 2)")
     s.set_defaults(func=cmd_results)
 
     s = sub.add_parser("figures", help="render the doc pictures (rigs at rest, a reaching strip) from the data")

@@ -1,4 +1,5 @@
 """OMG models and training (tiny profile): registry, MoE forms, normalisation, freezing, resume."""
+import csv
 import json
 
 import numpy as np
@@ -107,6 +108,44 @@ def test_window_fraction_trains_a_random_share_of_the_windows():
     assert len({tuple(k.tolist()) for k in half}) > 1  # drawn anew per batch
 
 
+def test_cost_weight_adds_the_fed_back_costs_loss(data_dir):
+    from onerig.train.loop import rollout_window
+    d = load_dataset(data_dir / "R1.npz")
+    rig = load_rig("R1")
+    torch.manual_seed(0)
+    m = build("fe-moe", rig.num_joints, rig.selected_joints, rig.key_joints)
+    m.set_stats(d["mean"], d["std"])
+    w = windows(torch.from_numpy(d["X"][:2]), 13)
+    _, reg0, _ = rollout_window(m, w, 1.0, torch.Generator().manual_seed(0), cost_weight=0.0)
+    assert "cost" not in reg0  # the thesis's loss
+    _, reg, _ = rollout_window(m, w, 1.0, torch.Generator().manual_seed(0), cost_weight=2.0)
+    _, reg1, _ = rollout_window(m, w, 1.0, torch.Generator().manual_seed(0), cost_weight=1.0)
+    assert reg["cost"].item() > 0 and reg["cost"].item() == pytest.approx(2 * reg1["cost"].item(), rel=1e-5)
+    reg["cost"].backward()  # it reaches the decoder: the loss is on the decoded pose
+    assert m.dec.l3.weight.grad is not None and m.dec.l3.weight.grad.abs().sum() > 0
+
+
+def test_profile_budgets_resolve_and_options_override():
+    e1 = TrainConfig(model="fs-moe").resolved()  # the cpu profile's E1 budget
+    assert (e1.epochs, e1.window_fraction, e1.lr_step, e1.ar_milestones) == (40, 0.25, 80, (1, 2))
+    core = TrainConfig(model="fe-moe").resolved()  # its own "E1:fe-moe" entry
+    assert (core.epochs, core.window_fraction) == (160, 0.25)
+    e3 = TrainConfig(experiment="E3", lr_step=7, window_fraction=1.0).resolved()
+    assert (e3.epochs, e3.window_fraction, e3.lr_step) == (40, 1.0, 7)
+    assert TrainConfig(profile="paper").resolved().lr == 1e-4
+
+
+def test_lr_decays_every_lr_step_optimiser_steps(data_dir, tmp_path):
+    # tiny: 4 clips, one batch, so one optimiser step per epoch
+    rows = {}
+    for step in (1, 80):
+        run = train(_cfg(data_dir, tmp_path / str(step), epochs=2, lr_step=step), progress=False)
+        with open(run / "loss.csv") as f:
+            rows[step] = [float(r["lr"]) for r in csv.DictReader(f)]
+    assert rows[1] == pytest.approx([1e-3 * 0.9, 1e-3 * 0.81])
+    assert rows[80] == pytest.approx([1e-3, 1e-3])
+
+
 @pytest.mark.parametrize("model", ["fe-moe", "fs-moe", "fc-cat-rbf-moe"])
 def test_e3_freezes_the_core_and_e4_trains_it(data_dir, tmp_path, model):
     src = train(_cfg(data_dir, tmp_path, model=model), progress=False)
@@ -155,7 +194,7 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     for r in ("R1", "R2", "R3", "R4", "R5"):  # the same clip settings: the alignment study pairs them
         save_dataset(d2 / f"{r}.npz", generate_rig(load_rig(r), ReachConfig(clips=8, frames=30)))
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
-                        "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
+                        "--runs", str(tmp_path / "runs"), "--workers", "2", "--studies"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads((tmp_path / "runs" / "demo-set.json").read_text())
     assert len(summary["runs"]) == 6 + 4 * 5 and summary["fc_cat_cluster"] in ("rbf", "vae", "dec")
@@ -164,7 +203,7 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
         assert (tmp_path / "runs" / name / "metrics.json").exists(), name
     # re-running skips everything
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
-                        "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
+                        "--runs", str(tmp_path / "runs"), "--workers", "2", "--studies"], capture_output=True, text=True)
     assert r.stderr.count("already trained") == 26 + 6 + 4  # and the six E0 autoencoders, the four studies
     cfg = json.loads((tmp_path / "runs" / "R3-fe-moe-E3-tiny-s2021" / "config.json").read_text())["train"]
     assert cfg["ae_from"].endswith("R3-fe-moe-E0-sub16-tiny-s2021") and cfg["warm_from"].endswith("R1-fe-moe-E1-tiny-s2021")

@@ -11,7 +11,7 @@ Experiments:
   E4  like E3 with everything trainable
 Profiles scale epochs and data: `paper` is the thesis (E1 51 epochs, autoregression +0.5 at
 epochs 20 and 40; E2-E4 31 epochs, +0.5 at 10 and 20); `cpu` fits the demo set on 2 cores (an
-entry "E1:<model>" gives one model's reference run its own epochs and window fraction); `tiny` is for tests.
+entry "E1:<model>" gives one model's reference run its own budget); `tiny` is for tests.
 """
 from __future__ import annotations
 
@@ -20,22 +20,35 @@ from dataclasses import dataclass, field
 
 EXPERIMENTS = ("E0", "E1", "E2", "E3", "E4")
 
+@dataclass(frozen=True)
+class Budget:
+    """One experiment group's training budget in a profile."""
+    epochs: int
+    ar_milestones: tuple  # epochs at which the autoregression probability rises by 0.5
+    max_clips: int | None = None  # cap on the training clips (None: the whole split)
+    window_fraction: float = 1.0  # share of each batch's windows that train (1: the thesis)
+    lr_step: int = 80  # optimiser steps between x0.9 learning-rate decays (80: the thesis)
+
+
 PROFILES = {
-    # experiment group -> (epochs, autoregression milestones, max train clips or None[,
-    # window fraction, default 1])
-    "paper": {"E0": (200, (), None), "E1": (51, (20, 40), None), "E2": (31, (10, 20), None)},
-    # cpu: ~1.4 s per 32-clip batch on one core; E1 20 epochs x 24 batches (768 clips), E2-E4
-    # 40 epochs x 5 batches (154 clips) of half the windows (the compute of 20 full epochs), E0
-    # 40 epochs of 4096 poses; the demo set's measured time is in docs/training.md. Early
-    # autoregression raised R1's closed-loop contact accuracy from 0.127 (milestones 12/24)
-    # to 0.312 (4/8) and 0.382 (1/2) in measured runs (docs/training.md).
-    "cpu": {"E0": (40, (), None), "E1": (20, (1, 2), None), "E2": (40, (1, 2), None, 0.5),
-            # the core every demo rig runs on gets twice the compute, spent on optimiser steps:
-            # 160 epochs of a quarter of the windows (3840 steps). Measured on R1, closed-loop
-            # contact accuracy 0.292 at 20 epochs, 0.459 at 40, 0.571 at 80 x 1/2 and 0.621
-            # at 160 x 1/4 (the same compute as 40), 0.603 at 80 (twice it) (docs/training.md)
-            "E1:fe-moe": (160, (1, 2), None, 0.25)},
-    "tiny": {"E0": (2, (), 4), "E1": (2, (1,), 4), "E2": (2, (1,), 4)},
+    # experiment group (or "E1:<model>" for one model's reference run) -> budget
+    "paper": {"E0": Budget(200, ()), "E1": Budget(51, (20, 40)), "E2": Budget(31, (10, 20))},
+    # cpu: ~1.4 s per 32-clip batch on one core. E1 24 batches (768 clips) per epoch, E2-E4 5
+    # batches (154 clips), E0 40 epochs of 4096 poses. Window fractions below 1 spend the same
+    # compute on more optimiser steps (measured on R1 FE-MoE: closed-loop contact accuracy 0.292
+    # at 20 x 1, 0.471 at 80 x 1/4 for the same compute; docs/training.md). Early
+    # autoregression raised R1's contact accuracy from 0.127 (milestones 12/24) to 0.312 (4/8)
+    # and 0.382 (1/2). The demo set's measured time is in docs/training.md.
+    "cpu": {"E0": Budget(40, ()), "E1": Budget(40, (1, 2), window_fraction=0.25),
+            "E2": Budget(40, (1, 2), window_fraction=0.5),
+            # the core every demo rig runs on gets four times the others' compute: 160 epochs of
+            # a quarter of the windows (3840 steps; 0.459 at 40 x 1, 0.621 at 160 x 1/4 with the
+            # thesis's decay every 80 steps)
+            "E1:fe-moe": Budget(160, (1, 2), window_fraction=0.25),
+            # the LSTM keeps every window: at 20 epochs its contact accuracy fell from 0.337 (all
+            # windows) to 0.197 (half) and 0.127 (a quarter) in measured runs (docs/training.md)
+            "E1:fe-lstm": Budget(20, (1, 2))},
+    "tiny": {"E0": Budget(2, (), 4), "E1": Budget(2, (1,), 4), "E2": Budget(2, (1,), 4)},
 }
 # learning rate per profile: the thesis's 1e-4, or 1e-3 where the step budget is small
 # (measured: 3 epochs of R1 FE-MoE reach validation reconstruction 0.136 at 1e-3, 0.319 at 1e-4)
@@ -66,12 +79,15 @@ class TrainConfig:
     lr: float | None = None  # None: the profile's
     weight_decay: float = 0.01
     betas: tuple = (0.9, 0.999)
-    lr_step: int = 80
+    lr_step: int | None = None  # None: the profile's
     lr_gamma: float = 0.9
     seed: int = 2021
     discriminator: bool = True
     phase_blend: float = 0.9
     ae_weight: float = 1.0  # autoencoder reconstruction of each input pose (the thesis's E0, folded in)
+    # weight of the costs recomputed from the decoded pose against the data's (0 = the thesis's
+    # loss); see loop.rollout_window
+    cost_weight: float = 0.0
     # E3/E4: latent alignment with the source rig (0 = the thesis's protocol). The IK data is
     # paired: clip c of every rig reaches for the same (scaled) targets on the same schedule, so
     # the new rig's encoder is pulled to where the source encoder puts the source rig's pose of
@@ -87,12 +103,13 @@ class TrainConfig:
             raise ValueError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
         group = self.experiment if self.experiment in ("E0", "E1") else "E2"
         prof = PROFILES[self.profile]
-        epochs, ms, max_clips, *rest = prof.get(f"{group}:{self.model}", prof[group])
+        b = prof.get(f"{group}:{self.model}", prof[group])
         lr = self.lr if self.lr is not None else PROFILE_LR[self.profile]
-        wf = self.window_fraction if self.window_fraction is not None else (rest[0] if rest else 1.0)
-        return dataclasses.replace(self, epochs=self.epochs or epochs, lr=lr, window_fraction=wf,
-                                   ar_milestones=tuple(self.ar_milestones or ms),
-                                   max_clips=self.max_clips if self.max_clips is not None else max_clips)
+        wf = self.window_fraction if self.window_fraction is not None else b.window_fraction
+        return dataclasses.replace(self, epochs=self.epochs or b.epochs, lr=lr, window_fraction=wf,
+                                   lr_step=self.lr_step or b.lr_step,
+                                   ar_milestones=tuple(self.ar_milestones or b.ar_milestones),
+                                   max_clips=self.max_clips if self.max_clips is not None else b.max_clips)
 
     @property
     def clips(self) -> str:

@@ -154,8 +154,12 @@ def kept_windows(n: int, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor
     return torch.randperm(n, generator=gen)[:max(1, round(cfg.window_fraction * n))]
 
 
-def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generator | None, ae_weight: float = 0.0):
-    """Frame-by-frame over windows w [W, L, F]; returns (recon loss, reg losses, fake poses)."""
+def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generator | None, ae_weight: float = 0.0,
+                   cost_weight: float = 0.0):
+    """Frame-by-frame over windows w [W, L, F]; returns (recon loss, reg losses, fake poses).
+    cost_weight > 0 adds the MSE of the costs recomputed from the decoded pose (what the closed
+    loop feeds back) against the data's next costs: a loss on where the hands and feet end up
+    relative to their targets, which the pose MSE spreads over every joint."""
     sl = model.sl
     phase, pose, control = w[:, 0, sl["P"]], w[:, 0, sl["S"]], w[:, 0, sl["V"]]
     state, recon, reg, fakes = None, 0.0, {}, []
@@ -173,10 +177,14 @@ def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generato
             ae = F.mse_loss(model.dec(out["z"]), model.normalise(pose, "S"))
             reg["ae"] = reg.get("ae", 0.0) + ae_weight * ae / steps
         fakes.append(out["pose"])
+        ctrl = tgt[:, sl["V"]]
+        fed = model.control_for(out["pose"], ctrl) if p_ar > 0 or cost_weight else None
+        if cost_weight:
+            c = sl["cost"].start - sl["V"].start  # the costs' offset inside X^V
+            reg["cost"] = reg.get("cost", 0.0) + cost_weight * F.mse_loss(
+                model.normalise(fed[:, c:], "cost"), model.normalise(tgt[:, sl["cost"]], "cost")) / steps
         if t + 1 < steps:
-            ctrl = tgt[:, sl["V"]]
             if p_ar > 0:
-                fed = model.control_for(out["pose"], ctrl)
                 m = (torch.rand(len(w), 1, generator=gen) < p_ar).to(w.dtype)
                 phase = m * out["phase"] + (1 - m) * tgt[:, sl["P"]]
                 pose = m * out["pose"] + (1 - m) * tgt[:, sl["S"]]
@@ -257,7 +265,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
                 w = windows(train_x[idx], cfg.window)
                 keep = kept_windows(len(w), cfg, gen)
                 w = w[keep]
-                recon, reg, fakes = rollout_window(model, w, p_ar, gen, cfg.ae_weight)
+                recon, reg, fakes = rollout_window(model, w, p_ar, gen, cfg.ae_weight, cfg.cost_weight)
                 if src is not None:
                     reg["align"] = cfg.align_weight * align_loss(
                         model, src, w[..., model.sl["S"]], windows(src_poses[idx], cfg.window)[keep])
