@@ -10,11 +10,14 @@ beats cold".
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
+import multiprocessing as mp
 import shutil
 from pathlib import Path
 
+import torch
 from scipy.stats import mannwhitneyu
 
 from onerig.eval import evaluate
@@ -55,8 +58,11 @@ def results_cli(args) -> int:
     out = Path(args.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     by = {}
-    for name in summary["runs"] + summary.get("studies", []):
-        m = run_metrics(runs / name, args.data)
+    names = summary["runs"] + summary.get("studies", [])
+    # each evaluation is a closed-loop rollout of every test clip on one core: spread the runs
+    with mp.get_context("spawn").Pool(max(1, args.workers), initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        metrics = pool.map(functools.partial(run_metrics, data=args.data), [runs / n for n in names])
+    for name, m in zip(names, metrics):
         shutil.copy(runs / name / "eval-test.json", out / "runs" / f"{name}.json")
         t = m["train"]
         fam = "fc-cat" if t["model"].startswith("fc-cat") else t["model"]

@@ -8,8 +8,9 @@ R2-R5 on their 16 % subsets.
 Stage 2 (R2-R5): fe-moe E2, E3, E4 and fc-cat-<best>-moe E3 (autoencoders from the rig's
 subset E0); fs-moe E3 (its encoder is R1's, frozen; the decoder trains from scratch);
 E3/E4 warm-started from stage 1.
-Study (R2-R5, evaluated in the results table, not shipped): fe-moe E3 with the latent alignment
-loss (TrainConfig.align_weight), to test whether an unaligned latent is why warm loses to cold.
+Study (`--studies`; R2-R5, evaluated in the results table, not shipped): fe-moe E3 with the
+latent alignment loss (TrainConfig.align_weight), to test whether an unaligned latent is why
+warm loses to cold.
 Runs go two at a time (one core each); finished runs (metrics.json present) are skipped and
 interrupted ones resume from their last epoch, so the command itself can be re-run to resume.
 """
@@ -115,12 +116,13 @@ def train_set_cli(args) -> int:
     run_stage(stage1(base, clusters), args.workers)
     cluster = best_cluster(base, clusters)
     print(f"clustering layer for fc-cat: {cluster} (lowest validation reconstruction on R1)", file=sys.stderr)
-    run_stage(stage2(base, cluster) + studies(base), args.workers)
+    study = studies(base) if args.studies else []
+    run_stage(stage2(base, cluster) + study, args.workers)
 
     def names(cfgs):
         return [c.resolved().run_name() for c in cfgs if c.experiment != "E0"]
     (Path(args.runs) / "demo-set.json").write_text(json.dumps({
         "profile": args.profile, "fc_cat_cluster": cluster, "clusters_compared": list(clusters),
-        "runs": names(stage1(base, clusters) + stage2(base, cluster)), "studies": names(studies(base))},
+        "runs": names(stage1(base, clusters) + stage2(base, cluster)), "studies": names(study)},
         indent=1) + "\n")
     return 0
