@@ -71,6 +71,8 @@ def main():
                 print(f"  {name:44s} {full:4d} epochs x {last:6.1f} s -> {pred / 60:5.1f} min", file=sys.stderr)
             print(f"{label}: {len(rows)} runs, {sum(r[3] for r in rows) / 60:.1f} core-min, "
                   f"{wall / 60:.1f} min on {a.workers} workers", flush=True)
+        pool.close()  # let the workers exit on their own (terminating them leaks their semaphores)
+        pool.join()
     print(f"benchmark: train-set --profile {a.profile}{' --studies' if a.studies else ''} predicted "
           f"{total / 60:.1f} min on {a.workers} workers ({core / 60:.1f} core-min), target <= {TARGET_MIN} min: "
           f"{'met' if total / 60 <= TARGET_MIN else 'NOT met'}")
