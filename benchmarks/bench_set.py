@@ -12,6 +12,7 @@ the stage's order). Prints every run and the total against the target: <= 90 min
 The default 3 epochs put the last one at the profile's full autoregression, like the rest.
 """
 import argparse
+import csv
 import dataclasses
 import multiprocessing as mp
 import os
@@ -28,7 +29,6 @@ TARGET_MIN = 90
 
 def timed(args):
     cfg, epochs = args
-    import csv
     t0 = time.perf_counter()
     run = train(dataclasses.replace(cfg, epochs=epochs), progress=False)
     wall = time.perf_counter() - t0
@@ -63,7 +63,8 @@ def main():
                    + (demo_set.studies(base) if a.studies else []))]
         for label, cfgs in stages:
             cfgs = cfgs()
-            rows = pool.map(timed, [(c, min(a.epochs, c.resolved().epochs)) for c in cfgs])
+            # one run per task, handed to whichever worker is free, as train-set's pool does
+            rows = pool.map(timed, [(c, min(a.epochs, c.resolved().epochs)) for c in cfgs], chunksize=1)
             wall = replay([r[3] for r in rows], a.workers)
             total += wall
             core += sum(r[3] for r in rows)

@@ -230,6 +230,15 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 30
     md = (tmp_path / "results" / "transfer.md").read_text()
     assert md.count("| R2 |") == 2 and "Teacher-forced one-step" in md
+    # without --studies the study runs are neither trained nor listed
+    r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
+                        "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stderr.count("already trained") == 26 + 6, r.stderr[-2000:]
+    assert json.loads((tmp_path / "runs" / "demo-set.json").read_text())["studies"] == []
+    r = subprocess.run([sys.executable, "-m", "onerig", "results", "--runs", str(tmp_path / "runs"), "--data", str(d2),
+                        "--out", str(tmp_path / "results")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 26  # the study's JSONs went with it
     # compact checkpoints: fp16, the E3 core stored once, loading gives the trained model back
     r = subprocess.run([sys.executable, "-m", "onerig", "pack", "--runs", str(tmp_path / "runs"),
                         "--out", str(tmp_path / "ck")], capture_output=True, text=True)

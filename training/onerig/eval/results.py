@@ -62,6 +62,9 @@ def results_cli(args) -> int:
     # each evaluation is a closed-loop rollout of every test clip on one core: spread the runs
     with mp.get_context("spawn").Pool(max(1, args.workers), initializer=torch.set_num_threads, initargs=(1,)) as pool:
         metrics = pool.map(functools.partial(run_metrics, data=args.data), [runs / n for n in names])
+    for stale in (out / "runs").glob("*.json"):  # a run no longer in the set leaves the table's evidence too
+        if stale.stem not in names:
+            stale.unlink()
     for name, m in zip(names, metrics):
         shutil.copy(runs / name / "eval-test.json", out / "runs" / f"{name}.json")
         t = m["train"]

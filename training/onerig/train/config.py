@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 EXPERIMENTS = ("E0", "E1", "E2", "E3", "E4")
 
+
 @dataclass(frozen=True)
 class Budget:
     """One experiment group's training budget in a profile."""
