@@ -178,12 +178,13 @@ def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generato
             reg["ae"] = reg.get("ae", 0.0) + ae_weight * ae / steps
         fakes.append(out["pose"])
         ctrl = tgt[:, sl["V"]]
-        fed = model.control_for(out["pose"], ctrl) if p_ar > 0 or cost_weight else None
+        last = t + 1 == steps  # nothing is fed back after the window's last frame
+        fed = model.control_for(out["pose"], ctrl) if cost_weight or (p_ar > 0 and not last) else None
         if cost_weight:
             c = sl["cost"].start - sl["V"].start  # the costs' offset inside X^V
             reg["cost"] = reg.get("cost", 0.0) + cost_weight * F.mse_loss(
                 model.normalise(fed[:, c:], "cost"), model.normalise(tgt[:, sl["cost"]], "cost")) / steps
-        if t + 1 < steps:
+        if not last:
             if p_ar > 0:
                 m = (torch.rand(len(w), 1, generator=gen) < p_ar).to(w.dtype)
                 phase = m * out["phase"] + (1 - m) * tgt[:, sl["P"]]
