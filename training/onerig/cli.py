@@ -53,7 +53,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       data=args.data, runs=args.runs, warm_from=args.warm_from, ae_from=args.ae_from, seed=args.seed,
                       epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
                       lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align, window_fraction=args.window_fraction,
-                      lr_step=args.lr_step, cost_weight=args.cost_weight,
+                      lr_step=args.lr_step, cost_weight=args.cost_weight, window=args.window,
                       ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
     try:
         run = train(cfg)
@@ -174,6 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ae-weight", type=float, default=1.0, help="weight of the autoencoder reconstruction loss")
     s.add_argument("--window-fraction", type=float,
                    help="share of each batch's windows that train, drawn at random (default: the profile's; 1: the thesis, all)")
+    s.add_argument("--window", type=int, metavar="FRAMES",
+                   help="frames per training window (default: the profile's; 13: the thesis)")
     s.add_argument("--lr-step", type=int, metavar="STEPS",
                    help="optimiser steps between x0.9 learning-rate decays (default: the profile's; thesis 80)")
     s.add_argument("--cost-weight", type=float, default=0.0, metavar="WEIGHT",
@@ -193,6 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="clustering layers to train and compare for FC-CAT (default: all three)")
     s.add_argument("--studies", action="store_true",
                    help="also train the latent-alignment study (FE-MoE E3 + alignment on R2-R5; evaluated, not shipped)")
+    s.add_argument("--transfer-seeds", type=int, nargs="+", metavar="SEED",
+                   help="also train stage 2 (R2-R5) with these seeds, on the same R1 models (evaluated, not shipped)")
     s.set_defaults(func=cmd_train_set)
 
     s = sub.add_parser("eval", help="closed-loop evaluation of a run (or of the ground truth) to a metrics JSON")

@@ -145,3 +145,17 @@ def test_results_cache_follows_the_checkpoint(data, tmp_path):
     again = run_metrics(run, str(d))
     assert again["closed_loop"]["contact_accuracy"] >= 0
     assert again["closed_loop"]["reconstruction"] != first["closed_loop"]["reconstruction"]
+
+
+def test_wins_counts_cells_per_seed_and_across_seeds():
+    from onerig.eval.results import wins
+
+    def row(seed, rig, exp, pc, pr=0.5):
+        return {"seed": seed, "rig": rig, "model": "fe-moe", "experiment": exp, "p_contact": pc, "p_recon": pr}
+    rows = [row(1, "R2", "E3", 0.001), row(1, "R3", "E3", 0.002), row(1, "R4", "E3", 0.2, 0.001),
+            row(2, "R2", "E3", 0.003), row(2, "R3", "E3", 0.05), row(2, "R4", "E3", None)]
+    contact, recon = wins(rows, [1, 2])
+    assert contact == ("Warm beats cold on contact accuracy at p < 0.01: seed 1 in 2 of 3 cells, "
+                       "seed 2 in 1 of 3 cells; at every seed in 1 (R2 fe-moe E3).")
+    assert recon.endswith("seed 1 in 1 of 3 cells, seed 2 in 0 of 3 cells; at every seed in 0.")
+    assert wins(rows[:3], [1])[0] == "Warm beats cold on contact accuracy at p < 0.01: seed 1 in 2 of 3 cells."

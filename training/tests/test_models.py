@@ -131,7 +131,8 @@ def test_profile_budgets_resolve_and_options_override():
     core = TrainConfig(model="fe-moe").resolved()  # its own "E1:fe-moe" entry
     assert (core.epochs, core.window_fraction) == (160, 0.25)
     e3 = TrainConfig(experiment="E3", lr_step=7, window_fraction=1.0).resolved()
-    assert (e3.epochs, e3.window_fraction, e3.lr_step) == (40, 1.0, 7)
+    assert (e3.epochs, e3.window_fraction, e3.lr_step, e3.window) == (40, 1.0, 7, 13)
+    assert TrainConfig(experiment="E3", window=31).resolved().window == 31
     assert TrainConfig(profile="paper").resolved().lr == 1e-4
 
 
@@ -194,17 +195,24 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     for r in ("R1", "R2", "R3", "R4", "R5"):  # the same clip settings: the alignment study pairs them
         save_dataset(d2 / f"{r}.npz", generate_rig(load_rig(r), ReachConfig(clips=8, frames=30)))
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
-                        "--runs", str(tmp_path / "runs"), "--workers", "2", "--studies"], capture_output=True, text=True)
+                        "--runs", str(tmp_path / "runs"), "--workers", "2", "--studies", "--transfer-seeds", "2022"],
+                       capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads((tmp_path / "runs" / "demo-set.json").read_text())
     assert len(summary["runs"]) == 6 + 4 * 5 and summary["fc_cat_cluster"] in ("rbf", "vae", "dec")
-    assert [n.split("-E3")[1] for n in summary["studies"]] == ["-align-tiny-s2021"] * 4
+    assert [n.split("-E3")[1] for n in summary["studies"][:4]] == ["-align-tiny-s2021"] * 4
+    # the extra transfer seed retrains stage 2 only, on the same R1 models and subset autoencoders
+    assert summary["transfer_seeds"] == [2022] and len(summary["studies"]) == 4 + 20
+    assert all(n.endswith("-s2022") and n[:2] != "R1" for n in summary["studies"][4:])
+    cfg = json.loads((tmp_path / "runs" / "R4-fe-moe-E4-tiny-s2022" / "config.json").read_text())["train"]
+    assert cfg["ae_from"].endswith("R4-fe-moe-E0-sub16-tiny-s2021") and cfg["warm_from"].endswith("R1-fe-moe-E1-tiny-s2021")
     for name in summary["runs"] + summary["studies"]:
         assert (tmp_path / "runs" / name / "metrics.json").exists(), name
     # re-running skips everything
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
-                        "--runs", str(tmp_path / "runs"), "--workers", "2", "--studies"], capture_output=True, text=True)
-    assert r.stderr.count("already trained") == 26 + 6 + 4  # and the six E0 autoencoders, the four studies
+                        "--runs", str(tmp_path / "runs"), "--workers", "2", "--studies", "--transfer-seeds", "2022"],
+                       capture_output=True, text=True)
+    assert r.stderr.count("already trained") == 26 + 6 + 4 + 20  # and the six E0s, the studies, the seed
     cfg = json.loads((tmp_path / "runs" / "R3-fe-moe-E3-tiny-s2021" / "config.json").read_text())["train"]
     assert cfg["ae_from"].endswith("R3-fe-moe-E0-sub16-tiny-s2021") and cfg["warm_from"].endswith("R1-fe-moe-E1-tiny-s2021")
     assert (tmp_path / "runs" / "R3-fe-moe-E0-sub16-tiny-s2021" / "metrics.json").exists()
@@ -227,14 +235,17 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     assert {(x["rig"], x["model"], x["experiment"]) for x in rows} >= {
         ("R3", "fe-moe", "E3"), ("R5", "fs-moe", "E3"), ("R4", "fe-moe", "E3+align")}
     assert all(x["p_one_step_recon"] is None or 0 <= x["p_one_step_recon"] <= 1 for x in rows)
-    assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 30
+    assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 50
+    assert {x["seed"] for x in rows} == {2021, 2022} and sum(x["seed"] == 2022 for x in rows) == 16
     md = (tmp_path / "results" / "transfer.md").read_text()
-    assert md.count("| R2 |") == 2 and "Teacher-forced one-step" in md
+    assert md.count("| R2 | 2021 |") == 2 and md.count("| R2 | 2022 |") == 2 and "Teacher-forced one-step" in md
+    assert "seed 2021 in" in md and "seed 2022 in" in md and "at every seed in" in md
     # without --studies the study runs are neither trained nor listed
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
                         "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stderr.count("already trained") == 26 + 6, r.stderr[-2000:]
-    assert json.loads((tmp_path / "runs" / "demo-set.json").read_text())["studies"] == []
+    summary = json.loads((tmp_path / "runs" / "demo-set.json").read_text())
+    assert summary["studies"] == [] and summary["transfer_seeds"] == []
     r = subprocess.run([sys.executable, "-m", "onerig", "results", "--runs", str(tmp_path / "runs"), "--data", str(d2),
                         "--out", str(tmp_path / "results")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]

@@ -52,6 +52,25 @@ def _p(warm: list, cold: list, greater: bool) -> float | None:
     return float(mannwhitneyu(w, c, alternative="greater" if greater else "less").pvalue)
 
 
+def wins(rows: list[dict], seeds: list[int], alpha: float = 0.01) -> list[str]:
+    """Per seed, the warm-vs-cold cells where warm wins at p < alpha; and the cells that win at
+    every seed (a win that one seed's initialisation and batches produce does not count there)."""
+    def won(seed, key):
+        return {(r["rig"], r["model"], r["experiment"]) for r in rows
+                if r["seed"] == seed and r[key] is not None and r[key] < alpha}
+    lines = []
+    for key, what in (("p_contact", "contact accuracy"), ("p_recon", "closed-loop reconstruction")):
+        per = {s: won(s, key) for s in seeds}
+        cells = {s: sum(r["seed"] == s for r in rows) for s in seeds}
+        every = set.intersection(*per.values()) if per else set()
+        lines.append(f"Warm beats cold on {what} at p < {alpha}: "
+                     + ", ".join(f"seed {s} in {len(per[s])} of {cells[s]} cells" for s in seeds)
+                     + (f"; at every seed in {len(every)}"
+                        + (f" ({', '.join(f'{r} {m} {e}' for r, m, e in sorted(every))})" if every else "")
+                        if len(seeds) > 1 else "") + ".")
+    return lines
+
+
 def results_cli(args) -> int:
     runs = Path(args.runs)
     summary = json.loads((runs / "demo-set.json").read_text())
@@ -69,43 +88,49 @@ def results_cli(args) -> int:
         shutil.copy(runs / name / "eval-test.json", out / "runs" / f"{name}.json")
         t = m["train"]
         fam = "fc-cat" if t["model"].startswith("fc-cat") else t["model"]
-        by[(t["rig"], fam, t["experiment"] + ("+align" if t.get("align_weight") else ""))] = m
+        by[(t["rig"], fam, t["experiment"] + ("+align" if t.get("align_weight") else ""), t["seed"])] = m
+    seeds = [summary.get("seed", 2021)] + summary.get("transfer_seeds", [])
     rows, table = [], []
-    head = ["| rig | " + " | ".join(f"{f} {e}" for f, e in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
+    head = ["| rig | seed | " + " | ".join(f"{f} {e}" for f, e in COLUMNS) + " |", "|---" * (len(COLUMNS) + 2) + "|"]
     table += [f"Contact accuracy on test clips (closed loop; ground truth in brackets) and reconstruction "
-              f"error; p: one-sided Mann-Whitney U over test clips against FE-MoE E2 (cold start), seed "
-              f"{summary.get('seed', 2021)}, profile {summary['profile']}, FC-CAT layer {summary['fc_cat_cluster']}.",
+              f"error; p: one-sided Mann-Whitney U over test clips against FE-MoE E2 (cold start) of the "
+              f"same seed; profile {summary['profile']}, FC-CAT layer {summary['fc_cat_cluster']}; seed "
+              f"{seeds[0]} is the shipped set, other seeds retrain R2-R5 on the same R1 models.",
               "", *head]
     one_step = ["", "Teacher-forced one-step reconstruction error on the same test clips (each frame predicted "
                 "from the true previous frame); p: one-sided Mann-Whitney U against FE-MoE E2.", "", *head]
     for rig in ("R2", "R3", "R4", "R5"):
-        cold = by.get((rig, "fe-moe", "E2"))
-        cells, cells_1 = [], []
-        for fam, e in COLUMNS:
-            m = by.get((rig, fam, e))
-            if m is None:
-                cells.append("-")
-                cells_1.append("-")
+        for seed in seeds:
+            cold = by.get((rig, "fe-moe", "E2", seed))
+            if cold is None and seed != seeds[0]:
                 continue
-            cl, os_ = m["closed_loop"], m["one_step"]
-            cell = f"{cl['contact_accuracy']:.3f} ({cl['contact_accuracy_ground_truth']:.3f}), {cl['reconstruction']:.3f}"
-            cell_1 = f"{os_['reconstruction']:.4f}"
-            if cold is not None and (fam, e) != ("fe-moe", "E2"):
-                pc = _p(cl["per_clip_contact_accuracy"], cold["closed_loop"]["per_clip_contact_accuracy"], True)
-                pr = _p(cl["per_clip_reconstruction"], cold["closed_loop"]["per_clip_reconstruction"], False)
-                p1 = _p(os_["per_clip_reconstruction"], cold["one_step"]["per_clip_reconstruction"], False)
-                cell += f"; p {pc:.2g} / {pr:.2g}" if pc is not None and pr is not None else ""
-                cell_1 += f"; p {p1:.2g}" if p1 is not None else ""
-                rows.append({"rig": rig, "model": fam, "experiment": e, "p_contact": pc, "p_recon": pr,
-                             "p_one_step_recon": p1, "contact": cl["contact_accuracy"], "recon": cl["reconstruction"],
-                             "one_step_recon": os_["reconstruction"],
-                             "cold_contact": cold["closed_loop"]["contact_accuracy"],
-                             "cold_recon": cold["closed_loop"]["reconstruction"],
-                             "cold_one_step_recon": cold["one_step"]["reconstruction"]})
-            cells.append(cell)
-            cells_1.append(cell_1)
-        table.append(f"| {rig} | " + " | ".join(cells) + " |")
-        one_step.append(f"| {rig} | " + " | ".join(cells_1) + " |")
+            cells, cells_1 = [], []
+            for fam, e in COLUMNS:
+                m = by.get((rig, fam, e, seed))
+                if m is None:
+                    cells.append("-")
+                    cells_1.append("-")
+                    continue
+                cl, os_ = m["closed_loop"], m["one_step"]
+                cell = f"{cl['contact_accuracy']:.3f} ({cl['contact_accuracy_ground_truth']:.3f}), {cl['reconstruction']:.3f}"
+                cell_1 = f"{os_['reconstruction']:.4f}"
+                if cold is not None and (fam, e) != ("fe-moe", "E2"):
+                    pc = _p(cl["per_clip_contact_accuracy"], cold["closed_loop"]["per_clip_contact_accuracy"], True)
+                    pr = _p(cl["per_clip_reconstruction"], cold["closed_loop"]["per_clip_reconstruction"], False)
+                    p1 = _p(os_["per_clip_reconstruction"], cold["one_step"]["per_clip_reconstruction"], False)
+                    cell += f"; p {pc:.2g} / {pr:.2g}" if pc is not None and pr is not None else ""
+                    cell_1 += f"; p {p1:.2g}" if p1 is not None else ""
+                    rows.append({"rig": rig, "seed": seed, "model": fam, "experiment": e, "p_contact": pc,
+                                 "p_recon": pr, "p_one_step_recon": p1, "contact": cl["contact_accuracy"],
+                                 "recon": cl["reconstruction"], "one_step_recon": os_["reconstruction"],
+                                 "cold_contact": cold["closed_loop"]["contact_accuracy"],
+                                 "cold_recon": cold["closed_loop"]["reconstruction"],
+                                 "cold_one_step_recon": cold["one_step"]["reconstruction"]})
+                cells.append(cell)
+                cells_1.append(cell_1)
+            table.append(f"| {rig} | {seed} | " + " | ".join(cells) + " |")
+            one_step.append(f"| {rig} | {seed} | " + " | ".join(cells_1) + " |")
+    table += ["", *wins(rows, seeds)]
     table += one_step
     (out / "transfer.md").write_text("\n".join(table) + "\n")
     (out / "transfer.json").write_text(json.dumps(rows, indent=1) + "\n")

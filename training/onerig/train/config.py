@@ -29,6 +29,7 @@ class Budget:
     max_clips: int | None = None  # cap on the training clips (None: the whole split)
     window_fraction: float = 1.0  # share of each batch's windows that train (1: the thesis)
     lr_step: int = 80  # optimiser steps between x0.9 learning-rate decays (80: the thesis)
+    window: int = 13  # frames per training window (13: the thesis)
 
 
 PROFILES = {
@@ -72,8 +73,8 @@ class TrainConfig:
     ar_milestones: tuple = ()
     max_clips: int | None = None
     batch_clips: int = 32
-    window: int = 13
-    # share of each batch's 13-frame windows that train (drawn at random per batch); 1 = the
+    window: int | None = None  # frames per training window; None: the profile's (13: the thesis)
+    # share of each batch's windows that train (drawn at random per batch); 1 = the
     # thesis, every window of the 32 clips. Below 1 buys optimiser steps for the same compute.
     # None: the profile's
     window_fraction: float | None = None
@@ -108,7 +109,7 @@ class TrainConfig:
         lr = self.lr if self.lr is not None else PROFILE_LR[self.profile]
         wf = self.window_fraction if self.window_fraction is not None else b.window_fraction
         return dataclasses.replace(self, epochs=self.epochs or b.epochs, lr=lr, window_fraction=wf,
-                                   lr_step=self.lr_step or b.lr_step,
+                                   lr_step=self.lr_step or b.lr_step, window=self.window or b.window,
                                    ar_milestones=tuple(self.ar_milestones or b.ar_milestones),
                                    max_clips=self.max_clips if self.max_clips is not None else b.max_clips)
 

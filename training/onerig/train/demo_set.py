@@ -11,6 +11,9 @@ E3/E4 warm-started from stage 1.
 Study (`--studies`; R2-R5, evaluated in the results table, not shipped): fe-moe E3 with the
 latent alignment loss (TrainConfig.align_weight), to test whether an unaligned latent is why
 warm loses to cold.
+Transfer seeds (`--transfer-seeds S ...`; evaluated, not shipped): stage 2 again with each
+extra seed, on the same R1 sources and subset autoencoders, so the warm-vs-cold table can be
+read across seeds (a seed changes the new rig's initialisation, batches and windows).
 Runs go two at a time (one core each); finished runs (metrics.json present) are skipped and
 interrupted ones resume from their last epoch, so the command itself can be re-run to resume.
 """
@@ -59,7 +62,11 @@ def best_cluster(base: TrainConfig, clusters=CLUSTER_CHOICES) -> str:
     return min(scores, key=scores.get)
 
 
-def stage2(base: TrainConfig, cluster: str) -> list[TrainConfig]:
+def stage2(base: TrainConfig, cluster: str, seed: int | None = None) -> list[TrainConfig]:
+    """R2-R5 runs; with seed, trained with that seed from base's (seed's) sources and E0s."""
+    if seed is not None and seed != base.seed:
+        return [dataclasses.replace(r, seed=seed) for r in stage2(base, cluster)]
+
     def src(model):
         return _folder(dataclasses.replace(base, model=model, rig="R1", experiment="E1"))
     runs = []
@@ -117,12 +124,15 @@ def train_set_cli(args) -> int:
     cluster = best_cluster(base, clusters)
     print(f"clustering layer for fc-cat: {cluster} (lowest validation reconstruction on R1)", file=sys.stderr)
     study = studies(base) if args.studies else []
+    seeds = [s for s in dict.fromkeys(args.transfer_seeds or []) if s != base.seed]
+    study += [r for s in seeds for r in stage2(base, cluster, s)]
     run_stage(stage2(base, cluster) + study, args.workers)
 
     def names(cfgs):
         return [c.resolved().run_name() for c in cfgs if c.experiment != "E0"]
     (Path(args.runs) / "demo-set.json").write_text(json.dumps({
         "profile": args.profile, "fc_cat_cluster": cluster, "clusters_compared": list(clusters),
-        "runs": names(stage1(base, clusters) + stage2(base, cluster)), "studies": names(study)},
+        "runs": names(stage1(base, clusters) + stage2(base, cluster)), "studies": names(study),
+        "seed": base.seed, "transfer_seeds": seeds},
         indent=1) + "\n")
     return 0
