@@ -235,7 +235,8 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     assert {(x["rig"], x["model"], x["experiment"]) for x in rows} >= {
         ("R3", "fe-moe", "E3"), ("R5", "fs-moe", "E3"), ("R4", "fe-moe", "E3+align")}
     assert all(x["p_one_step_recon"] is None or 0 <= x["p_one_step_recon"] <= 1 for x in rows)
-    assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 50
+    assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 26  # the shipped runs' only
+    (tmp_path / "results" / "runs" / "R2-fe-moe-E2-tiny-s1999.json").write_text("{}")  # from a set since changed
     assert {x["seed"] for x in rows} == {2021, 2022} and sum(x["seed"] == 2022 for x in rows) == 16
     md = (tmp_path / "results" / "transfer.md").read_text()
     assert md.count("| R2 | 2021 |") == 2 and md.count("| R2 | 2022 |") == 2 and "Teacher-forced one-step" in md
@@ -249,7 +250,8 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     r = subprocess.run([sys.executable, "-m", "onerig", "results", "--runs", str(tmp_path / "runs"), "--data", str(d2),
                         "--out", str(tmp_path / "results")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 26  # the study's JSONs went with it
+    assert len(list((tmp_path / "results" / "runs").glob("*.json"))) == 26  # the stale JSON went
+    assert "2022" not in (tmp_path / "results" / "transfer.md").read_text()  # the seed's rows went with it
     # compact checkpoints: fp16, the E3 core stored once, loading gives the trained model back
     r = subprocess.run([sys.executable, "-m", "onerig", "pack", "--runs", str(tmp_path / "runs"),
                         "--out", str(tmp_path / "ck")], capture_output=True, text=True)

@@ -1,7 +1,8 @@
 """The transfer results table: `python -m onerig results`.
 
 Evaluates every run of the demo set (runs/demo-set.json) closed-loop on its rig's test clips,
-copies each run's metrics JSON to results/runs/, and writes results/transfer.md and
+copies each shipped run's metrics JSON to results/runs/ (the studies' numbers are in the
+tables only; their JSONs stay in their run folders), and writes results/transfer.md and
 results/transfer.json: for R2-R5, FE-MoE E2 (cold) vs E3 (warm, frozen core) vs E4 (warm,
 tuned), FC-CAT / FS E3 and the alignment study (FE-MoE E3 + latent alignment) beside them,
 with closed-loop contact accuracy and reconstruction error and the teacher-forced one-step
@@ -81,11 +82,12 @@ def results_cli(args) -> int:
     # each evaluation is a closed-loop rollout of every test clip on one core: spread the runs
     with mp.get_context("spawn").Pool(max(1, args.workers), initializer=torch.set_num_threads, initargs=(1,)) as pool:
         metrics = pool.map(functools.partial(run_metrics, data=args.data), [runs / n for n in names])
-    for stale in (out / "runs").glob("*.json"):  # a run no longer in the set leaves the table's evidence too
-        if stale.stem not in names:
+    for stale in (out / "runs").glob("*.json"):  # a run no longer shipped leaves the shipped evidence too
+        if stale.stem not in summary["runs"]:
             stale.unlink()
-    for name, m in zip(names, metrics):
+    for name in summary["runs"]:
         shutil.copy(runs / name / "eval-test.json", out / "runs" / f"{name}.json")
+    for m in metrics:
         t = m["train"]
         fam = "fc-cat" if t["model"].startswith("fc-cat") else t["model"]
         by[(t["rig"], fam, t["experiment"] + ("+align" if t.get("align_weight") else ""), t["seed"])] = m

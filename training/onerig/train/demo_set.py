@@ -62,11 +62,7 @@ def best_cluster(base: TrainConfig, clusters=CLUSTER_CHOICES) -> str:
     return min(scores, key=scores.get)
 
 
-def stage2(base: TrainConfig, cluster: str, seed: int | None = None) -> list[TrainConfig]:
-    """R2-R5 runs; with seed, trained with that seed from base's (seed's) sources and E0s."""
-    if seed is not None and seed != base.seed:
-        return [dataclasses.replace(r, seed=seed) for r in stage2(base, cluster)]
-
+def stage2(base: TrainConfig, cluster: str) -> list[TrainConfig]:
     def src(model):
         return _folder(dataclasses.replace(base, model=model, rig="R1", experiment="E1"))
     runs = []
@@ -125,7 +121,8 @@ def train_set_cli(args) -> int:
     print(f"clustering layer for fc-cat: {cluster} (lowest validation reconstruction on R1)", file=sys.stderr)
     study = studies(base) if args.studies else []
     seeds = [s for s in dict.fromkeys(args.transfer_seeds or []) if s != base.seed]
-    study += [r for s in seeds for r in stage2(base, cluster, s)]
+    # the same runs with another seed, still from base's R1 sources and subset autoencoders
+    study += [dataclasses.replace(r, seed=s) for s in seeds for r in stage2(base, cluster)]
     run_stage(stage2(base, cluster) + study, args.workers)
 
     def names(cfgs):
