@@ -86,3 +86,34 @@ def test_contact_holds_then_target_returns_home(run):
     # the target stays for the 5-frame hold, then respawns at the hand's rest position
     assert np.allclose(tp[contact:contact + cfg.hold_frames], tp[contact])
     assert np.allclose(tp[contact + cfg.hold_frames + 1], home)
+
+
+def test_target_schedule_follows_the_thesis_rule():
+    """A scripted hand against the schedule, frames worked out by hand from the rule."""
+    from onerig.data.reaching import HOME, REACH, RETURN, TargetSchedule
+    cfg = ReachConfig()  # hold 5 frames, 60 fps, path 0.4 s + 0.6 s per m (scale 1), give up 1.8 s later
+    targets = torch.zeros(1, 2, 2, 3, dtype=torch.float64)
+    targets[0, 0, 0] = torch.tensor([0.5, 0, 0])  # left: two targets
+    targets[0, 0, 1] = torch.tensor([0, 0.5, 0])
+    targets[0, 1, 0] = torch.tensor([1.0, 0, 0])  # right: one, never reached
+    sched = TargetSchedule(cfg, 1.0, torch.tensor([[2, 0]]), torch.tensor([[2, 1]]), targets,
+                           torch.zeros(1, 2, 3, dtype=torch.float64))
+    hand = torch.zeros(1, 2, 3, dtype=torch.float64)
+    states = {}
+    for t in range(200):
+        sched.begin_frame(t, hand)
+        if t == 10:
+            hand[0, 0] = targets[0, 0, 0]  # the left hand arrives
+        if t == 20:
+            hand[0, 0] = 0  # and goes home
+        sched.end_frame(t, hand)
+        states[t] = int(sched.state[0, 0]), int(sched.state[0, 1])
+    assert sched.spawn_frame[0, 0].tolist() == [2, 26]  # home at 20, held 5 frames, next at 26
+    assert sched.contact_frame[0, 0].tolist() == [10, -1]
+    assert states[15][0] != RETURN and states[16][0] == RETURN  # held 5 frames (11-15) after contact
+    assert states[20][0] == HOME and states[26][0] == REACH
+    # never touched: given up after its path (0.4 + 0.3 s from home) + 1.8 s, at 26 + 150 frames
+    assert states[176][0] == REACH and states[177][0] == HOME  # given up; the hand is home already
+    # the right hand's 1 m target: path 1.0 s, given up after 2.8 s = frame 168
+    assert sched.spawn_frame[0, 1].tolist() == [0, -1] and sched.contact_frame[0, 1].tolist() == [-1, -1]
+    assert states[168][1] == REACH and states[169][1] == HOME  # despawned; its hand never left home

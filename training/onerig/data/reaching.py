@@ -61,6 +61,11 @@ class ReachConfig:
     relax_time: float = 0.3  # s after the path's end to relax fully
     ik: IKConfig = field(default_factory=IKConfig)
 
+    @classmethod
+    def from_json(cls, d: dict) -> "ReachConfig":
+        """The config a dataset's schema stores (its "generator" entry)."""
+        return cls(**{**d, "ik": IKConfig(**d["ik"])})
+
 
 @dataclass
 class ClipSpec:
@@ -120,6 +125,85 @@ def rig_scale(rig: Rig) -> float:
 
 def min_jerk(tau: torch.Tensor) -> torch.Tensor:
     return tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
+
+
+def reach_seconds(cfg: ReachConfig, dist: torch.Tensor, scale: float) -> torch.Tensor:
+    """Duration of a hand path to a goal `dist` away (Fitts-like, capped)."""
+    return (cfg.reach_time[0] + cfg.reach_time[1] * dist / scale).clamp(max=cfg.reach_time_max)
+
+
+class TargetSchedule:
+    """Each hand's target over time, the rule of thesis 4.1.1, for n clips x 2 hands.
+
+    After its start delay a hand's first target spawns; once the hand is within contact_radius
+    it holds for hold_frames, the target despawns and respawns at home; home for hold_frames,
+    the next repetition's target spawns. A target not touched within its path time plus
+    give_up_after is given up (a miss), and so is a return home that takes as long. The
+    generator runs it on the IK's hands and the reactive closed loop (onerig.eval) on a model's
+    hands, so targets follow one rule in the data and in evaluation.
+
+    delay [n, 2] frame of the first spawn; reps [n, 2] targets per hand; targets [n, 2, R, D]
+    and home [n, 2, D]: per target a vector whose first 3 values are its position (the rest,
+    e.g. a rotation, rides along). Records spawn_frame and contact_frame [n, 2, R] (-1: never).
+    """
+
+    def __init__(self, cfg: ReachConfig, scale: float, delay: torch.Tensor, reps: torch.Tensor,
+                 targets: torch.Tensor, home: torch.Tensor):
+        self.cfg, self.scale = cfg, scale
+        self.delay, self.reps, self.targets, self.home = delay, reps, targets, home
+        n, _, r = targets.shape[:3]
+        self.state = torch.full((n, 2), WAIT)
+        self.rep = torch.zeros((n, 2), dtype=torch.long)
+        self.counter = torch.zeros((n, 2), dtype=torch.long)
+        self.deadline = torch.full((n, 2), 1e9)
+        self.current = home.clone()  # [n, 2, D] each hand's target now
+        self.spawn_frame = torch.full((n, 2, r), -1, dtype=torch.long)
+        self.contact_frame = torch.full((n, 2, r), -1, dtype=torch.long)
+        self._b = torch.arange(n)[:, None].expand(n, 2)
+        self._h = torch.arange(2)[None, :].expand(n, 2)
+
+    def _deadline(self, mask, goal, hand, t):
+        secs = reach_seconds(self.cfg, (goal[..., :3] - hand).norm(dim=-1), self.scale)
+        self.deadline = torch.where(mask, t + (secs + self.cfg.give_up_after) * self.cfg.fps, self.deadline)
+
+    def begin_frame(self, t: int, hand: torch.Tensor):
+        """Events at the start of frame t, decided on the state after frame t - 1; hand [n, 2, 3]
+        is where the hands were then. Returns (spawn, despawn) masks [n, 2] and the repetition
+        index each spawn used [n, 2]."""
+        cfg, hold = self.cfg, self.cfg.hold_frames
+        state, rep, counter = self.state, self.rep, self.counter
+        r_i = rep.clamp(max=self.targets.shape[2] - 1)
+        spawn = (state == WAIT) & (t >= self.delay)
+        spawn |= (state == HOME) & (counter >= hold) & (rep < self.reps)
+        if spawn.any():
+            goal = self.targets[self._b, self._h, r_i]
+            self.current = torch.where(spawn[..., None], goal, self.current)
+            self._deadline(spawn, goal, hand, t)
+            self.spawn_frame[self._b[spawn], self._h[spawn], r_i[spawn]] = t
+            state = torch.where(spawn, REACH, state)
+        state = torch.where((state == HOME) & (counter >= hold) & (rep >= self.reps), DONE, state)
+        despawn = ((state == HOLD) & (counter >= hold)) | ((state == REACH) & (t > self.deadline))
+        if despawn.any():
+            self.current = torch.where(despawn[..., None], self.home, self.current)
+            self._deadline(despawn, self.home, hand, t)
+            rep = rep + despawn.long()
+            state = torch.where(despawn, RETURN, state)
+        stuck = (state == RETURN) & (t > self.deadline)  # could not get home: rest there anyway
+        self.state, self.rep = torch.where(stuck, HOME, state), rep
+        self.counter = torch.where(stuck, 0, counter)
+        return spawn, despawn, r_i
+
+    def end_frame(self, t: int, hand: torch.Tensor) -> torch.Tensor:
+        """Contacts of this frame's hands [n, 2, 3] with their targets -> contact mask [n, 2]."""
+        contact = (hand - self.current[..., :3]).norm(dim=-1) < self.cfg.contact_radius
+        new_hold = (self.state == REACH) & contact
+        if new_hold.any():
+            r_i = self.rep.clamp(max=self.targets.shape[2] - 1)
+            self.contact_frame[self._b[new_hold], self._h[new_hold], r_i[new_hold]] = t
+        arrive = (self.state == RETURN) & contact
+        self.state = torch.where(new_hold, HOLD, torch.where(arrive, HOME, self.state))
+        self.counter = torch.where(new_hold | arrive, 0, self.counter + 1)
+        return contact
 
 
 @dataclass
@@ -205,11 +289,13 @@ class ReachingGenerator:
         reps = torch.tensor([s.reps for s in specs])
         rng = np.random.default_rng(cfg.seed + 2)
         delay = torch.tensor(rng.integers(0, cfg.start_delay_frames + 1, (n, 2)))
-        tgt_pos_t, tgt_rot_t = torch.tensor(tgt_pos), torch.tensor(tgt_rot)
         home_rot = self.home_rot.expand(n, 2, 3, 3)
         home_pos = self.home.expand(n, 2, 3)
         b_idx = torch.arange(n)[:, None].expand(n, 2)
-        h_idx = torch.arange(2)[None, :].expand(n, 2)
+        # the schedule's targets: position | rotation matrix, [n, 2, R, 12]
+        goals = torch.cat([torch.tensor(tgt_pos), torch.tensor(tgt_rot).flatten(-2)], -1).transpose(1, 2)
+        sched = TargetSchedule(cfg, self.scale, delay, reps[:, None].expand(n, 2), goals,
+                               torch.cat([home_pos, home_rot.flatten(-2)], -1))
 
         # static solutions for every repetition (both hands' targets together), up front
         valid = np.arange(tgt_pos.shape[1])[None, :] < np.array([s.reps for s in specs])[:, None]  # [n, R]
@@ -222,17 +308,10 @@ class ReachingGenerator:
         q_last = q.clone()
         guide = torch.zeros((n, 1), dtype=torch.float64)
         key = self.ik.q_pref.expand(n, 2, -1).clone()  # per hand: the key pose it moves toward
-        state = torch.full((n, 2), WAIT)
-        rep = torch.zeros((n, 2), dtype=torch.long)
-        counter = torch.zeros((n, 2), dtype=torch.long)
-        cur_pos, cur_rot = home_pos.clone(), home_rot.clone()  # current target
         # path: start pos/vel, end, start frame, duration (frames); rotation start/end
         p0, v0, p1 = home_pos.clone(), torch.zeros(n, 2, 3, dtype=torch.float64), home_pos.clone()
         f0, dur = torch.zeros((n, 2)), torch.ones((n, 2))
         r0, r1 = home_rot.clone(), home_rot.clone()
-        deadline = torch.full((n, 2), 1e9)
-        spawn_frame = torch.full((n, point.shape[1], 2), -1, dtype=torch.long)
-        contact_frame = torch.full((n, point.shape[1], 2), -1, dtype=torch.long)
 
         out_q = np.zeros((n, t_len, kin.rig.num_dof), dtype=np.float64)
         out_tp = np.zeros((n, t_len, 2, 3))
@@ -244,46 +323,28 @@ class ReachingGenerator:
         # rotation), so the IK objective stays continuous and the pose never jumps
         des_pos, des_prev, des_rot = home_pos.clone(), home_pos.clone(), home_rot.clone()
 
-        def start_path(mask, goal_pos, goal_rot, frame):
-            nonlocal p0, v0, p1, f0, dur, r0, r1, deadline
+        def start_path(mask, frame):
+            nonlocal p0, v0, p1, f0, dur, r0, r1
             m3 = mask[..., None]
+            goal_pos, goal_rot = sched.current[..., :3], sched.current[..., 3:].unflatten(-1, (3, 3))
             vel = (des_pos - des_prev) * fps
-            dist = (goal_pos - hand_now).norm(dim=-1)
-            secs = (cfg.reach_time[0] + cfg.reach_time[1] * dist / self.scale).clamp(max=cfg.reach_time_max)
+            secs = reach_seconds(cfg, (goal_pos - hand_now).norm(dim=-1), self.scale)
             p0 = torch.where(m3, des_pos, p0)
             v0 = torch.where(m3, vel, v0)
             p1 = torch.where(m3, goal_pos, p1)
             f0 = torch.where(mask, torch.full_like(f0, frame), f0)
             dur = torch.where(mask, secs * fps, dur)
-            deadline = torch.where(mask, frame + (secs + cfg.give_up_after) * fps, deadline)
             r0 = torch.where(m3[..., None], des_rot, r0)
             r1 = torch.where(m3[..., None], goal_rot, r1)
 
         for t in range(t_len):
             # ---- events decided on the state at the start of this frame ----------------
-            spawn = (state == WAIT) & (t >= delay)
-            spawn |= (state == HOME) & (counter >= cfg.hold_frames) & (rep < reps[:, None])
+            spawn, despawn, r_i = sched.begin_frame(t, hand_now)
             if spawn.any():
-                r_i = rep.clamp(max=point.shape[1] - 1)
-                gp, gr = tgt_pos_t[b_idx, r_i, h_idx], tgt_rot_t[b_idx, r_i, h_idx]
-                cur_pos = torch.where(spawn[..., None], gp, cur_pos)
-                cur_rot = torch.where(spawn[..., None, None], gr, cur_rot)
-                start_path(spawn, gp, gr, t)
                 key = torch.where(spawn[..., None], q_star[b_idx, r_i], key)
-                spawn_frame[b_idx[spawn], r_i[spawn], torch.nonzero(spawn)[:, 1]] = t
-                state = torch.where(spawn, REACH, state)
-            done_home = (state == HOME) & (counter >= cfg.hold_frames) & (rep >= reps[:, None])
-            state = torch.where(done_home, DONE, state)
-            despawn = ((state == HOLD) & (counter >= cfg.hold_frames)) | ((state == REACH) & (t > deadline))
-            if despawn.any():
-                cur_pos = torch.where(despawn[..., None], home_pos, cur_pos)
-                cur_rot = torch.where(despawn[..., None, None], home_rot, cur_rot)
-                start_path(despawn, home_pos, home_rot, t)
-                rep = rep + despawn.long()
-                state = torch.where(despawn, RETURN, state)
-            stuck = (state == RETURN) & (t > deadline)  # could not get home: rest there anyway
-            state = torch.where(stuck, HOME, state)
-            counter = torch.where(stuck, 0, counter)
+            if (spawn | despawn).any():  # new paths toward the new targets (spawned or home)
+                start_path(spawn | despawn, t)
+            state = sched.state
 
             # ---- desired hand pose on the paths, then IK ---------------------------------
             tau = ((t - f0) / dur).clamp(0, 1)
@@ -295,7 +356,7 @@ class ReachingGenerator:
             hr = r0 @ _rotvec_matrix(rel * s[..., None])
             des_prev, des_pos, des_rot = des_pos, hp, hr
             active = (state == REACH) | (state == HOLD)
-            look = torch.where(active[..., None], cur_pos, self.idle_look).mean(1)
+            look = torch.where(active[..., None], sched.current[..., :3], self.idle_look).mean(1)
             # Posture: the prior's preferred pose follows each hand's key pose (the static
             # solution of its repetition) with the hand path's own min-jerk weight: toward the
             # key while reaching, back while returning, so the body bows and twists with the
@@ -318,23 +379,15 @@ class ReachingGenerator:
             pos, _ = kin(q)
             hand_now = pos[:, self.ik.hands]
 
+            out_tp[:, t] = sched.current[..., :3].numpy()
+            out_tr[:, t] = sched.current[..., 3:].unflatten(-1, (3, 3)).numpy()
             # ---- contacts and state updates after this frame's pose ----------------------
-            contact = (hand_now - cur_pos).norm(dim=-1) < cfg.contact_radius
-            new_hold = (state == REACH) & contact
-            if new_hold.any():
-                r_i = rep.clamp(max=point.shape[1] - 1)
-                contact_frame[b_idx[new_hold], r_i[new_hold], torch.nonzero(new_hold)[:, 1]] = t
-            arrive = (state == RETURN) & contact
-            state = torch.where(new_hold, HOLD, torch.where(arrive, HOME, state))
-            counter = torch.where(new_hold | arrive, 0, counter + 1)
-
+            out_c[:, t] = sched.end_frame(t, hand_now).numpy()
             out_q[:, t] = q.numpy()
-            out_tp[:, t] = cur_pos.numpy()
-            out_tr[:, t] = cur_rot.numpy()
-            out_c[:, t] = contact.numpy()
             if progress is not None:
                 progress(t + 1, t_len)
 
+        spawn_frame, contact_frame = sched.spawn_frame.transpose(1, 2), sched.contact_frame.transpose(1, 2)
         events = np.array([[c, h, r, int(spawn_frame[c, r, h]), int(contact_frame[c, r, h]), int(ok[c, r, h]),
                             int(point[c, r, h])] for c in range(n) for r in range(specs[c].reps) for h in range(2)],
                           dtype=np.int64).reshape(-1, 7)
