@@ -145,17 +145,73 @@ def test_results_cache_follows_the_checkpoint(data, tmp_path):
     again = run_metrics(run, str(d))
     assert again["closed_loop"]["contact_accuracy"] >= 0
     assert again["closed_loop"]["reconstruction"] != first["closed_loop"]["reconstruction"]
+    # an evaluation of an older metric version is redone, for the same checkpoint
+    again["eval_version"] -= 1
+    again["closed_loop"]["contact_accuracy"] = -1.0
+    (run / "eval-test.json").write_text(json.dumps(again))
+    redone = run_metrics(run, str(d))
+    assert redone["closed_loop"]["contact_accuracy"] >= 0 and "reactive" in redone
 
 
 def test_wins_counts_cells_per_seed_and_across_seeds():
     from onerig.eval.results import wins
 
-    def row(seed, rig, exp, pc, pr=0.5):
-        return {"seed": seed, "rig": rig, "model": "fe-moe", "experiment": exp, "p_contact": pc, "p_recon": pr}
-    rows = [row(1, "R2", "E3", 0.001), row(1, "R3", "E3", 0.002), row(1, "R4", "E3", 0.2, 0.001),
-            row(2, "R2", "E3", 0.003), row(2, "R3", "E3", 0.05), row(2, "R4", "E3", None)]
-    contact, recon = wins(rows, [1, 2])
+    def row(seed, rig, exp, pc, pr=0.5, prc=0.5):
+        return {"seed": seed, "rig": rig, "model": "fe-moe", "experiment": exp, "p_contact": pc, "p_recon": pr,
+                "p_contact_reactive": prc}
+    rows = [row(1, "R2", "E3", 0.001), row(1, "R3", "E3", 0.002), row(1, "R4", "E3", 0.2, 0.001, 0.001),
+            row(2, "R2", "E3", 0.003), row(2, "R3", "E3", 0.05), row(2, "R4", "E3", None, prc=0.009)]
+    contact, reactive, recon = wins(rows, [1, 2])
     assert contact == ("Warm beats cold on contact accuracy at p < 0.01: seed 1 in 2 of 3 cells, "
                        "seed 2 in 1 of 3 cells; at every seed in 1 (R2 fe-moe E3).")
+    assert reactive.endswith("seed 1 in 1 of 3 cells, seed 2 in 1 of 3 cells; at every seed in 1 (R4 fe-moe E3).")
     assert recon.endswith("seed 1 in 1 of 3 cells, seed 2 in 0 of 3 cells; at every seed in 0.")
     assert wins(rows[:3], [1])[0] == "Warm beats cold on contact accuracy at p < 0.01: seed 1 in 2 of 3 cells."
+
+
+class Replay:
+    """A stand-in model that plays the clips back k frames late, whatever its inputs: a model
+    exactly as good as the data, only slower."""
+
+    def __init__(self, rig, x, k):
+        from onerig.models.omg import feature_slices
+        self.sl, self.rig, self.x, self.k, self.t = feature_slices(rig.num_joints), rig, x, k, 0
+
+    def eval(self):
+        self.t = 0
+
+    def control_for(self, pose, control):
+        return torch.cat([control[..., :-24], costs_from_pose(pose, control, self.rig.num_joints,
+                                                              self.rig.key_joints)], -1)
+
+    def step(self, phase, pose, control, state=None):
+        self.t += 1
+        f = self.x[:, max(0, self.t - self.k)]
+        return {"state": None, "phase": f[:, self.sl["P"]], "pose": f[:, self.sl["S"]]}
+
+
+def test_reactive_loop_waits_for_a_late_hand(data):
+    from onerig.data.dataset import load_dataset
+    from onerig.eval import clip_schedule, reactive_loop, reactive_metrics
+    d, rig = data
+    dd = load_dataset(d / "R4.npz")
+    x, cfg = dd["X"], ReachConfig.from_json(dd["schema"]["generator"])
+    on_time = reactive_metrics(rig, Replay(rig, torch.from_numpy(x), 0), x, cfg)
+    late = reactive_metrics(rig, Replay(rig, torch.from_numpy(x), 8), x, cfg)
+    gt = evaluate(None, d / "R4.npz", "train")
+    fixed_late = metrics(rig, delayed(x, 8), x, None, 60.0, dd["mean"], dd["std"])["contact_accuracy"]
+    # 8 frames late misses nearly everything on the clip's schedule, not on the reactive one
+    assert fixed_late < 0.2 * gt["closed_loop"]["contact_accuracy_ground_truth"]
+    assert late["contact_accuracy"] > 0.8 * on_time["contact_accuracy"] > 0.2
+    assert late["frames_to_contact"][0] >= late["frames_to_contact"][1] + 7  # touched 8 frames later
+    assert late["targets"] == len(target_events(x[..., rig.num_joints * 12 + 8:][..., :6].reshape(x.shape[:2] + (2, 3)),
+                                                x[0, 0, rig.num_joints * 12 + 8:][:6].reshape(2, 3)))
+    # the loop feeds the model the schedule's current targets, with costs from its own pose
+    m, _ = _model(rig, d / "R4.npz")
+    xt = torch.from_numpy(x[:4])
+    sched, _ = clip_schedule(rig, xt, cfg)
+    y = reactive_loop(m, rig, xt, sched)
+    sl = m.sl
+    torch.testing.assert_close(y[:, -1, sl["V"]][..., :3], sched.current[:, 0, :3])
+    rec = costs_from_pose(y[:, :, sl["S"]], y[:, :, sl["V"]], rig.num_joints, rig.key_joints)
+    torch.testing.assert_close(y[:, :, sl["cost"]], rec)

@@ -6,7 +6,11 @@
 
 Closed loop: only a clip's first frame and its targets are given; each later input is the
 model's own phase and decoded pose, with the cost features recomputed from that pose and the
-clip's targets (as the browser runs it).
+clip's targets (as the browser runs it). Two target schedules: the clip's own (`closed_loop`: a
+target is up exactly when it was in the data, so it despawns 5 frames after the data's hand
+touched it), and the reactive one (`reactive_loop`: the same targets in the same order, spawned
+and despawned by the thesis's rule on the model's own hand, as in the browser, where a target
+waits for the hand).
 """
 from __future__ import annotations
 
@@ -17,13 +21,15 @@ import numpy as np
 import torch
 
 from onerig.data.dataset import load_dataset
-from onerig.data.features import K
+from onerig.data.features import K, layout
+from onerig.data.reaching import ReachConfig, TargetSchedule, rig_scale
 from onerig.data.report import FOOT_SKATE_H
 from onerig.kinematics import sixd_to_matrix
 from onerig.models.omg import N_COST, OMG, feature_slices
 from onerig.rigs import Rig, parse_rig
 
 CONTACT_M = 0.1
+EVAL_VERSION = 2  # bumped when a metric is added or changes: cached evaluations are redone
 LEFT_AFTER = (10, 20, 30)  # frames after a spawn at which the distance still to go is reported
 
 
@@ -45,6 +51,95 @@ def closed_loop(model: OMG, x: torch.Tensor) -> torch.Tensor:
         control = model.control_for(pose, x[:, t, sl["V"]])
         out_x[:, t, sl["P"]], out_x[:, t, sl["S"]], out_x[:, t, sl["V"]] = phase, pose, control
     return out_x
+
+
+def clip_schedule(rig: Rig, x: torch.Tensor, cfg: ReachConfig) -> tuple[TargetSchedule, list]:
+    """The clips' targets as a TargetSchedule that restarts them: per hand, the targets the data
+    spawned, in order (each its X^V block: position, 6D rotation), its first spawn frame as the
+    start delay, and its frame-0 target as home. x [N, T, F] raw. Also returns the data's target
+    segments (target_events) in the schedule's order."""
+    n = x.shape[0]
+    lay = layout(rig)
+    (tp, _), (tr, _) = lay["target_pos"], lay["target_rot"]
+    cols = torch.from_numpy(np.array([np.r_[tp + 3 * h:tp + 3 * h + 3, tr + 6 * h:tr + 6 * h + 6] for h in range(2)]))
+    xn = x.numpy()
+    ev = target_events(xn[..., tp:tp + 6].reshape(xn.shape[:2] + (2, 3)), xn[0, 0, tp:tp + 6].reshape(2, 3))
+    ev.sort(key=lambda e: (e[0], e[1], e[2]))
+    reps = torch.zeros((n, 2), dtype=torch.long)
+    for c, h, _, _ in ev:
+        reps[c, h] += 1
+    targets = torch.zeros((n, 2, max(1, int(reps.max())), 9), dtype=x.dtype)
+    delay = torch.full((n, 2), 10 ** 9)  # a hand with no target never spawns one
+    order, count = [], np.zeros((n, 2), dtype=np.int64)
+    for c, h, a, b in ev:  # sorted by clip, hand, spawn frame
+        r = int(count[c, h])
+        count[c, h] += 1
+        targets[c, h, r] = x[c, a, cols[h]]
+        delay[c, h] = min(int(delay[c, h]), a)
+        order.append((c, h, r, a, b))
+    home = x[:, 0][:, cols]  # [n, 2, 9]
+    return TargetSchedule(cfg, rig_scale(rig), delay, reps, targets, home), order
+
+
+@torch.no_grad()
+def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule) -> torch.Tensor:
+    """Closed loop whose targets react to the model's hands: x [N, T, F] ground-truth clips ->
+    the model's clips [N, T, F] (their X^V holds the targets it saw). The clip gives only its
+    first frame and its targets (`sched`, from clip_schedule); spawns, holds, despawns and
+    give-ups follow the schedule's rule on the decoded hands, and it records when each target
+    spawned and was touched."""
+    model.eval()
+    sl, j = model.sl, rig.num_joints
+    hands = [rig.role("left_hand"), rig.role("right_hand")]
+    lay = layout(rig)
+    (tp, _), (tr, _) = lay["target_pos"], lay["target_rot"]
+    v0 = sl["V"].start
+    cols = [np.r_[tp + 3 * h:tp + 3 * h + 3, tr + 6 * h:tr + 6 * h + 6] - v0 for h in range(2)]
+    phase, pose, targets = x[:, 0, sl["P"]], x[:, 0, sl["S"]], x[:, 0, sl["V"]].clone()
+    out_x, state = x.clone(), None
+    hand = pose[:, :3 * j].view(-1, j, 3)[:, hands]
+    for t in range(x.shape[1]):
+        if t:
+            out = model.step(phase, pose, control, state)
+            state, phase, pose = out["state"], out["phase"], out["pose"]
+        sched.begin_frame(t, hand)  # events on the hands of the frame before
+        hand = pose[:, :3 * j].view(-1, j, 3)[:, hands]
+        sched.end_frame(t, hand)
+        for h in range(2):
+            targets[:, cols[h]] = sched.current[:, h]
+        control = model.control_for(pose, targets)
+        out_x[:, t, sl["P"]], out_x[:, t, sl["S"]], out_x[:, t, sl["V"]] = phase, pose, control
+    return out_x
+
+
+def reactive_metrics(rig: Rig, model: OMG, x: np.ndarray, cfg: ReachConfig) -> dict:
+    """Contact accuracy of the reactive closed loop over the targets the data spawned, and how
+    many frames after its spawn each target was touched (model and data, where both touched)."""
+    sched, order = clip_schedule(rig, torch.from_numpy(x), cfg)
+    reactive_loop(model, rig, torch.from_numpy(x), sched)
+    j = rig.num_joints
+    sl = feature_slices(j)
+    hands = [rig.role("left_hand"), rig.role("right_hand")]
+    t_pos = x[..., sl["S"]][..., :3 * j].reshape(x.shape[:2] + (j, 3))
+    tp = layout(rig)["target_pos"][0]
+    hit, frames, per_clip = [], [], np.zeros((x.shape[0], 2))
+    for c, h, r, a, b in order:
+        ok = bool(sched.contact_frame[c, h, r] >= 0)
+        hit.append(ok)
+        per_clip[c] += (float(ok), 1.0)
+        d_true = np.linalg.norm(t_pos[c, a:b, hands[h]] - x[c, a:b, tp + 3 * h:tp + 3 * h + 3], axis=-1)
+        if ok and (d_true < CONTACT_M).any():
+            frames.append((int(sched.contact_frame[c, h, r] - sched.spawn_frame[c, h, r]),
+                           int(np.argmax(d_true < CONTACT_M))))
+    return {
+        "contact_accuracy": float(np.mean(hit)) if hit else None,
+        "targets": len(hit),
+        # of the clip's targets, the share the model's own pace let spawn before the clip ended
+        "spawned": float(np.mean([bool(sched.spawn_frame[c, h, r] >= 0) for c, h, r, _, _ in order])) if hit else None,
+        # median frames from a target's spawn to the hand's contact: [model, data]
+        "frames_to_contact": np.median(np.array(frames), 0).tolist() if frames else None,
+        "per_clip_contact_accuracy": [float(a / n) if n else None for a, n in per_clip],
+    }
 
 
 @torch.no_grad()
@@ -228,7 +323,9 @@ def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_
         return {"rig": rig.name, "model": "ground-truth", "split": split, "closed_loop": score(x),
                 "contact_accuracy_when_late": {str(k): score(delayed(x, k))["contact_accuracy"] for k in LATE_FRAMES}}
     xt = torch.from_numpy(x)
-    return {"rig": rig.name, "split": split, "closed_loop": score(closed_loop(model, xt).numpy()),
+    return {"rig": rig.name, "split": split, "eval_version": EVAL_VERSION,
+            "closed_loop": score(closed_loop(model, xt).numpy()),
+            "reactive": reactive_metrics(rig, model, x, ReachConfig.from_json(d["schema"]["generator"])),
             "one_step": score(one_step(model, xt).numpy()), **complexity(model)}
 
 

@@ -5,9 +5,9 @@ copies each shipped run's metrics JSON to results/runs/ (the studies' numbers ar
 tables only; their JSONs stay in their run folders), and writes results/transfer.md and
 results/transfer.json: for R2-R5, FE-MoE E2 (cold) vs E3 (warm, frozen core) vs E4 (warm,
 tuned), FC-CAT / FS E3 and the alignment study (FE-MoE E3 + latent alignment) beside them,
-with closed-loop contact accuracy and reconstruction error and the teacher-forced one-step
-reconstruction, each with one-sided Mann-Whitney U p-values over test clips (scipy) for "warm
-beats cold".
+with closed-loop contact accuracy (on the clip's target schedule and on the reactive one) and
+reconstruction error and the teacher-forced one-step reconstruction, each with one-sided
+Mann-Whitney U p-values over test clips (scipy) for "warm beats cold".
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 from scipy.stats import mannwhitneyu
 
-from onerig.eval import evaluate
+from onerig.eval import EVAL_VERSION, evaluate
 from onerig.train.loop import CHECKPOINT, model_from_checkpoint
 
 COLUMNS = (("fe-moe", "E2"), ("fe-moe", "E3"), ("fe-moe", "E4"), ("fc-cat", "E3"), ("fs-moe", "E3"),
@@ -30,12 +30,13 @@ COLUMNS = (("fe-moe", "E2"), ("fe-moe", "E3"), ("fe-moe", "E4"), ("fc-cat", "E3"
 
 def run_metrics(run: Path, data: str) -> dict:
     """The run's test metrics, cached as eval-test.json in its folder for its checkpoint's
-    content (a retrained run is evaluated again)."""
+    content and the evaluation's version (a retrained run, or a changed metric, is evaluated
+    again)."""
     cached = run / "eval-test.json"
     digest = hashlib.sha256((run / CHECKPOINT).read_bytes()).hexdigest()
     if cached.exists():
         res = json.loads(cached.read_text())
-        if res.get("checkpoint_sha256") == digest:
+        if res.get("checkpoint_sha256") == digest and res.get("eval_version") == EVAL_VERSION:
             return res
     cfg = json.loads((run / "config.json").read_text())["train"]
     res = evaluate(model_from_checkpoint(run / CHECKPOINT), Path(data) / f"{cfg['rig']}.npz", "test")
@@ -60,7 +61,8 @@ def wins(rows: list[dict], seeds: list[int], alpha: float = 0.01) -> list[str]:
         return {(r["rig"], r["model"], r["experiment"]) for r in rows
                 if r["seed"] == seed and r[key] is not None and r[key] < alpha}
     lines = []
-    for key, what in (("p_contact", "contact accuracy"), ("p_recon", "closed-loop reconstruction")):
+    for key, what in (("p_contact", "contact accuracy"), ("p_contact_reactive", "reactive contact accuracy"),
+                      ("p_recon", "closed-loop reconstruction")):
         per = {s: won(s, key) for s in seeds}
         cells = {s: sum(r["seed"] == s for r in rows) for s in seeds}
         every = set.intersection(*per.values()) if per else set()
@@ -99,6 +101,10 @@ def results_cli(args) -> int:
               f"same seed; profile {summary['profile']}, FC-CAT layer {summary['fc_cat_cluster']}; seed "
               f"{seeds[0]} is the shipped set, other seeds retrain R2-R5 on the same R1 models.",
               "", *head]
+    reactive = ["", "Contact accuracy on the same test clips in the reactive closed loop (the same targets in the "
+                "same order, spawned and despawned by the thesis's rule on the model's own hand, as in the "
+                "browser; ground truth in brackets: the data's own); p: one-sided Mann-Whitney U against "
+                "FE-MoE E2.", "", *head]
     one_step = ["", "Teacher-forced one-step reconstruction error on the same test clips (each frame predicted "
                 "from the true previous frame); p: one-sided Mann-Whitney U against FE-MoE E2.", "", *head]
     for rig in ("R2", "R3", "R4", "R5"):
@@ -106,34 +112,41 @@ def results_cli(args) -> int:
             cold = by.get((rig, "fe-moe", "E2", seed))
             if cold is None and seed != seeds[0]:
                 continue
-            cells, cells_1 = [], []
+            cells, cells_r, cells_1 = [], [], []
             for fam, e in COLUMNS:
                 m = by.get((rig, fam, e, seed))
                 if m is None:
                     cells.append("-")
+                    cells_r.append("-")
                     cells_1.append("-")
                     continue
-                cl, os_ = m["closed_loop"], m["one_step"]
+                cl, os_, re_ = m["closed_loop"], m["one_step"], m["reactive"]
                 cell = f"{cl['contact_accuracy']:.3f} ({cl['contact_accuracy_ground_truth']:.3f}), {cl['reconstruction']:.3f}"
                 cell_1 = f"{os_['reconstruction']:.4f}"
+                cell_r = f"{re_['contact_accuracy']:.3f} ({cl['contact_accuracy_ground_truth']:.3f})"
                 if cold is not None and (fam, e) != ("fe-moe", "E2"):
                     pc = _p(cl["per_clip_contact_accuracy"], cold["closed_loop"]["per_clip_contact_accuracy"], True)
                     pr = _p(cl["per_clip_reconstruction"], cold["closed_loop"]["per_clip_reconstruction"], False)
                     p1 = _p(os_["per_clip_reconstruction"], cold["one_step"]["per_clip_reconstruction"], False)
+                    prc = _p(re_["per_clip_contact_accuracy"], cold["reactive"]["per_clip_contact_accuracy"], True)
                     cell += f"; p {pc:.2g} / {pr:.2g}" if pc is not None and pr is not None else ""
                     cell_1 += f"; p {p1:.2g}" if p1 is not None else ""
+                    cell_r += f"; p {prc:.2g}" if prc is not None else ""
                     rows.append({"rig": rig, "seed": seed, "model": fam, "experiment": e, "p_contact": pc,
-                                 "p_recon": pr, "p_one_step_recon": p1, "contact": cl["contact_accuracy"],
+                                 "p_recon": pr, "p_one_step_recon": p1, "p_contact_reactive": prc,
+                                 "contact": cl["contact_accuracy"], "contact_reactive": re_["contact_accuracy"],
                                  "recon": cl["reconstruction"], "one_step_recon": os_["reconstruction"],
                                  "cold_contact": cold["closed_loop"]["contact_accuracy"],
+                                 "cold_contact_reactive": cold["reactive"]["contact_accuracy"],
                                  "cold_recon": cold["closed_loop"]["reconstruction"],
                                  "cold_one_step_recon": cold["one_step"]["reconstruction"]})
                 cells.append(cell)
+                cells_r.append(cell_r)
                 cells_1.append(cell_1)
             table.append(f"| {rig} | {seed} | " + " | ".join(cells) + " |")
+            reactive.append(f"| {rig} | {seed} | " + " | ".join(cells_r) + " |")
             one_step.append(f"| {rig} | {seed} | " + " | ".join(cells_1) + " |")
-    table += ["", *wins(rows, seeds)]
-    table += one_step
+    table += reactive + one_step + ["", *wins(rows, seeds)]
     (out / "transfer.md").write_text("\n".join(table) + "\n")
     (out / "transfer.json").write_text(json.dumps(rows, indent=1) + "\n")
     print("\n".join(table))
