@@ -1,6 +1,7 @@
 """OMG models and training (tiny profile): registry, MoE forms, normalisation, freezing, resume."""
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -227,6 +228,17 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     assert r.returncode != 0 and "R2-fe-moe-E2-tiny-s2021" in r.stderr.strip().splitlines()[-1], r.stderr[-2000:]
     assert "epochs 7 -> 2" in r.stderr
     stale.write_text(kept)
+    # nor one whose warm-start source was retrained since
+    src = tmp_path / "runs" / "R1-fe-moe-E1-tiny-s2021" / "checkpoint.pt"
+    kept_src = src.read_bytes()
+    ck = torch.load(src, weights_only=True)
+    ck["model"]["dec.l3.bias"] += 0.1
+    torch.save(ck, src)
+    r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
+                        "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
+    last = r.stderr.strip().splitlines()[-1]
+    assert r.returncode != 0 and re.search(r"R\d-fe-moe-E[34]-tiny-s2021: its warm_from run was retrained", last), last
+    src.write_bytes(kept_src)
     # and the results table over them
     r = subprocess.run([sys.executable, "-m", "onerig", "results", "--runs", str(tmp_path / "runs"), "--data", str(d2),
                         "--out", str(tmp_path / "results")], capture_output=True, text=True)
@@ -239,7 +251,8 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     (tmp_path / "results" / "runs" / "R2-fe-moe-E2-tiny-s1999.json").write_text("{}")  # from a set since changed
     assert {x["seed"] for x in rows} == {2021, 2022} and sum(x["seed"] == 2022 for x in rows) == 16
     md = (tmp_path / "results" / "transfer.md").read_text()
-    assert md.count("| R2 | 2021 |") == 2 and md.count("| R2 | 2022 |") == 2 and "Teacher-forced one-step" in md
+    assert md.count("| R2 | 2021 |") == 3 and md.count("| R2 | 2022 |") == 3 and "Teacher-forced one-step" in md
+    assert "reactive closed loop" in md and "Warm beats cold on reactive contact accuracy" in md
     assert "seed 2021 in" in md and "seed 2022 in" in md and "at every seed in" in md
     # without --studies the study runs are neither trained nor listed
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),

@@ -85,14 +85,20 @@ def studies(base: TrainConfig) -> list[TrainConfig]:
 
 
 def _run(cfg: TrainConfig) -> str:
-    from onerig.train.loop import TrainError, config_differences, train
+    from onerig.train.loop import TrainError, config_differences, source_digests, train
     resolved = cfg.resolved()
     done = Path(cfg.runs) / resolved.run_name() / "metrics.json"
     if done.exists():
-        # a finished run counts only if it was trained with today's profile and options
+        # a finished run counts only if it was trained with today's profile and options, from
+        # the sources there are today (runs written before sources were recorded are taken as is)
         diff = config_differences(json.loads((done.parent / "config.json").read_text())["train"], resolved)
         if diff:
             raise TrainError(f"{done.parent}: trained with a different config ({diff}); "
+                             "move it away to retrain it, or use another --runs folder")
+        was = json.loads(done.read_text()).get("sources", {})
+        changed = [k for k, v in source_digests(resolved).items() if k in was and was[k] != v]
+        if changed:
+            raise TrainError(f"{done.parent}: its {' and '.join(changed)} run was retrained since; "
                              "move it away to retrain it, or use another --runs folder")
         return f"{done.parent.name}: already trained"
     train(cfg, progress=False)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -296,10 +297,18 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
             return run
     bar.close()
     (run / "metrics.json").write_text(json.dumps({"run": cfg.run_name(), "commit": source_commit(),
+                                                  "sources": source_digests(cfg),
                                                   "final": history[-1] if history else {},
                                                   "parameters": sum(p.numel() for p in model.parameters()),
                                                   "trainable": sum(p.numel() for p in params)}, indent=1))
     return run
+
+
+def source_digests(cfg: TrainConfig) -> dict:
+    """sha256 of the checkpoints a run started from ({"ae_from": ..., "warm_from": ...}), so a
+    run whose source was retrained since can be told apart from one trained on today's."""
+    return {k: hashlib.sha256((Path(getattr(cfg, k)) / CHECKPOINT).read_bytes()).hexdigest()
+            for k in ("ae_from", "warm_from") if getattr(cfg, k)}
 
 
 def source_commit() -> str:
