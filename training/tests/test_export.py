@@ -124,3 +124,15 @@ def test_export_all_writes_a_valid_manifest_or_nothing(data_dir, tmp_path):
     with pytest.raises(ExportError, match="missing"):
         export_all(ck, tmp_path / "no-data", out, fix, tmp_path / "none")
     assert (out / "manifest.json").read_text() == before
+
+
+def test_headline_metrics_carry_both_closed_loops(tmp_path):
+    from onerig.export import headline
+    (tmp_path / "run-a.json").write_text(json.dumps({
+        "closed_loop": {"contact_accuracy": 0.5, "reconstruction": 0.2, "per_clip_reconstruction": [0.1]},
+        "reactive": {"contact_accuracy": 0.75, "per_clip_contact_accuracy": [1.0]}}))
+    (tmp_path / "run-b.json").write_text(json.dumps({"closed_loop": {"contact_accuracy": 0.5}}))
+    assert headline(tmp_path, "run-a") == {"contact_accuracy": 0.5, "reconstruction": 0.2,
+                                           "reactive_contact_accuracy": 0.75}
+    assert headline(tmp_path, "run-b") == {"contact_accuracy": 0.5}  # evaluated before the reactive loop
+    assert headline(tmp_path, "run-c") is None

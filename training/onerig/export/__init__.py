@@ -116,14 +116,20 @@ def io_spec(model: OMG) -> tuple[list[dict], list[dict]]:
 
 
 def headline(metrics_dir: Path, run: str) -> dict | None:
-    """Closed-loop test metrics of the run (results/runs/<run>.json, from `onerig results`)."""
+    """Closed-loop test metrics of the run (results/runs/<run>.json, from `onerig results`), the
+    reactive closed loop's contact accuracy among them."""
     path = metrics_dir / f"{run}.json"
     if not path.exists():
         return None
-    m = json.loads(path.read_text()).get("closed_loop", {})
+    res = json.loads(path.read_text())
+    m = res.get("closed_loop", {})
     keys = ("contact_accuracy", "contact_accuracy_ground_truth", "reconstruction", "position_error_m",
             "rotation_error_rad", "foot_skating", "bone_length_error_m", "hand_jerk_m_s3", "closest_approach_m")
-    return {k: m[k] for k in keys if isinstance(m.get(k), (int, float))}
+    out = {k: m[k] for k in keys if isinstance(m.get(k), (int, float))}
+    reactive = res.get("reactive", {}).get("contact_accuracy")  # targets that wait for the hand, as in the page
+    if isinstance(reactive, (int, float)):
+        out["reactive_contact_accuracy"] = reactive
+    return out
 
 
 def validate_manifest(manifest: dict, where: str) -> None:
