@@ -9,8 +9,8 @@ model's own phase and decoded pose, with the cost features recomputed from that 
 clip's targets (as the browser runs it). Two target schedules: the clip's own (`closed_loop`: a
 target is up exactly when it was in the data, so it despawns 5 frames after the data's hand
 touched it), and the reactive one (`reactive_loop`: the same targets in the same order, spawned
-and despawned by the thesis's rule on the model's own hand, as in the browser, where a target
-waits for the hand).
+and despawned by the thesis's rule on the model's own hand; like the browser, where a target
+stays up until the hand has reached it or the next one replaces it).
 """
 from __future__ import annotations
 

@@ -102,8 +102,8 @@ def results_cli(args) -> int:
               f"{seeds[0]} is the shipped set, other seeds retrain R2-R5 on the same R1 models.",
               "", *head]
     reactive = ["", "Contact accuracy on the same test clips in the reactive closed loop (the same targets in the "
-                "same order, spawned and despawned by the thesis's rule on the model's own hand, as in the "
-                "browser; ground truth in brackets: the data's own); p: one-sided Mann-Whitney U against "
+                "same order, spawned and despawned by the thesis's rule on the model's own hand, so a target "
+                "waits for a late hand; ground truth in brackets: the data's own); p: one-sided Mann-Whitney U against "
                 "FE-MoE E2.", "", *head]
     one_step = ["", "Teacher-forced one-step reconstruction error on the same test clips (each frame predicted "
                 "from the true previous frame); p: one-sided Mann-Whitney U against FE-MoE E2.", "", *head]
