@@ -96,7 +96,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print("contact accuracy of the data itself, k frames late: " + ", ".join(
             f"{k}: {v:.3f}" for k, v in res["contact_accuracy_when_late"].items()))
     print(f"{out}: contact accuracy {cl['contact_accuracy']:.3f} (ground truth {cl['contact_accuracy_ground_truth']:.3f}), "
-          f"reconstruction {cl['reconstruction']:.4f}, position error {cl['position_error_m']:.3f} m")
+          f"reconstruction {cl['reconstruction']:.4f}, position error {cl['position_error_m']:.3f} m"
+          + (f"; reactive closed loop: contact accuracy {res['reactive']['contact_accuracy']:.3f}"
+             if res.get("reactive", {}).get("contact_accuracy") is not None else ""))
     return 0
 
 

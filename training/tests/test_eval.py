@@ -112,6 +112,8 @@ def test_eval_cli_on_a_trained_tiny_run(data, tmp_path):
     assert r.returncode == 0, r.stderr
     res = json.loads((run / "eval-train.json").read_text())
     assert res["closed_loop"]["finite"] and res["parameters"] > 1e6 and res["flops_per_step"] > 1e6
+    assert 0 <= res["reactive"]["contact_accuracy"] <= 1 and len(res["reactive"]["per_clip_contact_accuracy"]) == 3
+    assert "reactive closed loop: contact accuracy" in r.stdout
     st = res["stability"]
     assert st["frames"] == 300 and st["finite"] and st["target_blocks"] >= 1
     assert "one_step" in res and res["one_step"]["reconstruction"] < res["closed_loop"]["reconstruction"] * 10
