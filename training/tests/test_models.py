@@ -130,7 +130,7 @@ def test_profile_budgets_resolve_and_options_override():
     e1 = TrainConfig(model="fs-moe").resolved()  # the cpu profile's E1 budget
     assert (e1.epochs, e1.window_fraction, e1.lr_step, e1.ar_milestones) == (40, 0.25, 80, (1, 2))
     core = TrainConfig(model="fe-moe").resolved()  # its own "E1:fe-moe" entry
-    assert (core.epochs, core.window_fraction) == (160, 0.25)
+    assert (core.epochs, core.window_fraction, core.lr_step) == (160, 0.25, 160)
     e3 = TrainConfig(experiment="E3", lr_step=7, window_fraction=1.0).resolved()
     assert (e3.epochs, e3.window_fraction, e3.lr_step, e3.window) == (40, 1.0, 7, 13)
     assert TrainConfig(experiment="E3", window=31).resolved().window == 31

@@ -44,9 +44,11 @@ PROFILES = {
     "cpu": {"E0": Budget(40, ()), "E1": Budget(40, (1, 2), window_fraction=0.25),
             "E2": Budget(40, (1, 2), window_fraction=0.5),
             # the core every demo rig runs on gets four times the others' compute: 160 epochs of
-            # a quarter of the windows (3840 steps; 0.459 at 40 x 1, 0.621 at 160 x 1/4 with the
-            # thesis's decay every 80 steps)
-            "E1:fe-moe": Budget(160, (1, 2), window_fraction=0.25),
+            # a quarter of the windows (3840 steps; 0.459 at 40 x 1, 0.621 at 160 x 1/4), its
+            # learning rate decayed every 160 steps instead of 80 (reactive contact accuracy on
+            # validation clips 0.781 and 0.774 at seeds 2021 and 2022, against 0.716 and 0.726;
+            # docs/training.md)
+            "E1:fe-moe": Budget(160, (1, 2), window_fraction=0.25, lr_step=160),
             # the LSTM keeps every window: at 20 epochs its contact accuracy fell from 0.337 (all
             # windows) to 0.197 (half) and 0.127 (a quarter) in measured runs (docs/training.md)
             "E1:fe-lstm": Budget(20, (1, 2))},
