@@ -53,15 +53,21 @@ def closed_loop(model: OMG, x: torch.Tensor) -> torch.Tensor:
     return out_x
 
 
+def hand_target_columns(rig: Rig) -> np.ndarray:
+    """Feature columns of each hand's target [2, 9]: its position (3), then its rotation (6D)."""
+    lay = layout(rig)
+    (tp, _), (tr, _) = lay["target_pos"], lay["target_rot"]
+    return np.array([np.r_[tp + 3 * h:tp + 3 * h + 3, tr + 6 * h:tr + 6 * h + 6] for h in range(2)])
+
+
 def clip_schedule(rig: Rig, x: torch.Tensor, cfg: ReachConfig) -> tuple[TargetSchedule, list]:
     """The clips' targets as a TargetSchedule that restarts them: per hand, the targets the data
     spawned, in order (each its X^V block: position, 6D rotation), its first spawn frame as the
     start delay, and its frame-0 target as home. x [N, T, F] raw. Also returns the data's target
     segments (target_events) in the schedule's order."""
     n = x.shape[0]
-    lay = layout(rig)
-    (tp, _), (tr, _) = lay["target_pos"], lay["target_rot"]
-    cols = torch.from_numpy(np.array([np.r_[tp + 3 * h:tp + 3 * h + 3, tr + 6 * h:tr + 6 * h + 6] for h in range(2)]))
+    tp = layout(rig)["target_pos"][0]
+    cols = torch.from_numpy(hand_target_columns(rig))
     xn = x.numpy()
     ev = target_events(xn[..., tp:tp + 6].reshape(xn.shape[:2] + (2, 3)), xn[0, 0, tp:tp + 6].reshape(2, 3))
     ev.sort(key=lambda e: (e[0], e[1], e[2]))
@@ -91,10 +97,7 @@ def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule) 
     model.eval()
     sl, j = model.sl, rig.num_joints
     hands = [rig.role("left_hand"), rig.role("right_hand")]
-    lay = layout(rig)
-    (tp, _), (tr, _) = lay["target_pos"], lay["target_rot"]
-    v0 = sl["V"].start
-    cols = [np.r_[tp + 3 * h:tp + 3 * h + 3, tr + 6 * h:tr + 6 * h + 6] - v0 for h in range(2)]
+    cols = hand_target_columns(rig) - sl["V"].start  # within X^V
     phase, pose, targets = x[:, 0, sl["P"]], x[:, 0, sl["S"]], x[:, 0, sl["V"]].clone()
     out_x, state = x.clone(), None
     hand = pose[:, :3 * j].view(-1, j, 3)[:, hands]
