@@ -13,7 +13,8 @@ from onerig.models import REGISTRY, build, parse_name
 from onerig.models.layers import MoE
 from onerig.rigs import load_rig
 from onerig.train.config import TrainConfig
-from onerig.train.loop import CHECKPOINT, kept_windows, load_checkpoint, model_from_checkpoint, train, windows
+from onerig.train.loop import (CHECKPOINT, TrainError, kept_windows, load_checkpoint, model_from_checkpoint, train,
+                               windows)
 
 
 @pytest.fixture(scope="module")
@@ -96,6 +97,18 @@ def test_resumed_run_continues_exactly(data_dir, tmp_path, fraction):
     rows = (resumed / "loss.csv").read_text().splitlines()
     assert len(rows) == 4  # header + 3 epochs, none repeated or lost
     assert json.loads((resumed / "metrics.json").read_text())["final"]["epoch"] == 3
+
+
+def test_resume_refuses_a_source_retrained_since(data_dir, tmp_path):
+    e0 = train(_cfg(data_dir, tmp_path, experiment="E0", epochs=1), progress=False)
+    cut = _cfg(data_dir, tmp_path, epochs=2, ae_from=str(e0))
+    run = train(cut, progress=False, stop_after_epoch=1)
+    ck = load_checkpoint(e0 / CHECKPOINT)
+    ck["model"]["dec.l3.bias"] += 0.1  # the E0 run "retrained"
+    torch.save(ck, e0 / CHECKPOINT)
+    with pytest.raises(TrainError, match="ae_from run was retrained since this run started"):
+        train(cut, progress=False)
+    assert load_checkpoint(run / CHECKPOINT)["epoch"] == 1  # nothing was overwritten
 
 
 def test_window_fraction_trains_a_random_share_of_the_windows():

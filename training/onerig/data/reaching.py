@@ -170,7 +170,7 @@ class TargetSchedule:
         """Events at the start of frame t, decided on the state after frame t - 1; hand [n, 2, 3]
         is where the hands were then. Returns (spawn, despawn) masks [n, 2] and the repetition
         index each spawn used [n, 2]."""
-        cfg, hold = self.cfg, self.cfg.hold_frames
+        hold = self.cfg.hold_frames
         state, rep, counter = self.state, self.rep, self.counter
         r_i = rep.clamp(max=self.targets.shape[2] - 1)
         spawn = (state == WAIT) & (t >= self.delay)

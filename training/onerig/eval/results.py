@@ -12,7 +12,6 @@ Mann-Whitney U p-values over test clips (scipy) for "warm beats cold".
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import multiprocessing as mp
 import shutil
@@ -22,7 +21,7 @@ import torch
 from scipy.stats import mannwhitneyu
 
 from onerig.eval import EVAL_VERSION, evaluate
-from onerig.train.loop import CHECKPOINT, model_from_checkpoint
+from onerig.train.loop import CHECKPOINT, checkpoint_digest, model_from_checkpoint
 
 COLUMNS = (("fe-moe", "E2"), ("fe-moe", "E3"), ("fe-moe", "E4"), ("fc-cat", "E3"), ("fs-moe", "E3"),
            ("fe-moe", "E3+align"))
@@ -33,7 +32,7 @@ def run_metrics(run: Path, data: str) -> dict:
     content and the evaluation's version (a retrained run, or a changed metric, is evaluated
     again)."""
     cached = run / "eval-test.json"
-    digest = hashlib.sha256((run / CHECKPOINT).read_bytes()).hexdigest()
+    digest = checkpoint_digest(run)
     if cached.exists():
         res = json.loads(cached.read_text())
         if res.get("checkpoint_sha256") == digest and res.get("eval_version") == EVAL_VERSION:

@@ -85,7 +85,7 @@ def studies(base: TrainConfig) -> list[TrainConfig]:
 
 
 def _run(cfg: TrainConfig) -> str:
-    from onerig.train.loop import TrainError, config_differences, source_digests, train
+    from onerig.train.loop import TrainError, changed_sources, config_differences, source_digests, train
     resolved = cfg.resolved()
     done = Path(cfg.runs) / resolved.run_name() / "metrics.json"
     if done.exists():
@@ -95,8 +95,7 @@ def _run(cfg: TrainConfig) -> str:
         if diff:
             raise TrainError(f"{done.parent}: trained with a different config ({diff}); "
                              "move it away to retrain it, or use another --runs folder")
-        was = json.loads(done.read_text()).get("sources", {})
-        changed = [k for k, v in source_digests(resolved).items() if k in was and was[k] != v]
+        changed = changed_sources(json.loads(done.read_text()).get("sources", {}), source_digests(resolved))
         if changed:
             raise TrainError(f"{done.parent}: its {' and '.join(changed)} run was retrained since; "
                              "move it away to retrain it, or use another --runs folder")

@@ -208,6 +208,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model = model_for(cfg, rig, mean, std)
+    sources = source_digests(cfg)  # what this run starts from, before anything is loaded
     if cfg.ae_from:
         ae = model_from_checkpoint(Path(cfg.ae_from) / CHECKPOINT)
         model.enc.load_state_dict(ae.enc.state_dict())
@@ -236,6 +237,12 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
         diff = config_differences(json.loads(ck["config"]), cfg)
         if diff:
             raise TrainError(f"{ck_path}: existing run has a different config ({diff}); use another --runs folder")
+        was = json.loads(ck.get("sources", "{}"))  # absent in checkpoints written before it was kept
+        changed = changed_sources(was, sources)
+        if changed:
+            raise TrainError(f"{ck_path}: its {' and '.join(changed)} run was retrained since this run started; "
+                             "move it away to retrain it, or use another --runs folder")
+        sources = was or sources
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
         sched.load_state_dict(ck["sched"])
@@ -290,25 +297,35 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
                "frames_per_s": round(frames / secs, 1), **{k: v / batches for k, v in sums.items()},
                "val_recon": validate_ae(model, val_x) if poses is not None else validate(model, val_x, cfg.window)}
         history.append(row)
-        _save(ck_path, cfg, model, opt, sched, disc, dopt, gen, epoch + 1, history)
+        _save(ck_path, cfg, model, opt, sched, disc, dopt, gen, epoch + 1, history, sources)
         _write_curves(run, history)
         if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch:
             bar.close()
             return run
     bar.close()
     (run / "metrics.json").write_text(json.dumps({"run": cfg.run_name(), "commit": source_commit(),
-                                                  "sources": source_digests(cfg),
+                                                  "sources": sources,
                                                   "final": history[-1] if history else {},
                                                   "parameters": sum(p.numel() for p in model.parameters()),
                                                   "trainable": sum(p.numel() for p in params)}, indent=1))
     return run
 
 
+def checkpoint_digest(run: str | Path) -> str:
+    """sha256 of a run folder's checkpoint file."""
+    return hashlib.sha256((Path(run) / CHECKPOINT).read_bytes()).hexdigest()
+
+
 def source_digests(cfg: TrainConfig) -> dict:
-    """sha256 of the checkpoints a run started from ({"ae_from": ..., "warm_from": ...}), so a
+    """Digests of the checkpoints a run starts from ({"ae_from": ..., "warm_from": ...}), so a
     run whose source was retrained since can be told apart from one trained on today's."""
-    return {k: hashlib.sha256((Path(getattr(cfg, k)) / CHECKPOINT).read_bytes()).hexdigest()
-            for k in ("ae_from", "warm_from") if getattr(cfg, k)}
+    return {k: checkpoint_digest(getattr(cfg, k)) for k in ("ae_from", "warm_from") if getattr(cfg, k)}
+
+
+def changed_sources(was: dict, now: dict) -> list[str]:
+    """The sources recorded in `was` whose checkpoint differs now (a source not recorded counts
+    as unchanged: runs written before sources were kept)."""
+    return [k for k, v in now.items() if k in was and was[k] != v]
 
 
 def source_commit() -> str:
@@ -354,11 +371,11 @@ def validate_ae(model: OMG, val_x: torch.Tensor) -> float:
     return float(err)
 
 
-def _save(path, cfg, model, opt, sched, disc, dopt, gen, epoch, history):
+def _save(path, cfg, model, opt, sched, disc, dopt, gen, epoch, history, sources):
     ck = {"config": json.dumps(cfg.to_dict()), "model_config": json.dumps(model.cfg.to_dict()),
           "model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
           "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "epoch": epoch,
-          "history": json.dumps(history)}
+          "history": json.dumps(history), "sources": json.dumps(sources)}
     if disc:
         ck["disc"], ck["dopt"] = disc.state_dict(), dopt.state_dict()
     tmp = path.with_name(path.name + ".tmp")
