@@ -53,7 +53,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       data=args.data, runs=args.runs, warm_from=args.warm_from, ae_from=args.ae_from, seed=args.seed,
                       epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
                       lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align, window_fraction=args.window_fraction,
-                      lr_step=args.lr_step, cost_weight=args.cost_weight, window=args.window,
+                      lr_step=args.lr_step, ema=args.ema, cost_weight=args.cost_weight, window=args.window,
                       ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
     try:
         run = train(cfg)
@@ -180,6 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frames per training window (default: the profile's; 13: the thesis)")
     s.add_argument("--lr-step", type=int, metavar="STEPS",
                    help="optimiser steps between x0.9 learning-rate decays (default: the profile's; thesis 80)")
+    s.add_argument("--ema", type=float, metavar="DECAY",
+                   help="evaluate and ship an exponential moving average of the weights with this decay per "
+                        "optimiser step (default: the profile's; 0: none, the thesis)")
     s.add_argument("--cost-weight", type=float, default=0.0, metavar="WEIGHT",
                    help="weight of the costs recomputed from the decoded pose against the data's (0: the thesis)")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")

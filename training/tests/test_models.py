@@ -83,17 +83,18 @@ def _cfg(data_dir, tmp_path, **kw):
     return TrainConfig(**base)
 
 
-@pytest.mark.parametrize("fraction", [1.0, 0.5])
-def test_resumed_run_continues_exactly(data_dir, tmp_path, fraction):
-    straight = train(_cfg(data_dir, tmp_path / "a", epochs=3, window_fraction=fraction), progress=False)
-    cut = _cfg(data_dir, tmp_path / "b", epochs=3, window_fraction=fraction)
+@pytest.mark.parametrize("fraction,ema", [(1.0, 0.0), (0.5, 0.0), (0.5, 0.7)])
+def test_resumed_run_continues_exactly(data_dir, tmp_path, fraction, ema):
+    straight = train(_cfg(data_dir, tmp_path / "a", epochs=3, window_fraction=fraction, ema=ema), progress=False)
+    cut = _cfg(data_dir, tmp_path / "b", epochs=3, window_fraction=fraction, ema=ema)
     train(cut, progress=False, stop_after_epoch=1)
     assert load_checkpoint(tmp_path / "b" / "runs" / cut.run_name() / CHECKPOINT)["epoch"] == 1
     resumed = train(cut, progress=False)
-    a = load_checkpoint(straight / CHECKPOINT)["model"]
-    b = load_checkpoint(resumed / CHECKPOINT)["model"]
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    a, b = load_checkpoint(straight / CHECKPOINT), load_checkpoint(resumed / CHECKPOINT)
+    assert ("ema" in a) == bool(ema) and a.get("ema_updates") == b.get("ema_updates")
+    for part in ("model", "ema") if ema else ("model",):
+        for k in a[part]:
+            assert torch.equal(a[part][k], b[part][k]), (part, k)
     rows = (resumed / "loss.csv").read_text().splitlines()
     assert len(rows) == 4  # header + 3 epochs, none repeated or lost
     assert json.loads((resumed / "metrics.json").read_text())["final"]["epoch"] == 3
@@ -190,6 +191,35 @@ def test_config_differences_names_fields_and_fills_new_ones():
     assert config_differences(json.loads(json.dumps(stored)), cfg) == ""
     assert config_differences(stored, TrainConfig(epochs=3, window_fraction=0.5)) == "window_fraction 1.0 -> 0.5"
     assert config_differences(stored, TrainConfig(epochs=4, window_fraction=1.0, runs="elsewhere")) == "epochs 3 -> 4"
+
+
+def test_ema_follows_the_trained_weights_and_is_what_a_run_ships(data_dir, tmp_path):
+    from onerig.train.loop import validate
+    # tiny: one optimiser step per epoch. The average starts at the weights after step 1 (p1)
+    # and is d * p1 + (1 - d) * p2 after step 2
+    d = 0.7
+    one = train(_cfg(data_dir, tmp_path / "one", epochs=1), progress=False)
+    plain = train(_cfg(data_dir, tmp_path / "plain", epochs=2), progress=False)
+    avg = train(_cfg(data_dir, tmp_path / "avg", epochs=2, ema=d), progress=False)
+    p1, p2, ck = load_checkpoint(one / CHECKPOINT)["model"], load_checkpoint(plain / CHECKPOINT)["model"], \
+        load_checkpoint(avg / CHECKPOINT)
+    assert ck["ema_updates"] == 2
+    moved = 0
+    for k in p2:
+        assert torch.equal(ck["model"][k], p2[k]), k  # the average does not change what trains
+        if p2[k].is_floating_point():
+            torch.testing.assert_close(ck["ema"][k], d * p1[k] + (1 - d) * p2[k], rtol=1e-5, atol=1e-7)
+            moved += not torch.equal(p1[k], p2[k])
+    assert moved > 10
+    shipped = model_from_checkpoint(avg / CHECKPOINT)
+    for k, v in shipped.state_dict().items():
+        assert torch.equal(v, ck["ema"][k]), k
+    # what validates is the average too
+    ds = load_dataset(data_dir / "R1.npz")
+    val = torch.from_numpy(ds["X"][ds["split"] == 1][:4])  # the run's validation clips (load_clips)
+    history = json.loads(ck["history"])
+    assert validate(shipped, val, 13) == pytest.approx(history[-1]["val_recon"], rel=1e-6)
+    assert validate(model_from_checkpoint(plain / CHECKPOINT), val, 13) != pytest.approx(history[-1]["val_recon"])
 
 
 def test_checkpoint_loads_without_pickle(data_dir, tmp_path):

@@ -30,6 +30,7 @@ class Budget:
     window_fraction: float = 1.0  # share of each batch's windows that train (1: the thesis)
     lr_step: int = 80  # optimiser steps between x0.9 learning-rate decays (80: the thesis)
     window: int = 13  # frames per training window (13: the thesis)
+    ema: float = 0.0  # decay of the weights' exponential moving average that is evaluated (0: none, the thesis)
 
 
 PROFILES = {
@@ -85,6 +86,10 @@ class TrainConfig:
     betas: tuple = (0.9, 0.999)
     lr_step: int | None = None  # None: the profile's
     lr_gamma: float = 0.9
+    # decay of an exponential moving average of the weights, updated after every optimiser step;
+    # the average is what validates, evaluates, warm-starts and ships, the raw weights only train
+    # on. 0: none (the thesis). None: the profile's
+    ema: float | None = None
     seed: int = 2021
     discriminator: bool = True
     phase_blend: float = 0.9
@@ -112,6 +117,7 @@ class TrainConfig:
         wf = self.window_fraction if self.window_fraction is not None else b.window_fraction
         return dataclasses.replace(self, epochs=self.epochs or b.epochs, lr=lr, window_fraction=wf,
                                    lr_step=self.lr_step or b.lr_step, window=self.window or b.window,
+                                   ema=self.ema if self.ema is not None else b.ema,
                                    ar_milestones=tuple(self.ar_milestones or b.ar_milestones),
                                    max_clips=self.max_clips if self.max_clips is not None else b.max_clips)
 

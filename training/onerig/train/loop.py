@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.nn import functional as F
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from onerig.data.dataset import load_dataset
 from onerig.models import build
@@ -115,10 +116,16 @@ def load_checkpoint(path: str | Path) -> dict:
     return torch.load(Path(path), map_location="cpu", weights_only=True)
 
 
+def deployed_state(ck: dict) -> dict:
+    """The weights a checkpoint's run is evaluated and shipped with: the moving average when
+    the run kept one (TrainConfig.ema), else the trained weights."""
+    return ck["ema"] if "ema" in ck else ck["model"]
+
+
 def model_from_checkpoint(path: str | Path) -> OMG:
     ck = load_checkpoint(path)
     model = OMG(OMGConfig(**json.loads(ck["model_config"])))
-    model.load_state_dict(ck["model"])
+    model.load_state_dict(deployed_state(ck))
     return model.eval()
 
 
@@ -225,6 +232,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
             for p in m.parameters():
                 p.requires_grad_(True)
     params = [p for p in model.parameters() if p.requires_grad]
+    # the average is the weights after the first optimiser step, then follows every later one;
+    # use_buffers keeps the frozen normalisation buffers in it
+    ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema), use_buffers=True) if cfg.ema else None
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
     sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step, cfg.lr_gamma)
     use_disc = cfg.discriminator and cfg.experiment != "E0"
@@ -244,6 +254,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
                              "move it away to retrain it, or use another --runs folder")
         sources = was or sources
         model.load_state_dict(ck["model"])
+        if ema:
+            ema.module.load_state_dict(ck["ema"])
+            ema.n_averaged.fill_(int(ck["ema_updates"]))
         opt.load_state_dict(ck["optim"])
         sched.load_state_dict(ck["sched"])
         if disc:
@@ -284,6 +297,8 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
             loss.backward()
             opt.step()
             sched.step()
+            if ema:
+                ema.update_parameters(model)
             frames += size
             logs = {"loss": loss.item(), "recon": recon.item(), **{k: float(v.detach()) for k, v in reg.items()}}
             if disc:
@@ -293,11 +308,12 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
             bar.update(1)
             bar.set_postfix(epoch=epoch + 1, loss=f"{logs['loss']:.4f}", p_ar=p_ar)
         secs = time.time() - t0
+        shipped = ema.module if ema else model
         row = {"epoch": epoch + 1, "p_ar": p_ar, "lr": sched.get_last_lr()[0], "seconds": round(secs, 2),
                "frames_per_s": round(frames / secs, 1), **{k: v / batches for k, v in sums.items()},
-               "val_recon": validate_ae(model, val_x) if poses is not None else validate(model, val_x, cfg.window)}
+               "val_recon": validate_ae(shipped, val_x) if poses is not None else validate(shipped, val_x, cfg.window)}
         history.append(row)
-        _save(ck_path, cfg, model, opt, sched, disc, dopt, gen, epoch + 1, history, sources)
+        _save(ck_path, cfg, model, ema, opt, sched, disc, dopt, gen, epoch + 1, history, sources)
         _write_curves(run, history)
         if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch:
             bar.close()
@@ -355,27 +371,31 @@ def _disc_step(model, disc, dopt, w, fakes, gen, n: int = 64):
 @torch.no_grad()
 def validate(model: OMG, val_x: torch.Tensor, length: int) -> float:
     """Teacher-forced one-step reconstruction loss on the validation clips (dropout off)."""
+    was = model.training
     model.eval()
     recon, _, _ = rollout_window(model, windows(val_x, length), 0.0, None)
-    model.train()
+    model.train(was)
     return float(recon)
 
 
 @torch.no_grad()
 def validate_ae(model: OMG, val_x: torch.Tensor) -> float:
     """Autoencoder reconstruction error (normalised MSE) of the validation poses."""
+    was = model.training
     model.eval()
     pose = val_x.reshape(-1, val_x.shape[-1])[:, model.sl["S"]]
     err = F.mse_loss(model.dec(model.encode(pose)), model.normalise(pose, "S"))
-    model.train()
+    model.train(was)
     return float(err)
 
 
-def _save(path, cfg, model, opt, sched, disc, dopt, gen, epoch, history, sources):
+def _save(path, cfg, model, ema, opt, sched, disc, dopt, gen, epoch, history, sources):
     ck = {"config": json.dumps(cfg.to_dict()), "model_config": json.dumps(model.cfg.to_dict()),
           "model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
           "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "epoch": epoch,
           "history": json.dumps(history), "sources": json.dumps(sources)}
+    if ema:  # "model" stays the trained weights, so a resume continues them
+        ck["ema"], ck["ema_updates"] = ema.module.state_dict(), int(ema.n_averaged)
     if disc:
         ck["disc"], ck["dopt"] = disc.state_dict(), dopt.state_dict()
     tmp = path.with_name(path.name + ".tmp")

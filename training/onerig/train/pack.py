@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from onerig.models.omg import OMG, OMGConfig
-from onerig.train.loop import CHECKPOINT, load_checkpoint
+from onerig.train.loop import CHECKPOINT, deployed_state, load_checkpoint
 
 CORE_PREFIXES = ("cost_enc.", "cluster.", "mogen.")
 INT8_MIN_SIZE = 4096  # smaller tensors (biases, gate layers) stay fp16: int8 would save little
@@ -58,7 +58,7 @@ def pack_run(run: Path, out: Path) -> Path:
     train_cfg = json.loads(ck["config"])
     model_cfg = json.loads(ck["model_config"])
     core_from = ""
-    state = ck["model"]
+    state = deployed_state(ck)
     if train_cfg["experiment"] == "E3":
         core_from = Path(train_cfg["warm_from"]).name
         state = {k: v for k, v in state.items() if not k.startswith(shared_prefixes(model_cfg))}
