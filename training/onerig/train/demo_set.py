@@ -115,6 +115,10 @@ def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
     with mp.get_context("spawn").Pool(workers) as pool:
         for i, msg in enumerate(pool.imap_unordered(_run, cfgs), 1):
             print(f"[{i}/{len(cfgs)}] {msg}", file=sys.stderr, flush=True)
+        # let the idle workers exit on their own: the `with`'s terminate() kills them while they
+        # hold the task queue's lock, which the resource tracker then reports as leaked
+        pool.close()
+        pool.join()
 
 
 def train_set_cli(args) -> int:
