@@ -1,6 +1,7 @@
 """OMG models and training (tiny profile): registry, MoE forms, normalisation, freezing, resume."""
 import csv
 import json
+import os
 import re
 
 import numpy as np
@@ -110,6 +111,16 @@ def test_resume_refuses_a_source_retrained_since(data_dir, tmp_path):
     with pytest.raises(TrainError, match="ae_from run was retrained since this run started"):
         train(cut, progress=False)
     assert load_checkpoint(run / CHECKPOINT)["epoch"] == 1  # nothing was overwritten
+    # a checkpoint written before digests were kept goes by its file time
+    ck = load_checkpoint(run / CHECKPOINT)
+    del ck["sources"]
+    torch.save(ck, run / CHECKPOINT)
+    t = (e0 / CHECKPOINT).stat().st_mtime
+    os.utime(run / CHECKPOINT, (t - 1, t - 1))
+    with pytest.raises(TrainError, match="ae_from run was retrained since this run started"):
+        train(cut, progress=False)
+    os.utime(run / CHECKPOINT, (t + 1, t + 1))  # written after its source: it resumes
+    assert load_checkpoint(train(cut, progress=False) / CHECKPOINT)["epoch"] == 2
 
 
 def test_window_fraction_trains_a_random_share_of_the_windows():
@@ -144,7 +155,8 @@ def test_profile_budgets_resolve_and_options_override():
     e1 = TrainConfig(model="fs-moe").resolved()  # the cpu profile's E1 budget
     assert (e1.epochs, e1.window_fraction, e1.lr_step, e1.ar_milestones) == (40, 0.25, 80, (1, 2))
     core = TrainConfig(model="fe-moe").resolved()  # its own "E1:fe-moe" entry
-    assert (core.epochs, core.window_fraction, core.lr_step) == (160, 0.25, 160)
+    assert (core.epochs, core.window_fraction, core.lr_step, core.ema) == (160, 0.25, 160, 0.999)
+    assert e1.ema == 0.0 and TrainConfig(model="fe-moe", ema=0.0).resolved().ema == 0.0
     e3 = TrainConfig(experiment="E3", lr_step=7, window_fraction=1.0).resolved()
     assert (e3.epochs, e3.window_fraction, e3.lr_step, e3.window) == (40, 1.0, 7, 13)
     assert TrainConfig(experiment="E3", window=31).resolved().window == 31
@@ -191,6 +203,9 @@ def test_config_differences_names_fields_and_fills_new_ones():
     assert config_differences(json.loads(json.dumps(stored)), cfg) == ""
     assert config_differences(stored, TrainConfig(epochs=3, window_fraction=0.5)) == "window_fraction 1.0 -> 0.5"
     assert config_differences(stored, TrainConfig(epochs=4, window_fraction=1.0, runs="elsewhere")) == "epochs 3 -> 4"
+    del stored["ema"]  # and one written before `ema` existed kept no average
+    assert config_differences(stored, TrainConfig(epochs=3, window_fraction=1.0, ema=0.0)) == ""
+    assert config_differences(stored, TrainConfig(epochs=3, window_fraction=1.0, ema=0.999)) == "ema 0.0 -> 0.999"
 
 
 def test_ema_follows_the_trained_weights_and_is_what_a_run_ships(data_dir, tmp_path):
@@ -282,6 +297,18 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     last = r.stderr.strip().splitlines()[-1]
     assert r.returncode != 0 and re.search(r"R\d-fe-moe-E[34]-tiny-s2021: its warm_from run was retrained", last), last
     src.write_bytes(kept_src)
+    # a run written before digests were kept goes by its file times: a source newer than it was retrained
+    legacy = tmp_path / "runs" / "R2-fe-moe-E3-tiny-s2021" / "metrics.json"
+    kept_m = legacy.read_text()
+    legacy.write_text(json.dumps({k: v for k, v in json.loads(kept_m).items() if k != "sources"}))
+    t = src.stat().st_mtime - 1
+    os.utime(legacy, (t, t))
+    r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
+                        "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
+    last = r.stderr.strip().splitlines()[-1]
+    assert r.returncode != 0 and re.search(r"R2-fe-moe-E3-tiny-s2021: its (ae_from and )?warm_from run was retrained",
+                                           last), last
+    legacy.write_text(kept_m)
     # and the results table over them
     r = subprocess.run([sys.executable, "-m", "onerig", "results", "--runs", str(tmp_path / "runs"), "--data", str(d2),
                         "--out", str(tmp_path / "results")], capture_output=True, text=True)

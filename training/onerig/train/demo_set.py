@@ -90,12 +90,13 @@ def _run(cfg: TrainConfig) -> str:
     done = Path(cfg.runs) / resolved.run_name() / "metrics.json"
     if done.exists():
         # a finished run counts only if it was trained with today's profile and options, from
-        # the sources there are today (runs written before sources were recorded are taken as is)
+        # the sources there are today
         diff = config_differences(json.loads((done.parent / "config.json").read_text())["train"], resolved)
         if diff:
             raise TrainError(f"{done.parent}: trained with a different config ({diff}); "
                              "move it away to retrain it, or use another --runs folder")
-        changed = changed_sources(json.loads(done.read_text()).get("sources", {}), source_digests(resolved))
+        changed = changed_sources(json.loads(done.read_text()).get("sources", {}), source_digests(resolved),
+                                  resolved, done)
         if changed:
             raise TrainError(f"{done.parent}: its {' and '.join(changed)} run was retrained since; "
                              "move it away to retrain it, or use another --runs folder")

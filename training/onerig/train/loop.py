@@ -90,7 +90,7 @@ def align_loss(model: OMG, src: OMG, pose: torch.Tensor, src_pose: torch.Tensor)
 
 
 # what a run written before a field existed was trained with
-LEGACY_DEFAULTS = {"window_fraction": 1.0}
+LEGACY_DEFAULTS = {"window_fraction": 1.0, "ema": 0.0}
 
 
 def config_differences(stored: dict, cfg: TrainConfig) -> str:
@@ -248,7 +248,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
         if diff:
             raise TrainError(f"{ck_path}: existing run has a different config ({diff}); use another --runs folder")
         was = json.loads(ck.get("sources", "{}"))  # absent in checkpoints written before it was kept
-        changed = changed_sources(was, sources)
+        changed = changed_sources(was, sources, cfg, ck_path)
         if changed:
             raise TrainError(f"{ck_path}: its {' and '.join(changed)} run was retrained since this run started; "
                              "move it away to retrain it, or use another --runs folder")
@@ -338,10 +338,14 @@ def source_digests(cfg: TrainConfig) -> dict:
     return {k: checkpoint_digest(getattr(cfg, k)) for k in ("ae_from", "warm_from") if getattr(cfg, k)}
 
 
-def changed_sources(was: dict, now: dict) -> list[str]:
-    """The sources recorded in `was` whose checkpoint differs now (a source not recorded counts
-    as unchanged: runs written before sources were kept)."""
-    return [k for k, v in now.items() if k in was and was[k] != v]
+def changed_sources(was: dict, now: dict, cfg: TrainConfig, written: str | Path) -> list[str]:
+    """The sources whose checkpoint differs now (`now`: source_digests(cfg)) from the digests
+    recorded in `was`. A run written before digests were kept (`was` empty) has only its file
+    `written` to go by: a source whose checkpoint is newer than it was retrained since."""
+    if was:
+        return [k for k, v in now.items() if k in was and was[k] != v]
+    t = Path(written).stat().st_mtime
+    return [k for k in now if (Path(getattr(cfg, k)) / CHECKPOINT).stat().st_mtime > t]
 
 
 def source_commit() -> str:
