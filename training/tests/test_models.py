@@ -235,6 +235,13 @@ def test_ema_follows_the_trained_weights_and_is_what_a_run_ships(data_dir, tmp_p
     history = json.loads(ck["history"])
     assert validate(shipped, val, 13) == pytest.approx(history[-1]["val_recon"], rel=1e-6)
     assert validate(model_from_checkpoint(plain / CHECKPOINT), val, 13) != pytest.approx(history[-1]["val_recon"])
+    # and what is packed for export: the average, not the trained weights (moved 1 apart here)
+    from onerig.train.pack import load_packed, pack_run
+    weights = [k for k, v in ck["ema"].items() if v.is_floating_point() and k not in ("mean", "std")]
+    ck["ema"].update({k: ck["ema"][k] + 1 for k in weights})
+    torch.save(ck, avg / CHECKPOINT)
+    packed = load_packed(pack_run(avg, tmp_path)).state_dict()
+    assert len(weights) > 10 and all(float((packed[k] - ck["ema"][k]).abs().max()) < 0.05 for k in weights)
 
 
 def test_checkpoint_loads_without_pickle(data_dir, tmp_path):
