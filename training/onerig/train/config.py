@@ -49,9 +49,9 @@ PROFILES = {
             # learning rate decayed every 160 steps instead of 80 (reactive contact accuracy on
             # validation clips 0.781 and 0.774 at seeds 2021 and 2022, against 0.716 and 0.726;
             # docs/training.md), and evaluated as the moving average of its weights (decay 0.999,
-            # about the last 1,000 steps): on validation clips hand jerk 826 against 1,236 m/s^3,
-            # foot skating 6.8 against 9.9 mm, clip-schedule contact accuracy 0.642 against 0.627,
-            # reactive 0.771 against 0.781
+            # about the last 1,000 steps): on validation clips at seeds 2021 and 2022, hand jerk
+            # 826 and 772 against 1,236 and 1,233 m/s^3, clip-schedule contact accuracy 0.642 and
+            # 0.614 against 0.627 and 0.585, reactive 0.771 and 0.731 against 0.781 and 0.774
             "E1:fe-moe": Budget(160, (1, 2), window_fraction=0.25, lr_step=160, ema=0.999),
             # the LSTM keeps every window: at 20 epochs its contact accuracy fell from 0.337 (all
             # windows) to 0.197 (half) and 0.127 (a quarter) in measured runs (docs/training.md)
