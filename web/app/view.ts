@@ -78,7 +78,8 @@ let viewCounter = 0;
 
 /** One worker per page unless told otherwise. */
 let sharedClient: SimClient | null = null;
-let sharedInit: Promise<{ backend: string; manifest: Manifest }> | null = null;
+/** Per client: the models it was initialised with and that init (views on one client share it). */
+const inits = new WeakMap<SimClient, { modelsUrl: string; reply: Promise<{ backend: string; manifest: Manifest }> }>();
 
 export function workerClient(): SimClient {
   if (!sharedClient) {
@@ -141,15 +142,24 @@ export class OneRigView {
     this.stage.start();
   }
 
+  /** Init the client unless it already was with these models (a failed init is tried again). */
   private async init(): Promise<void> {
-    if (!sharedInit || this.options.client) {
+    const { modelsUrl } = this.options;
+    let init = inits.get(this.client);
+    if (init?.modelsUrl !== modelsUrl) {
       const threads = this.options.threads ?? (globalThis.crossOriginIsolated ? Math.min(4, navigator.hardwareConcurrency || 1) : 1);
-      sharedInit = this.client.request({
-        type: 'init', modelsUrl: this.options.modelsUrl, ortUrl: this.options.ortUrl,
-        backend: this.options.backend ?? 'auto', threads,
+      const mine = {
+        modelsUrl,
+        reply: this.client.request<{ backend: string; manifest: Manifest }>({
+          type: 'init', modelsUrl, ortUrl: this.options.ortUrl, backend: this.options.backend ?? 'auto', threads,
+        }),
+      };
+      inits.set(this.client, (init = mine));
+      mine.reply.catch(() => {
+        if (inits.get(this.client) === mine) inits.delete(this.client);
       });
     }
-    const { manifest } = await sharedInit;
+    const { manifest } = await init.reply;
     this.catalog = this.options.catalog ?? parseManifest(manifest);
   }
 
