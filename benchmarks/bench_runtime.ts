@@ -72,9 +72,9 @@ console.log('model                      | B=1 p50 | B=1 p95 | B=64 p50 | B=64 p9
 for (const m of models) {
   const session = await ort.InferenceSession.create(readFileSync(join(ROOT, 'public/models', m.file)), { executionProviders: ['wasm'] });
   const run = stepRunner(ort, session, m);
-  const rig = catalog.rigs.get(m.rig)!.entry;
-  const r1 = await timeSteps((r) => r.step(run), new Rollout(m, rig, 1), steps);
-  const r64 = await timeSteps((r) => r.step(run), new Rollout(m, rig, 64), Math.max(30, steps / 4));
+  const rig = catalog.rigs.get(m.rig)!.entry, layout = catalog.layouts.get(m.id)!;
+  const r1 = await timeSteps((r) => r.step(run), new Rollout(m, layout, rig, 1), steps);
+  const r64 = await timeSteps((r) => r.step(run), new Rollout(m, layout, rig, 64), Math.max(30, steps / 4));
   console.log(`${m.id.padEnd(26)} | ${r1.p50.toFixed(3).padStart(7)} | ${r1.p95.toFixed(3).padStart(7)} | `
     + `${r64.p50.toFixed(3).padStart(8)} | ${r64.p95.toFixed(3).padStart(8)} | ${(r64.p50 / 64).toFixed(4)}`);
   await session.release();

@@ -8,12 +8,12 @@ import { readFileSync } from 'node:fs';
 import { join } from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { describe, expect, it } from 'vitest';
-import { costsFromPose, controlFor, targetRotation, K } from '../web/core/features';
+import { costsFromPose, controlFor, targetRotation } from '../web/core/features';
 import {
   forwardKinematics, fromRootSpace, localFromGlobal, matrixTo6d, matrixToQuat, quatToMatrix, rootFrame,
   rotationBetween, sixdToMatrix, toRootSpace,
 } from '../web/core/kinematics';
-import { parseManifest } from '../web/core/manifest';
+import { dataLayout, parseManifest, type Block } from '../web/core/manifest';
 import { PoseToBones } from '../web/core/pose';
 
 const ROOT = fileURLToPath(new URL('..', import.meta.url));
@@ -22,6 +22,8 @@ const catalog = parseManifest(readJson(join(ROOT, 'public', 'models', 'manifest.
 const TOL = 1e-5;
 
 const flat = (a: number[] | number[][]) => (a as number[]).flat(2) as number[];
+/** The values of some blocks of a row, packed. */
+const pick = (blocks: readonly Block[], row: ArrayLike<number>) => blocks.flatMap((b) => Array.from(row).slice(b.start, b.stop));
 function close(got: ArrayLike<number>, want: number[] | number[][], what: string, tol = TOL) {
   const w = flat(want);
   expect(got.length, what).toBe(w.length);
@@ -34,9 +36,10 @@ describe.each([...catalog.rigs.keys()])('features of %s', (rigName) => {
   const fx = readJson(join(ROOT, 'tests', 'fixtures', `features-${rigName}.json`));
   const { rig, entry } = catalog.rigs.get(rigName)!;
   const j = fx.joints as number;
+  const data = dataLayout(j); // the fixtures' order
   const pose = Float64Array.from(fx.pose);
   const mats = new Float64Array(9 * j);
-  for (let i = 0; i < j; i++) sixdToMatrix(pose, 3 * j + 6 * i, mats, 9 * i);
+  for (let i = 0; i < j; i++) sixdToMatrix(pose, data.pose.rot.start + 6 * i, mats, 9 * i);
 
   it('6D -> matrix -> quaternion -> matrix -> 6D', () => {
     close(mats, fx.sixd_to_matrix, 'sixdToMatrix');
@@ -61,7 +64,7 @@ describe.each([...catalog.rigs.keys()])('features of %s', (rigName) => {
     close(rot, fx.forward_kinematics.rot, 'FK rotations');
     // the renderer's path gives the same bones
     const p2 = new Float64Array(3 * j), r2 = new Float64Array(9 * j);
-    new PoseToBones(rig).run(pose, 0, p2, r2);
+    new PoseToBones(rig, data.pose).run(pose, 0, p2, r2);
     close(p2, fx.forward_kinematics.pos, 'PoseToBones positions');
   });
 
@@ -84,13 +87,15 @@ describe.each([...catalog.rigs.keys()])('features of %s', (rigName) => {
 
   it('costs from the pose and the targets; control_for', () => {
     const control = Float64Array.from(fx.control);
-    const cost = new Float64Array(6 * K);
-    costsFromPose(pose, 0, control, 0, j, fx.key, cost);
-    close(cost, fx.costs_from_pose, 'costsFromPose');
-    const out = new Float64Array(15 * K);
-    controlFor(pose, 0, control, 0, j, fx.key, out);
-    close(out.subarray(0, 9 * K), Array.from(control.subarray(0, 9 * K)), 'controlFor targets');
-    close(out.subarray(9 * K), fx.costs_from_pose, 'controlFor costs');
+    const { targets, costs } = data.order;
+    const row = new Float64Array(data.control.width);
+    costsFromPose(pose, 0, control, 0, data, fx.key, row);
+    close(pick(costs, row), fx.costs_from_pose, 'costsFromPose');
+    expect(pick(targets, row).every((v) => v === 0), 'costsFromPose writes only the costs').toBe(true);
+    const out = new Float64Array(data.control.width);
+    controlFor(pose, 0, control, 0, data, fx.key, out);
+    close(pick(targets, out), pick(targets, control), 'controlFor targets');
+    close(pick(costs, out), fx.costs_from_pose, 'controlFor costs');
   });
 
   it('target orientation follows the training data rule', () => {

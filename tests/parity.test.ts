@@ -11,8 +11,7 @@ import { fileURLToPath } from 'node:url';
 import Ajv2020 from 'ajv/dist/2020';
 import * as ort from 'onnxruntime-web';
 import { beforeAll, describe, expect, it } from 'vitest';
-import { N_TARGETS } from '../web/core/features';
-import { parseManifest, type Catalog } from '../web/core/manifest';
+import { parseManifest, span, type Catalog } from '../web/core/manifest';
 import { Rollout, type StepInputs } from '../web/core/rollout';
 import { stepRunner } from '../web/runtime/session';
 
@@ -92,7 +91,7 @@ describe.each(models.map((m) => [m.id, m] as const))('%s', (id, model) => {
   it('closed loop over 300 frames: hands and feet within 1 mm of the Python rollout', async () => {
     const fx = readJson(join(FIXTURES, 'rollouts', `${id}.json`));
     const rig = catalog.rigs.get(model.rig)!.entry;
-    const roll = new Rollout(model, rig, 1);
+    const roll = new Rollout(model, catalog.layouts.get(id)!, rig, 1);
     roll.phase.set(fx.phase);
     roll.pose.set(fx.pose);
     const run = stepRunner(ort, sessions.get(id)!, model);
@@ -113,6 +112,6 @@ describe.each(models.map((m) => [m.id, m] as const))('%s', (id, model) => {
     }
     expect(worst, `worst key-joint difference ${worst.toExponential(2)} m at frame ${worstFrame}`)
       .toBeLessThanOrEqual(fx.tolerance_m);
-    expect(N_TARGETS).toBe(fx.targets[0].data.length);
+    expect(span(roll.layout.order.targets)).toBe(fx.targets[0].data.length);
   });
 });

@@ -24,8 +24,8 @@ describe('checkRequest', () => {
   });
 
   it('lays out a group frame without overlap', () => {
-    const l = frameLayout(3, 372, 4);
-    expect([l.pose, l.targets, l.gating, l.dist, l.size]).toEqual([0, 3 * 372, 3 * 372 + 3 * 36, 3 * 372 + 3 * 36 + 12, 3 * 372 + 3 * 36 + 12 + 6]);
+    const l = frameLayout({ count: 3, poseWidth: 372, controlWidth: 60, experts: 4 });
+    expect([l.pose, l.control, l.gating, l.dist, l.size]).toEqual([0, 3 * 372, 3 * 372 + 3 * 60, 3 * 372 + 3 * 60 + 12, 3 * 372 + 3 * 60 + 12 + 6]);
   });
 });
 

@@ -8,7 +8,11 @@ import { fileURLToPath } from 'node:url';
 import { Scene } from 'three';
 import { afterAll, describe, expect, it, vi } from 'vitest';
 import { OneRigView } from '../web/app/view';
+import { parseManifest } from '../web/core/manifest';
+import { Rollout } from '../web/core/rollout';
 import { SimClient } from '../web/runtime/client';
+import { frameLayout, type FrameMessage } from '../web/runtime/protocol';
+import { permutedManifest } from './permuted';
 
 vi.mock('../web/render/scene', async (importActual) => {
   const actual = await importActual<typeof import('../web/render/scene')>();
@@ -89,5 +93,49 @@ describe('OneRigView init', () => {
     expect(worker.inits()).toBe(2);
     expect(worker.sent.filter((m) => m.type === 'init').map((m) => m.modelsUrl)).toEqual([options.modelsUrl, 'http://test/other/']);
     for (const v of [a, b, c]) await v.dispose();
+  });
+});
+
+describe('OneRigView frames', () => {
+  it('reads targets and hands by the model\'s layout (a permuted one here)', async () => {
+    const id = 'R1-fe-moe-E1';
+    const catalog = parseManifest(permutedManifest(id));
+    const own = ownClient(), worker = own.worker as unknown as ScriptedWorker;
+    const view = new OneRigView(container, { ...options, client: own, catalog });
+    await view.setModels([id]);
+    const model = catalog.models.get(id)!, layout = catalog.layouts.get(id)!, entry = catalog.rigs.get(model.rig)!.entry;
+    const near = (got: number[][], want: ArrayLike<number>[]) => {
+      got.forEach((p, i) => p.forEach((v, a) => expect(v).toBeCloseTo(want[i][a], 6)));
+    };
+    const hands = (pose: ArrayLike<number>) => entry.key.slice(0, 2).map((j) => Array.from(pose).slice(3 * j, 3 * j + 3));
+    // before any frame: the rig's start pose and home targets (data order: pos first, target_pos first)
+    near(view.handPositions('c0'), hands(entry.start.pose));
+    near(view.targets('c0'), [entry.home.targets.slice(0, 3), entry.home.targets.slice(3, 6)]);
+    // a frame as the worker sends it, from a rollout in the same layout
+    const r = new Rollout(model, layout, entry, 1);
+    const left = [0.35, 1.15, 0.45], right = [-0.25, 1.0, 0.5];
+    r.setHandTarget(0, 0, left);
+    r.setHandTarget(0, 1, right);
+    for (let a = 0; a < 3; a++) r.pose[layout.pose.pos.start + 3 * entry.key[0] + a] += 0.1; // the left hand moved
+    const shape = { count: 1, poseWidth: r.poseWidth, controlWidth: r.controlWidth, experts: r.experts };
+    const lay = frameLayout(shape), data = new Float32Array(lay.size);
+    data.set(r.pose, lay.pose);
+    data.set(r.control, lay.control);
+    const group = worker.sent.find((m) => m.type === 'addGroup')!.group as string;
+    const frame: FrameMessage = {
+      type: 'frame', frame: 1, groups: [{ group, ...shape, data }], contacts: [],
+      stats: { backend: 'wasm', msPerStep: { p50: 0, p95: 0 }, framesStepped: 1, contactAccuracy: null, groups: 1, characters: 1, sessions: 1 },
+    };
+    worker.onmessage?.({ data: frame });
+    near(view.targets('c0'), [left, right]);
+    const moved = hands(entry.start.pose);
+    moved[0] = moved[0].map((v) => v + 0.1);
+    near(view.handPositions('c0'), moved);
+    near([view.pose('c0').positions[0]], [entry.start.pose.slice(0, 3)]); // the drawn root
+    // a target set through the view shows at once, at the layout's place
+    await view.setTarget('c0', 'right', [0.1, 1, 0.3]);
+    await view.setTarget('c0', 'left', null);
+    near(view.targets('c0'), [entry.home.targets.slice(0, 3), [0.1, 1, 0.3]]);
+    await view.dispose();
   });
 });

@@ -8,7 +8,8 @@
  * space, and `placement` converts (a character stands at its placement, facing +Z turned by yaw).
  */
 import { Raycaster, Vector2, Vector3, Group as ThreeGroup } from 'three';
-import type { Catalog, Manifest, ModelEntry, RigEntry } from '../core/manifest';
+import { unpackBlocks } from '../core/features';
+import type { Catalog, Layout, Manifest, ModelEntry, RigEntry } from '../core/manifest';
 import { parseManifest } from '../core/manifest';
 import { fromRootSpace, toRootSpace } from '../core/kinematics';
 import { PoseToBones } from '../core/pose';
@@ -31,6 +32,7 @@ export interface Character {
 interface Slot {
   id: string;
   model: ModelEntry;
+  layout: Layout;
   rig: Rig;
   entry: RigEntry;
   group: string;
@@ -44,8 +46,9 @@ interface Slot {
   bones: PoseToBones;
   pos: Float32Array; // [J*3] rendered joint positions, root space
   rot: Float32Array; // [J*9]
-  pose: Float32Array; // [12J] the model's last pose, root space
-  targets: Float32Array; // [36]
+  pose: Float32Array; // the model's last pose row, root space
+  control: Float32Array; // the last control row: the targets (root space) and costs
+  home: Float32Array; // a control row with the rig's home targets
   gating: Float32Array; // [E]
   dist: Float32Array; // [2] hand to target (m)
   dirty: boolean; // new pose since the last draw
@@ -186,7 +189,7 @@ export class OneRigView {
     const xs = placements(modelIds.length, this.options.spacing ?? 1.6);
     const byModel = new Map<string, number>();
     const slots: Slot[] = modelIds.map((mid, i) => {
-      const model = cat.models.get(mid)!;
+      const model = cat.models.get(mid)!, layout = cat.layouts.get(mid)!;
       const { rig, entry } = cat.rigs.get(model.rig)!;
       const index = byModel.get(mid) ?? 0;
       byModel.set(mid, index + 1);
@@ -198,10 +201,13 @@ export class OneRigView {
       root.add(mannequin.group, gizmos.group);
       this.stage.scene.add(root);
       const j = rig.numJoints;
+      const pose = new Float32Array(layout.pose.width), home = new Float32Array(layout.control.width);
+      unpackBlocks(layout.order.pose, entry.start.pose, 0, pose, 0);
+      unpackBlocks(layout.order.targets, entry.home.targets, 0, home, 0);
       return {
-        id: `c${i}`, model, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, rootPos: Float64Array.of(xs[i], 0, 0), rootRot: yawMatrix(0), root, mannequin, gizmos,
-        bones: new PoseToBones(rig), pos: new Float32Array(3 * j), rot: new Float32Array(9 * j),
-        pose: Float32Array.from(entry.start.pose), targets: Float32Array.from(entry.home.targets),
+        id: `c${i}`, model, layout, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, rootPos: Float64Array.of(xs[i], 0, 0), rootRot: yawMatrix(0), root, mannequin, gizmos,
+        bones: new PoseToBones(rig, layout.pose), pos: new Float32Array(3 * j), rot: new Float32Array(9 * j),
+        pose, control: home.slice(), home,
         gating: new Float32Array(Math.max(1, model.experts)), dist: new Float32Array(2), dirty: true, stale: true,
       };
     });
@@ -262,16 +268,16 @@ export class OneRigView {
     const root = p ? this.toRoot(s, p) : null;
     await this.client.request({ type: 'setTarget', group: s.group, index: s.index, hand, position: root });
     // reflect it now (the worker's next frame brings the orientation too)
-    const h = hand === 'left' ? 0 : 1;
-    s.targets.set(root ?? s.entry.home.targets.slice(3 * h, 3 * h + 3), 3 * h);
-    s.gizmos.setTarget(h, s.targets.subarray(3 * h, 3 * h + 3));
+    const h = hand === 'left' ? 0 : 1, o = s.layout.control.targetPos.start + 3 * h;
+    s.control.set(root ?? s.home.subarray(o, o + 3), o);
+    s.gizmos.setTarget(h, s.control.subarray(o, o + 3));
   }
 
   /** World positions of the hands as the model predicts them: [[x, y, z] left, right]. */
   handPositions(id: string): [Vec3, Vec3] {
     const s = this.slot(id);
-    const k = s.entry.key;
-    return [this.toWorld(s, s.pose, 3 * k[0]), this.toWorld(s, s.pose, 3 * k[1])];
+    const k = s.entry.key, o = s.layout.pose.pos.start;
+    return [this.toWorld(s, s.pose, o + 3 * k[0]), this.toWorld(s, s.pose, o + 3 * k[1])];
   }
 
   /** Where the character stands (its root on the ground), world. */
@@ -281,8 +287,8 @@ export class OneRigView {
   }
 
   targets(id: string): [Vec3, Vec3] {
-    const s = this.slot(id);
-    return [this.toWorld(s, s.targets, 0), this.toWorld(s, s.targets, 3)];
+    const s = this.slot(id), o = s.layout.control.targetPos.start;
+    return [this.toWorld(s, s.control, o), this.toWorld(s, s.control, o + 3)];
   }
 
   /** The drawn pose: joint names, world positions, and root-space rotations (row-major 3x3). */
@@ -364,12 +370,12 @@ export class OneRigView {
   // ---- frames from the worker --------------------------------------------------------------
   private onFrame(m: FrameMessage): void {
     for (const g of m.groups) {
-      const lay = frameLayout(g.count, g.poseWidth, g.experts);
+      const lay = frameLayout(g);
       for (const s of this.slots) {
         if (s.group !== g.group) continue;
         const i = s.index;
         s.pose.set(g.data.subarray(lay.pose + i * g.poseWidth, lay.pose + (i + 1) * g.poseWidth));
-        s.targets.set(g.data.subarray(lay.targets + 36 * i, lay.targets + 36 * (i + 1)));
+        s.control.set(g.data.subarray(lay.control + i * g.controlWidth, lay.control + (i + 1) * g.controlWidth));
         s.gating.set(g.data.subarray(lay.gating + g.experts * i, lay.gating + g.experts * (i + 1)));
         s.dist.set(g.data.subarray(lay.dist + 2 * i, lay.dist + 2 * i + 2));
         s.dirty = s.stale = true;
@@ -399,17 +405,17 @@ export class OneRigView {
   private draw(s: Slot): void {
     this.bonesOf(s);
     s.mannequin.update(s.pos, s.rot);
-    const radius = s.entry.reach.contact_radius;
+    const radius = s.entry.reach.contact_radius, o = s.layout.control.targetPos.start;
     for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) {
-      s.gizmos.setTarget(h, s.targets.subarray(3 * h, 3 * h + 3));
+      s.gizmos.setTarget(h, s.control.subarray(o + 3 * h, o + 3 * h + 3));
       s.gizmos.setContact(h, s.dist[h] < radius);
     }
   }
 
   /** Trails follow every simulation frame (the model's hand positions), not every render. */
   private pushTrails(s: Slot): void {
-    const k = s.entry.key;
-    for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) s.gizmos.pushTrail(h, s.pose.subarray(3 * k[h], 3 * k[h] + 3));
+    const k = s.entry.key, o = s.layout.pose.pos.start;
+    for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) s.gizmos.pushTrail(h, s.pose.subarray(o + 3 * k[h], o + 3 * k[h] + 3));
   }
 
   // ---- click / tap to place a target ----------------------------------------------------------

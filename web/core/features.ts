@@ -1,53 +1,101 @@
 /**
  * Feature functions of the rollout: the mirror of training/onerig/data/features.py
- * (costsFromPose), OMG.control_for (controlFor) and onerig.data.reaching.target_rotation
- * (targetRotation). Layout of one frame (root space, joint-major blocks):
- *   phase [2K] | pose = pos [3J] | rot [6J] | vel [3J] | control = target_pos [3K] |
- *   target_rot [6K] | cost_pos [3K] | cost_rot [3K]
- * with K = 4 key joints (left hand, right hand, left foot, right foot). The manifest carries
- * the same slices per model; `Layout` reads them from there.
+ * (BLOCKS, inputLayout, costsFromPose), OMG.control_for (controlFor) and
+ * onerig.data.reaching.target_rotation (targetRotation). The blocks of one frame (root space,
+ * joint-major), with K = 4 key joints (left hand, right hand, left foot, right foot):
+ *   phase: phase [2K] | pose: pos [3J], rot [6J], vel [3J] |
+ *   control: target_pos [3K], target_rot [6K], cost_pos [3K], cost_rot [3K]
+ * Where each block sits inside its graph input is the model's Layout (web/core/manifest.ts,
+ * read from the manifest); everything here takes offsets from it. The vectors of a rig
+ * (start.phase, start.pose, home.targets) and of the fixtures are in the data's order:
+ * BLOCKS packed, as inputLayout() gives it.
  */
 import { type Arr, matMul, rotationBetween, sixdToMatrix } from './kinematics';
+import type { Block, Layout, LayoutSlices } from './manifest';
 
 export const K = 4;
-export const N_PHASE = 2 * K;
-export const N_CONTROL = 15 * K;
-export const N_COST = 6 * K;
-/** target_pos | target_rot: what the page sets; the costs follow from them and the pose. */
-export const N_TARGETS = 9 * K;
+/** (name, group, values per joint, per "joint" (J of them) or "key" (K)), in the data's order. */
+export const BLOCKS = [
+  ['phase', 'P', 2, 'key'],
+  ['pos', 'S', 3, 'joint'],
+  ['rot', 'S', 6, 'joint'],
+  ['vel', 'S', 3, 'joint'],
+  ['target_pos', 'V', 3, 'key'],
+  ['target_rot', 'V', 6, 'key'],
+  ['cost_pos', 'V', 3, 'key'],
+  ['cost_rot', 'V', 3, 'key'],
+] as const;
+/** feature group -> the step graph's input */
+export const INPUTS = { P: 'phase', S: 'pose', V: 'control' } as const;
+/** the part of the control the model predicts and the loop recomputes */
+export const COST_BLOCKS = ['cost_pos', 'cost_rot'] as const;
+/** the part of the control the page sets (home.targets is these, packed) */
+export const TARGET_BLOCKS = ['target_pos', 'target_rot'] as const;
+
+/** Width of a block for J joints. */
+export function blockWidth(block: (typeof BLOCKS)[number], joints: number): number {
+  return block[2] * (block[3] === 'joint' ? joints : K);
+}
+
+/** The data's blocks inside each step-graph input (offsets relative to the input), BLOCKS packed. */
+export function inputLayout(joints: number): LayoutSlices {
+  const out: LayoutSlices = { phase: {}, pose: {}, control: {} };
+  const next = { phase: 0, pose: 0, control: 0 };
+  for (const b of BLOCKS) {
+    const input = INPUTS[b[1]], start = next[input];
+    next[input] = start + blockWidth(b, joints);
+    out[input][b[0]] = [start, next[input]];
+  }
+  return out;
+}
+
+/**
+ * Blocks packed one after another (the data's order: start.pose, home.targets, a clip's
+ * targets) at src[so..] -> the same blocks of a row of some layout at out[oo..].
+ */
+export function unpackBlocks(blocks: readonly Block[], src: ArrayLike<number>, so: number, out: Arr, oo: number): void {
+  for (const b of blocks) {
+    for (let i = b.start; i < b.stop; i++) out[oo + i] = src[so++];
+  }
+}
 
 const m1 = new Float64Array(9);
 const m2 = new Float64Array(9);
 const v1 = new Float64Array(3);
 
 /**
- * Cost features from a (decoded) pose and the targets: pose [12J] at po, control [15K] at co
- * (its first 9K values: target_pos, target_rot) -> out [6K] at oo = cost_pos (target - joint,
- * 3K) | cost_rot (angles between matching right/up/forward axes / pi, 3K).
+ * Cost features from a (decoded) pose row at po and the targets of a control row at co ->
+ * cost_pos (target - joint) and cost_rot (angles between matching right/up/forward axes / pi)
+ * into the control row `out` at oo (may be `control` itself), all at the layout's offsets.
  */
 export function costsFromPose(pose: ArrayLike<number>, po: number, control: ArrayLike<number>, co: number,
-  joints: number, key: ArrayLike<number>, out: Arr, oo = 0): void {
+  layout: Layout, key: ArrayLike<number>, out: Arr, oo = 0): void {
+  const { pos, rot } = layout.pose, c = layout.control;
   for (let k = 0; k < K; k++) {
     const j = key[k];
-    for (let a = 0; a < 3; a++) out[oo + 3 * k + a] = control[co + 3 * k + a] - pose[po + 3 * j + a];
-    sixdToMatrix(control, co + 3 * K + 6 * k, m1);
-    sixdToMatrix(pose, po + 3 * joints + 6 * j, m2);
-    for (let c = 0; c < 3; c++) {
-      let dot = m1[c] * m2[c] + m1[3 + c] * m2[3 + c] + m1[6 + c] * m2[6 + c];  // column c
-      dot = Math.min(Math.max(dot, -1 + 1e-6), 1 - 1e-6);
-      out[oo + 3 * K + 3 * k + c] = Math.acos(dot) / Math.PI;
+    const tp = co + c.targetPos.start + 3 * k, jp = po + pos.start + 3 * j, cp = oo + c.costPos.start + 3 * k;
+    for (let a = 0; a < 3; a++) out[cp + a] = control[tp + a] - pose[jp + a];
+    sixdToMatrix(control, co + c.targetRot.start + 6 * k, m1);
+    sixdToMatrix(pose, po + rot.start + 6 * j, m2);
+    const cr = oo + c.costRot.start + 3 * k;
+    for (let a = 0; a < 3; a++) {
+      const dot = m1[a] * m2[a] + m1[3 + a] * m2[3 + a] + m1[6 + a] * m2[6 + a]; // column a
+      out[cr + a] = Math.acos(Math.min(Math.max(dot, -1 + 1e-6), 1 - 1e-6)) / Math.PI;
     }
   }
 }
 
 /**
- * The model's control input for a pose: targets [9K] at to, then the costs recomputed from
- * pose [12J] at po -> out [15K] at oo. This is how a moved target takes effect.
+ * The model's control input for a pose: the targets of the control row at co, then the costs
+ * recomputed from the pose row at po -> the control row `out` at oo. This is how a moved target
+ * takes effect.
  */
-export function controlFor(pose: ArrayLike<number>, po: number, targets: ArrayLike<number>, to: number,
-  joints: number, key: ArrayLike<number>, out: Arr, oo = 0): void {
-  for (let i = 0; i < N_TARGETS; i++) out[oo + i] = targets[to + i];
-  costsFromPose(pose, po, out, oo, joints, key, out, oo + N_TARGETS);
+export function controlFor(pose: ArrayLike<number>, po: number, control: ArrayLike<number>, co: number,
+  layout: Layout, key: ArrayLike<number>, out: Arr, oo = 0): void {
+  const { targetPos, targetRot } = layout.control;
+  for (let i = targetPos.start; i < targetPos.stop; i++) out[oo + i] = control[co + i];
+  for (let i = targetRot.start; i < targetRot.stop; i++) out[oo + i] = control[co + i];
+  costsFromPose(pose, po, out, oo, layout, key, out, oo);
 }
 
 /**

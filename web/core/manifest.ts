@@ -7,6 +7,7 @@
  * field the manifest does not carry. Errors are one line: "WHERE: problem".
  */
 import { parseRig, type Rig } from '../rig';
+import { BLOCKS, blockWidth, COST_BLOCKS, INPUTS, inputLayout, K, TARGET_BLOCKS } from './features';
 
 export const MANIFEST_FORMAT = 'onerig.manifest';
 export const MANIFEST_VERSION = 1;
@@ -19,6 +20,32 @@ export class ManifestError extends Error {
 }
 
 export type Slice = [number, number];
+/** The manifest's form of a layout: graph input -> block name -> [start, stop] inside that input. */
+export interface LayoutSlices { phase: Record<string, Slice>; pose: Record<string, Slice>; control: Record<string, Slice> }
+
+/** A feature block's columns [start, stop) inside its graph input. */
+export interface Block { readonly start: number; readonly stop: number }
+type Input = keyof LayoutSlices;
+
+/**
+ * Where each feature block of a model sits inside its step-graph input (the manifest's
+ * `layout`, checked), and the inputs' widths: what every reader of a phase, pose or control
+ * row takes its offsets from. Block names are the camelCase of those in BLOCKS.
+ */
+export interface Layout {
+  readonly joints: number;
+  readonly phase: { readonly width: number; readonly phase: Block };
+  readonly pose: { readonly width: number; readonly pos: Block; readonly rot: Block; readonly vel: Block };
+  readonly control: {
+    readonly width: number; readonly targetPos: Block; readonly targetRot: Block; readonly costPos: Block; readonly costRot: Block;
+  };
+  /** each input's blocks in the data's order (BLOCKS), and the target and cost blocks (TARGET_BLOCKS, COST_BLOCKS) */
+  readonly order: { readonly [I in Input]: readonly Block[] } & { readonly targets: readonly Block[]; readonly costs: readonly Block[] };
+}
+
+/** Values in some blocks (e.g. home.targets is the target blocks, packed). */
+export const span = (blocks: readonly Block[]) => blocks.reduce((n, b) => n + b.stop - b.start, 0);
+
 export interface TensorSpec { name: string; shape: (number | 'batch')[] }
 
 export interface RigEntry {
@@ -52,7 +79,7 @@ export interface ModelEntry {
   sha256: string;
   inputs: TensorSpec[];
   outputs: TensorSpec[];
-  layout: { phase: Record<string, Slice>; pose: Record<string, Slice>; control: Record<string, Slice> };
+  layout: LayoutSlices;
   state: { layers: number; hidden: number } | null;
   experts: number;
   phase_blend: number;
@@ -71,15 +98,96 @@ export interface Manifest {
   models: ModelEntry[];
 }
 
-/** A manifest with its rigs parsed. */
+/** A manifest with its rigs parsed and each model's layout checked. */
 export interface Catalog {
   manifest: Manifest;
   rigs: Map<string, { entry: RigEntry; rig: Rig }>;
   models: Map<string, ModelEntry>;
+  /** model id -> its layout */
+  layouts: Map<string, Layout>;
 }
 
 function need(cond: unknown, where: string, problem: string): asserts cond {
   if (!cond) throw new ManifestError(`${where}: ${problem}`);
+}
+
+const fmt = (s: unknown) => JSON.stringify(s);
+
+/**
+ * Check a layout against the rig's joint count, K key joints and the inputs' widths (every
+ * block present and as wide as BLOCKS says, inside its input, no overlaps, nothing left over)
+ * and build the Layout. `where` names the model in errors.
+ */
+export function parseLayout(slices: unknown, joints: number, widths: { readonly [I in Input]: number }, where: string): Layout {
+  need(slices && typeof slices === 'object', where, 'no "layout" object');
+  const given = slices as Record<string, Record<string, unknown> | undefined>;
+  const groups: Record<string, Record<string, Block>> = { phase: {}, pose: {}, control: {} };
+  const order = { phase: [] as Block[], pose: [] as Block[], control: [] as Block[], targets: [] as Block[], costs: [] as Block[] };
+  for (const input of Object.keys(groups) as Input[]) {
+    const g = given[input];
+    need(g && typeof g === 'object', where, `layout has no "${input}" object`);
+    const names = BLOCKS.filter((b) => INPUTS[b[1]] === input).map((b) => b[0] as string);
+    for (const n of Object.keys(g)) need(names.includes(n), where, `layout.${input}.${n} is not a block of ${input} (${names.join(', ')})`);
+  }
+  for (const b of BLOCKS) {
+    const [name] = b, input = INPUTS[b[1]], at = `layout.${input}.${name}`, s = given[input]![name];
+    need(s !== undefined, where, `${at} is missing`);
+    need(Array.isArray(s) && s.length === 2 && s.every(Number.isInteger) && 0 <= s[0] && s[0] < s[1], where,
+      `${at} must be [start, stop] with 0 <= start < stop, not ${fmt(s)}`);
+    const [start, stop] = s as Slice, want = blockWidth(b, joints);
+    need(stop - start === want, where,
+      `${at} ${fmt(s)} is ${stop - start} wide, expected ${b[2]} x ${b[3] === 'joint' ? `${joints} joints` : `${K} key joints`} = ${want}`);
+    need(stop <= widths[input], where, `${at} ${fmt(s)} runs past the ${input} input's ${widths[input]} columns`);
+    for (const [other, o] of Object.entries(groups[input])) {
+      need(stop <= o.start || o.stop <= start, where, `${at} ${fmt(s)} overlaps ${input}.${other} ${fmt([o.start, o.stop])}`);
+    }
+    const block = { start, stop };
+    groups[input][name] = block;
+    order[input].push(block);
+    if ((TARGET_BLOCKS as readonly string[]).includes(name)) order.targets.push(block);
+    if ((COST_BLOCKS as readonly string[]).includes(name)) order.costs.push(block);
+  }
+  for (const input of Object.keys(groups) as Input[]) {
+    const used = span(order[input]);
+    need(used === widths[input], where, `layout.${input} fills ${used} of the ${input} input's ${widths[input]} columns`);
+  }
+  const { phase: p, pose: s, control: c } = groups;
+  return {
+    joints, order,
+    phase: { width: widths.phase, phase: p.phase },
+    pose: { width: widths.pose, pos: s.pos, rot: s.rot, vel: s.vel },
+    control: { width: widths.control, targetPos: c.target_pos, targetRot: c.target_rot, costPos: c.cost_pos, costRot: c.cost_rot },
+  };
+}
+
+/** The data's layout for J joints (inputLayout): the order of a rig's vectors and of the fixtures. */
+export function dataLayout(joints: number): Layout {
+  const slices = inputLayout(joints);
+  const width = (i: Input) => Math.max(...Object.values(slices[i]).map((s) => s[1]));
+  return parseLayout(slices, joints, { phase: width('phase'), pose: width('pose'), control: width('control') }, 'inputLayout');
+}
+
+/** The last (feature) dimension of a model's tensor, or NaN. */
+function tensorWidth(specs: TensorSpec[] | undefined, name: string): number {
+  const shape = specs?.find((t) => t.name === name)?.shape;
+  const w = shape?.[shape.length - 1];
+  return typeof w === 'number' && Number.isInteger(w) && w > 0 ? w : NaN;
+}
+
+/** A model's layout, checked against its rig and its graph's inputs and outputs. */
+function modelLayout(model: ModelEntry, joints: number, where: string): Layout {
+  const widths = { phase: 0, pose: 0, control: 0 };
+  for (const input of Object.keys(widths) as Input[]) {
+    widths[input] = tensorWidth(model.inputs, input);
+    need(widths[input] > 0, where, `input "${input}" has no fixed width`);
+  }
+  const layout = parseLayout(model.layout, joints, widths, where);
+  // the loop feeds next_phase and next_pose back as the next inputs: same width, same layout
+  for (const [out, want] of [['next_phase', widths.phase], ['next_pose', widths.pose], ['next_cost', span(layout.order.costs)]] as const) {
+    const got = tensorWidth(model.outputs, out);
+    need(got === want, where, `output "${out}" is ${got} wide, expected ${want}`);
+  }
+  return layout;
 }
 
 export const STEP_INPUTS = ['phase', 'pose', 'control'] as const;
@@ -98,12 +206,16 @@ export function parseManifest(data: unknown, where = 'manifest.json'): Catalog {
     const w = `${where}: rigs.${name}`;
     const rig = parseRig(entry.rig, w);
     need(entry.joints === rig.numJoints, w, `joints ${entry.joints} but the rig file has ${rig.numJoints}`);
-    need(Array.isArray(entry.key) && entry.key.length === 4, w, 'key must list 4 joints');
-    need(entry.start?.pose?.length === 12 * rig.numJoints, w, `start.pose must have ${12 * rig.numJoints} values`);
-    need(entry.home?.targets?.length === 36, w, 'home.targets must have 36 values');
+    need(Array.isArray(entry.key) && entry.key.length === K, w, `key must list ${K} joints`);
+    const data = dataLayout(rig.numJoints);
+    for (const [at, got, want] of [['start.phase', entry.start?.phase, data.phase.width], ['start.pose', entry.start?.pose, data.pose.width],
+      ['home.targets', entry.home?.targets, span(data.order.targets)]] as const) {
+      need(got?.length === want, w, `${at} must have ${want} values`);
+    }
     rigs.set(name, { entry, rig });
   }
   const models = new Map<string, ModelEntry>();
+  const layouts = new Map<string, Layout>();
   for (const [i, model] of m.models.entries()) {
     const w = `${where}: models[${i}]${model?.id ? ` (${model.id})` : ''}`;
     need(typeof model.id === 'string' && !models.has(model.id), w, 'missing or duplicate id');
@@ -114,8 +226,9 @@ export function parseManifest(data: unknown, where = 'manifest.json'): Catalog {
     for (const n of STEP_INPUTS) need(ins.includes(n), w, `no input "${n}"`);
     for (const n of STEP_OUTPUTS) need(outs.includes(n), w, `no output "${n}"`);
     if (model.state) need(ins.includes('h') && ins.includes('c'), w, 'a stateful model needs inputs "h" and "c"');
+    layouts.set(model.id, modelLayout(model, rigs.get(model.rig)!.rig.numJoints, w));
     models.set(model.id, model);
   }
   for (const id of m.default_view ?? []) need(models.has(id), where, `default_view names unknown model ${id}`);
-  return { manifest: m, rigs, models };
+  return { manifest: m, rigs, models, layouts };
 }

@@ -5,6 +5,7 @@
  */
 import type { Rig } from '../rig';
 import { forwardKinematics, localFromGlobal, sixdToMatrix } from './kinematics';
+import type { Layout } from './manifest';
 
 export class PoseToBones {
   readonly joints: number;
@@ -15,7 +16,8 @@ export class PoseToBones {
   /** [J*9] local rotations (R_parent^T R), what a skinned rig would take */
   readonly local: Float64Array;
 
-  constructor(rig: Rig) {
+  /** pose: where pos and rot sit in a pose row (the model's Layout) */
+  constructor(rig: Rig, private readonly pose: Layout['pose']) {
     this.joints = rig.numJoints;
     this.parents = rig.parents;
     this.offsets = rig.offsets;
@@ -23,11 +25,11 @@ export class PoseToBones {
     this.local = new Float64Array(9 * this.joints);
   }
 
-  /** pose [12J] at po -> joint positions outPos [J*3] and rotations outRot [J*9], root space. */
+  /** A pose row at po -> joint positions outPos [J*3] and rotations outRot [J*9], root space. */
   run(pose: ArrayLike<number>, po: number, outPos: Float32Array | Float64Array, outRot: Float32Array | Float64Array): void {
-    const j = this.joints;
-    for (let i = 0; i < j; i++) sixdToMatrix(pose, po + 3 * j + 6 * i, this.global, 9 * i);
+    const rot = po + this.pose.rot.start;
+    for (let i = 0; i < this.joints; i++) sixdToMatrix(pose, rot + 6 * i, this.global, 9 * i);
     localFromGlobal(this.parents, this.global, this.local);
-    forwardKinematics(this.parents, this.offsets, this.local, pose, po, outPos, outRot);
+    forwardKinematics(this.parents, this.offsets, this.local, pose, po + this.pose.pos.start, outPos, outRot);
   }
 }

@@ -2,19 +2,22 @@
  * The autoregressive loop, pure: the same code steps characters in the worker (browser) and in
  * the parity tests (Node). It owns preallocated buffers for B characters of one model and
  * takes a `run(inputs) -> outputs` function (an onnxruntime session in practice), so it knows
- * nothing about backends. Per frame, for every character: control = targets + costs
- * recomputed from the current pose (controlFor), then one batched run, then the outputs become
- * the next phase, pose (and LSTM state). Matches onerig.eval.closed_loop.
+ * nothing about backends. Each character's control row holds its targets (set between
+ * frames); per frame, for every character, its costs are recomputed from the current pose
+ * (costsFromPose, as OMG.control_for does), then one batched run, then the outputs become the
+ * next phase, pose (and LSTM state). Matches onerig.eval.closed_loop. Every row is in the
+ * model's Layout; the rig's vectors (start, home) are unpacked into it once.
  */
-import { controlFor, N_CONTROL, N_COST, N_PHASE, N_TARGETS, targetRotation } from './features';
+import { costsFromPose, targetRotation, unpackBlocks } from './features';
 import { matrixTo6d } from './kinematics';
-import type { ModelEntry, RigEntry } from './manifest';
+import { span, type Layout, type ModelEntry, type RigEntry } from './manifest';
 
+/** One row per character, each in the model's layout (Layout). */
 export interface StepInputs {
   batch: number;
-  phase: Float32Array; // [B, 2K]
-  pose: Float32Array; // [B, 12J]
-  control: Float32Array; // [B, 15K]
+  phase: Float32Array; // [B, phase width]
+  pose: Float32Array; // [B, pose width]
+  control: Float32Array; // [B, control width]
   h?: Float32Array; // [layers, B, hidden]
   c?: Float32Array;
 }
@@ -35,15 +38,17 @@ export type Hand = 0 | 1; // left, right (the order of the key joints)
 export class Rollout {
   readonly batch: number;
   readonly joints: number;
+  readonly layout: Layout;
+  readonly phaseWidth: number;
   readonly poseWidth: number;
+  readonly controlWidth: number;
   readonly experts: number;
   readonly key: number[];
   readonly phase: Float32Array;
   readonly pose: Float32Array;
+  /** [B, control width]: the targets as set (root space), and the costs that drove the last step */
   readonly control: Float32Array;
-  /** [B, 9K]: target_pos (3K) | target_rot (6K) per character, root space */
-  readonly targets: Float32Array;
-  readonly cost: Float32Array; // [B, 6K] the model's predicted cost of the last step
+  readonly cost: Float32Array; // [B, cost_pos + cost_rot] the model's predicted cost of the last step
   readonly gating: Float32Array; // [B, E]
   readonly h: Float32Array | null;
   readonly c: Float32Array | null;
@@ -51,20 +56,32 @@ export class Rollout {
   private readonly rig: RigEntry;
   private readonly stateSize: number;
   private readonly inputs: StepInputs;
+  /** the rig's start phase and pose and its home targets, in this layout */
+  private readonly startPhase: Float32Array;
+  private readonly startPose: Float32Array;
+  private readonly home: Float32Array;
 
-  constructor(model: ModelEntry, rig: RigEntry, batch: number) {
+  constructor(model: ModelEntry, layout: Layout, rig: RigEntry, batch: number) {
     this.batch = batch;
     this.rig = rig;
+    this.layout = layout;
     this.joints = rig.joints;
-    this.poseWidth = 12 * rig.joints;
+    this.phaseWidth = layout.phase.width;
+    this.poseWidth = layout.pose.width;
+    this.controlWidth = layout.control.width;
     this.key = rig.key;
     this.experts = Math.max(1, model.experts);
-    this.phase = new Float32Array(batch * N_PHASE);
+    this.phase = new Float32Array(batch * this.phaseWidth);
     this.pose = new Float32Array(batch * this.poseWidth);
-    this.control = new Float32Array(batch * N_CONTROL);
-    this.targets = new Float32Array(batch * N_TARGETS);
-    this.cost = new Float32Array(batch * N_COST);
+    this.control = new Float32Array(batch * this.controlWidth);
+    this.cost = new Float32Array(batch * span(layout.order.costs));
     this.gating = new Float32Array(batch * this.experts);
+    this.startPhase = new Float32Array(this.phaseWidth);
+    this.startPose = new Float32Array(this.poseWidth);
+    this.home = new Float32Array(this.controlWidth);
+    unpackBlocks(layout.order.phase, rig.start.phase, 0, this.startPhase, 0);
+    unpackBlocks(layout.order.pose, rig.start.pose, 0, this.startPose, 0);
+    unpackBlocks(layout.order.targets, rig.home.targets, 0, this.home, 0);
     this.stateSize = model.state ? model.state.hidden : 0;
     const state = model.state ? model.state.layers * batch * model.state.hidden : 0;
     this.h = state ? new Float32Array(state) : null;
@@ -79,9 +96,9 @@ export class Rollout {
 
   /** Character i back to the rig's start frame, targets home, LSTM state zero. */
   reset(i: number): void {
-    this.phase.set(this.rig.start.phase, i * N_PHASE);
-    this.pose.set(this.rig.start.pose, i * this.poseWidth);
-    this.targets.set(this.rig.home.targets, i * N_TARGETS);
+    this.phase.set(this.startPhase, i * this.phaseWidth);
+    this.pose.set(this.startPose, i * this.poseWidth);
+    this.control.set(this.home, i * this.controlWidth);
     if (this.h && this.c) {
       const layers = this.h.length / (this.batch * this.stateSize);
       for (let l = 0; l < layers; l++) {
@@ -92,9 +109,9 @@ export class Rollout {
     }
   }
 
-  /** Targets of character i from a full [9K] vector (e.g. a test clip's frame). */
+  /** Targets of character i from target_pos | target_rot packed (the data's order, e.g. a test clip's frame). */
   setTargets(i: number, targets: ArrayLike<number>, offset = 0): void {
-    for (let k = 0; k < N_TARGETS; k++) this.targets[i * N_TARGETS + k] = targets[offset + k];
+    unpackBlocks(this.layout.order.targets, targets, offset, this.control, i * this.controlWidth);
   }
 
   /**
@@ -102,33 +119,33 @@ export class Rollout {
    * training data's rule (targetRotation) unless rot [9] is given.
    */
   setHandTarget(i: number, hand: Hand, p: ArrayLike<number>, rot?: ArrayLike<number>): void {
-    const o = i * N_TARGETS;
-    for (let a = 0; a < 3; a++) this.targets[o + 3 * hand + a] = p[a];
+    const o = i * this.controlWidth, c = this.layout.control;
+    for (let a = 0; a < 3; a++) this.control[o + c.targetPos.start + 3 * hand + a] = p[a];
     const home = this.rig.home;
-    const r = o + 12 + 6 * hand; // target_rot of this hand: (forward, up) = columns 2, 1
     if (!rot) {
       targetRotation(p, 0, home.shoulder[hand], 0, home.hand_pos[hand], 0, home.hand_rot[hand], 0, scratchRot);
     }
-    matrixTo6d(rot ?? scratchRot, 0, this.targets, r);
+    // target_rot of this hand: (forward, up) = columns 2, 1
+    matrixTo6d(rot ?? scratchRot, 0, this.control, o + c.targetRot.start + 6 * hand);
   }
 
   /** Hand back to its home target. */
   homeHand(i: number, hand: Hand): void {
-    const o = i * N_TARGETS;
-    const t = this.rig.home.targets;
-    for (let a = 0; a < 3; a++) this.targets[o + 3 * hand + a] = t[3 * hand + a];
-    for (let a = 0; a < 6; a++) this.targets[o + 12 + 6 * hand + a] = t[12 + 6 * hand + a];
+    const o = i * this.controlWidth, c = this.layout.control;
+    const p = c.targetPos.start + 3 * hand, r = c.targetRot.start + 6 * hand;
+    for (let a = 0; a < 3; a++) this.control[o + p + a] = this.home[p + a];
+    for (let a = 0; a < 6; a++) this.control[o + r + a] = this.home[r + a];
   }
 
   /** One frame for all characters. */
   async step(run: RunStep): Promise<void> {
-    const w = this.poseWidth;
+    const w = this.poseWidth, cw = this.controlWidth;
     for (let i = 0; i < this.batch; i++) {
-      controlFor(this.pose, i * w, this.targets, i * N_TARGETS, this.joints, this.key, this.control, i * N_CONTROL);
+      costsFromPose(this.pose, i * w, this.control, i * cw, this.layout, this.key, this.control, i * cw);
     }
     const out = await run(this.inputs);
     this.phase.set(out.next_phase);
-    this.pose.set(out.next_pose);
+    this.pose.set(out.next_pose); // the graph's outputs are in its inputs' layout
     this.cost.set(out.next_cost);
     this.gating.set(out.gating);
     if (this.h && this.c && out.h_next && out.c_next) {
@@ -140,16 +157,16 @@ export class Rollout {
 
   /** Key joint k (0 left hand, 1 right hand, 2 left foot, 3 right foot) of character i -> out[3], root space. */
   keyPosition(i: number, k: number, out: Float32Array | Float64Array | number[], oo = 0): void {
-    const o = i * this.poseWidth + 3 * this.key[k];
+    const o = i * this.poseWidth + this.layout.pose.pos.start + 3 * this.key[k];
     out[oo] = this.pose[o]; out[oo + 1] = this.pose[o + 1]; out[oo + 2] = this.pose[o + 2];
   }
 
   /** Distance from hand `hand` of character i to its target (m). */
   handDistance(i: number, hand: Hand): number {
-    const o = i * this.poseWidth + 3 * this.key[hand];
-    const t = i * N_TARGETS + 3 * hand;
-    return Math.hypot(this.pose[o] - this.targets[t], this.pose[o + 1] - this.targets[t + 1],
-      this.pose[o + 2] - this.targets[t + 2]);
+    const o = i * this.poseWidth + this.layout.pose.pos.start + 3 * this.key[hand];
+    const t = i * this.controlWidth + this.layout.control.targetPos.start + 3 * hand;
+    const c = this.control;
+    return Math.hypot(this.pose[o] - c[t], this.pose[o + 1] - c[t + 1], this.pose[o + 2] - c[t + 2]);
   }
 }
 

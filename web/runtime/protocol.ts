@@ -59,11 +59,16 @@ export interface Stats {
 
 export interface Reply { type: 'reply'; id: number; ok: boolean; result?: unknown; error?: string }
 
-/** One group's state after a frame. data = pose [B*12J] | targets [B*9K] | gating [B*E] | dist [B*2] */
+/**
+ * One group's state after a frame, rows in the model's Layout: data = pose [B*poseWidth] |
+ * control [B*controlWidth] (the targets, and the costs that drove the step) | gating [B*E] |
+ * dist [B*2] (hand to target, m).
+ */
 export interface GroupFrame {
   group: string;
   count: number;
   poseWidth: number;
+  controlWidth: number;
   experts: number;
   data: Float32Array;
 }
@@ -86,9 +91,10 @@ export type WorkerMessage = Reply | FrameMessage | ProgressMessage | NoticeMessa
 export const HANDS: readonly HandName[] = ['left', 'right'];
 
 /** Offsets inside GroupFrame.data. */
-export function frameLayout(count: number, poseWidth: number, experts: number) {
-  const pose = 0, targets = count * poseWidth, gating = targets + count * 36, dist = gating + count * experts;
-  return { pose, targets, gating, dist, size: dist + count * 2 };
+export function frameLayout(g: Pick<GroupFrame, 'count' | 'poseWidth' | 'controlWidth' | 'experts'>) {
+  const pose = 0, control = g.count * g.poseWidth, gating = control + g.count * g.controlWidth;
+  const dist = gating + g.count * g.experts;
+  return { pose, control, gating, dist, size: dist + g.count * HANDS.length };
 }
 
 /** Check a request's shape (the worker trusts nothing); returns an error message or null. */

@@ -30,7 +30,8 @@ interface Group {
   held: boolean;
   autoplayOn: boolean;
   radius: number; // contact radius of the rig (m)
-  frameSize: number; // floats in one GroupFrame.data
+  shape: Omit<GroupFrame, 'group' | 'data'>; // of its GroupFrame
+  frame: ReturnType<typeof frameLayout>; // offsets and size of GroupFrame.data
 }
 
 const post = (m: WorkerMessage, transfer: Transferable[] = []) => (self as unknown as Worker).postMessage(m, transfer);
@@ -161,11 +162,12 @@ async function addGroup(id: string, modelId: string, count: number) {
   await session(model);
   const rig = catalog.rigs.get(model.rig)!.entry;
   const autoplay = Array.from({ length: count }, (_, i) => new Autoplay(rig.reach, model.fps, autoplaySeed + 7919 * i));
-  const rollout = new Rollout(model, rig, count);
+  const rollout = new Rollout(model, catalog.layouts.get(model.id)!, rig, count);
+  const shape = { count, poseWidth: rollout.poseWidth, controlWidth: rollout.controlWidth, experts: rollout.experts };
   groups.set(id, {
     id, model, rollout, contact: new Uint8Array(2 * count),
     reached: new Uint8Array(2 * count), pending: new Uint8Array(2 * count), autoplay, pool: [], held: false, autoplayOn,
-    radius: rig.reach.contact_radius, frameSize: frameLayout(count, rollout.poseWidth, rollout.experts).size,
+    radius: rig.reach.contact_radius, shape, frame: frameLayout(shape),
   });
   return { group: id, model: modelId, rig: model.rig, count };
 }
@@ -245,16 +247,15 @@ function postFrame() {
   const frames: GroupFrame[] = [];
   const transfer: Transferable[] = [];
   for (const g of groups.values()) {
-    const r = g.rollout;
-    const lay = frameLayout(r.batch, r.poseWidth, r.experts);
-    const buf = g.pool.pop() ?? new Float32Array(g.frameSize);
+    const r = g.rollout, lay = g.frame;
+    const buf = g.pool.pop() ?? new Float32Array(lay.size);
     buf.set(r.pose, lay.pose);
-    buf.set(r.targets, lay.targets);
+    buf.set(r.control, lay.control);
     buf.set(r.gating, lay.gating);
     for (let i = 0; i < r.batch; i++) {
       for (let h = 0; h < 2; h++) buf[lay.dist + 2 * i + h] = r.handDistance(i, h as 0 | 1);
     }
-    frames.push({ group: g.id, count: r.batch, poseWidth: r.poseWidth, experts: r.experts, data: buf });
+    frames.push({ group: g.id, ...g.shape, data: buf });
     transfer.push(buf.buffer);
   }
   post({ type: 'frame', frame, groups: frames, contacts: contacts.splice(0), stats: stats() }, transfer);
@@ -383,7 +384,7 @@ self.onmessage = (e: MessageEvent) => {
     inFlight = Math.max(0, inFlight - 1);
     for (const b of msg.buffers as Float32Array[]) {
       for (const g of groups.values()) {
-        if (g.pool.length < 3 && b.length === g.frameSize) {
+        if (g.pool.length < 3 && b.length === g.frame.size) {
           g.pool.push(b);
           break;
         }
