@@ -11,7 +11,7 @@ import { parseRig, type Rig } from '../web/rig';
 import { Mannequin } from '../web/render/mannequin';
 import { nearestCharacter, pickTarget, type Reach } from '../web/render/picking';
 import { placements } from '../web/render/scene';
-import { CONTACT_RADIUS, TargetGizmos, TRAIL_LENGTH } from '../web/render/targets';
+import { TargetGizmos, TRAIL_LENGTH } from '../web/render/targets';
 
 const RIG_DIR = fileURLToPath(new URL('../training/onerig/rigs/', import.meta.url));
 type Json = any; // eslint-disable-line @typescript-eslint/no-explicit-any
@@ -312,16 +312,18 @@ describe('Mannequin', () => {
 // ---- target gizmos and stage helpers ---------------------------------------------------
 
 describe('TargetGizmos', () => {
-  it('places targets and flags contact within 0.1 m', () => {
-    const g = new TargetGizmos();
+  it('places targets and flags contact within the contact radius it was given', () => {
+    const g = new TargetGizmos({ contactRadius: 0.07 });
     g.setTarget(1, [-0.3, 1.1, 0.5]);
     expectClose(g.getTarget(1, v(0, 0, 0)).toArray(), [-0.3, 1.1, 0.5]);
-    expect(CONTACT_RADIUS).toBe(0.1);
-    expect(g.updateContact(1, [-0.3, 1.1, 0.5 + 0.099])).toBe(true);
+    expect(g.updateContact(1, [-0.3, 1.1, 0.5 + 0.069])).toBe(true);
     expect(g.isContact(1)).toBe(true);
-    expect(g.updateContact(1, [-0.3, 1.1 + 0.101, 0.5])).toBe(false);
+    expect(g.updateContact(1, [-0.3, 1.1 + 0.071, 0.5])).toBe(false);
     expect(g.isContact(0)).toBe(false);
     g.dispose();
+    const none = new TargetGizmos();
+    expect(() => none.updateContact(0, [0, 0, 0])).toThrow(/contactRadius/);
+    none.dispose();
   });
 
   it('keeps the last 180 trail points in order', () => {

@@ -8,6 +8,7 @@
  * space, and `placement` converts (a character stands at its placement, facing +Z turned by yaw).
  */
 import { Raycaster, Vector2, Vector3, Group as ThreeGroup } from 'three';
+import { inContact } from '../core/autoplay';
 import { unpackBlocks } from '../core/features';
 import type { Catalog, Layout, Manifest, ModelEntry, RigEntry } from '../core/manifest';
 import { parseManifest } from '../core/manifest';
@@ -196,7 +197,7 @@ export class OneRigView {
       const root = new ThreeGroup();
       root.position.set(xs[i], 0, 0);
       const mannequin = new Mannequin(rig);
-      const gizmos = new TargetGizmos({ radius: 0.035 });
+      const gizmos = new TargetGizmos({ radius: 0.035, contactRadius: entry.reach.contact_radius });
       gizmos.setTrailVisible(this.trails);
       root.add(mannequin.group, gizmos.group);
       this.stage.scene.add(root);
@@ -408,7 +409,7 @@ export class OneRigView {
     const radius = s.entry.reach.contact_radius, o = s.layout.control.targetPos.start;
     for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) {
       s.gizmos.setTarget(h, s.control.subarray(o + 3 * h, o + 3 * h + 3));
-      s.gizmos.setContact(h, s.dist[h] < radius);
+      s.gizmos.setContact(h, inContact(s.dist[h], radius));
     }
   }
 

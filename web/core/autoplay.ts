@@ -7,6 +7,11 @@
  */
 import type { RigEntry } from './manifest';
 
+/** A hand within the rig's reach.contact_radius of its target (m) touches it (as the training data has it). */
+export function inContact(distance: number, contactRadius: number): boolean {
+  return distance < contactRadius;
+}
+
 /** mulberry32: a tiny seeded PRNG (Math.random cannot be seeded). */
 export function rng(seed: number): () => number {
   let a = seed >>> 0;

@@ -8,6 +8,7 @@
  * Sets document.body.dataset.ready = "1" once the first frame is drawn (for screenshots).
  */
 import { Group, Matrix3, Vector3 } from 'three';
+import { parseManifest } from '../core/manifest';
 import { parseRig, type Rig } from '../rig';
 import { Mannequin } from './mannequin';
 import { createStage, placements } from './scene';
@@ -30,6 +31,12 @@ async function loadRigs(): Promise<Rig[]> {
   const base = new URL('../../rigs/', location.href);
   const names = (await fetchJson(new URL('index.json', base).href)) as string[];
   return Promise.all(names.map(async (n) => parseRig(await fetchJson(new URL(`${n}.json`, base).href), `rigs/${n}.json`)));
+}
+
+/** Each rig's contact radius from the exported manifest (served at the site root, models/). */
+async function contactRadii(): Promise<Map<string, number>> {
+  const catalog = parseManifest(await fetchJson(new URL('../../models/manifest.json', location.href).href), 'models/manifest.json');
+  return new Map([...catalog.rigs].map(([name, r]) => [name, r.entry.reach.contact_radius]));
 }
 
 interface Character {
@@ -75,7 +82,7 @@ function rotX(a: number, out: Float32Array, j: number): void {
 }
 
 async function main(): Promise<void> {
-  const rigs = await loadRigs();
+  const [rigs, radii] = await Promise.all([loadRigs(), contactRadii()]);
   const container = document.querySelector<HTMLDivElement>('#stage')!;
   const stage = createStage(container, { preserveDrawingBuffer: true });
   const xs = placements(rigs.length, SPACING);
@@ -89,7 +96,7 @@ async function main(): Promise<void> {
     placement.add(body.group);
     const { pos, rot } = restPose(rig);
     body.update(pos, rot);
-    const targets = new TargetGizmos();
+    const targets = new TargetGizmos({ contactRadius: radii.get(rig.name) });
     placement.add(targets.group);
     // targets ahead of each shoulder, at chest height
     const H = rig.height;
@@ -135,7 +142,7 @@ async function main(): Promise<void> {
           const j = handJoints[i][h];
           const hp = c.pos.subarray(3 * j, 3 * j + 3);
           c.targets.pushTrail(h, hp);
-          c.targets.updateContact(h, hp);
+          if (radii.has(c.rig.name)) c.targets.updateContact(h, hp);
         }
       }
       c.targets.update(t);

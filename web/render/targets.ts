@@ -14,17 +14,18 @@ import {
 } from 'three';
 import type { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { TransformControls } from 'three/addons/controls/TransformControls.js';
+import { inContact } from '../core/autoplay';
 
 export type Hand = 0 | 1;
 export const HAND_COLORS: readonly [string, string] = ['#4fa3ff', '#ff8a3d'];
-/** A hand this close to its target (m) is in contact. */
-export const CONTACT_RADIUS = 0.1;
 /** Points kept per trail. */
 export const TRAIL_LENGTH = 180;
 
 export interface TargetGizmoOptions {
   /** ball radius (m) */
   radius?: number;
+  /** the rig's reach.contact_radius (m, from the manifest): what updateContact tests against */
+  contactRadius?: number;
   colors?: readonly [ColorRepresentation, ColorRepresentation];
   trailLength?: number;
 }
@@ -142,9 +143,11 @@ export class TargetGizmos {
   private drag: {
     controls: TransformControls; helper: Object3D; detach: () => void; hand: Hand;
   } | null = null;
+  private readonly contactRadius: number | undefined;
 
   constructor(options: TargetGizmoOptions = {}) {
     const radius = options.radius ?? 0.035;
+    this.contactRadius = options.contactRadius;
     const colors = options.colors ?? HAND_COLORS;
     const N = options.trailLength ?? TRAIL_LENGTH;
     this.group.name = 'targets';
@@ -232,11 +235,12 @@ export class TargetGizmos {
   }
 
   /**
-   * Contact from a hand position (root space): within CONTACT_RADIUS of the target. Sets the
-   * highlight and returns it.
+   * Contact from a hand position (root space): within the contactRadius option of the target
+   * (inContact). Sets the highlight and returns it.
    */
   updateContact(hand: Hand, handPos: ArrayLike<number>): boolean {
-    const on = _p.fromArray(handPos).distanceTo(this.gizmos[hand].root.position) <= CONTACT_RADIUS;
+    if (this.contactRadius === undefined) throw new Error('TargetGizmos: updateContact needs the contactRadius option');
+    const on = inContact(_p.fromArray(handPos).distanceTo(this.gizmos[hand].root.position), this.contactRadius);
     this.setContact(hand, on);
     return on;
   }

@@ -9,7 +9,7 @@
  * failure at load or run falls back to wasm and says so with a notice.
  */
 import * as ort from 'onnxruntime-web';
-import { Autoplay } from '../core/autoplay';
+import { Autoplay, inContact } from '../core/autoplay';
 import { parseManifest, type Catalog, type ModelEntry } from '../core/manifest';
 import { Rollout, type RunStep } from '../core/rollout';
 import {
@@ -228,7 +228,7 @@ function detectContacts() {
     const r = g.rollout, radius = g.radius;
     for (let i = 0; i < r.batch; i++) {
       for (let h = 0; h < 2; h++) {
-        const k = 2 * i + h, inside = r.handDistance(i, h as 0 | 1) < radius ? 1 : 0;
+        const k = 2 * i + h, inside = inContact(r.handDistance(i, h as 0 | 1), radius) ? 1 : 0;
         if (inside && !g.contact[k]) {
           contacts.push({ group: g.id, index: i, hand: HANDS[h], frame });
           if (g.pending[k] && !g.reached[k]) {
