@@ -1,7 +1,8 @@
 /** The worker protocol's request checks and frame layout, and the seeded autoplay. */
-import { describe, expect, it } from 'vitest';
+import { describe, expect, expectTypeOf, it } from 'vitest';
 import { Autoplay, rng, spawnPoint } from '../web/core/autoplay';
-import { checkRequest, frameLayout } from '../web/runtime/protocol';
+import { SimClient } from '../web/runtime/client';
+import { checkRequest, frameLayout, type Backend, type Replies, type Stats } from '../web/runtime/protocol';
 
 describe('checkRequest', () => {
   it('accepts well-formed requests', () => {
@@ -26,6 +27,31 @@ describe('checkRequest', () => {
   it('lays out a group frame without overlap', () => {
     const l = frameLayout({ count: 3, poseWidth: 372, controlWidth: 60, experts: 4 });
     expect([l.pose, l.control, l.gating, l.dist, l.size]).toEqual([0, 3 * 372, 3 * 372 + 3 * 60, 3 * 372 + 3 * 60 + 12, 3 * 372 + 3 * 60 + 12 + 6]);
+  });
+});
+
+describe('SimClient.request', () => {
+  it('is typed by the reply of its request (checked by tsc) and settles by id', async () => {
+    const replies: Partial<Replies> = { stats: { backend: 'wasm', msPerStep: { p50: 1, p95: 2 }, framesStepped: 3,
+      contactAccuracy: null, groups: 0, characters: 0, sessions: 0 }, step: { frame: 7 }, backend: { backend: 'wasm' }, hold: null };
+    const worker = {
+      onmessage: null as ((e: { data: unknown }) => void) | null,
+      postMessage(m: { id: number; type: keyof Replies }) {
+        const reply = m.type in replies ? { ok: true, result: replies[m.type] } : { ok: false, error: `no ${m.type}` };
+        queueMicrotask(() => this.onmessage?.({ data: { type: 'reply', id: m.id, ...reply } }));
+      },
+    };
+    const client = new SimClient(worker as unknown as Worker);
+    const stats = client.request({ type: 'stats' });
+    const step = client.request({ type: 'step', frames: 2 });
+    expectTypeOf(stats).toEqualTypeOf<Promise<Stats>>();
+    expectTypeOf(step).toEqualTypeOf<Promise<{ frame: number }>>();
+    expectTypeOf(client.request({ type: 'backend', backend: 'auto' })).toEqualTypeOf<Promise<{ backend: Backend }>>();
+    expectTypeOf(client.request({ type: 'hold', group: 'g', held: true })).toEqualTypeOf<Promise<null>>();
+    expect((await step).frame).toBe(7);
+    // @ts-expect-error a stats reply has no frame
+    expect((await stats).frame).toBeUndefined();
+    await expect(client.request({ type: 'reset' })).rejects.toThrow('no reset');
   });
 });
 

@@ -10,7 +10,7 @@
 import { Raycaster, Vector2, Vector3, Group as ThreeGroup } from 'three';
 import { inContact } from '../core/autoplay';
 import { unpackBlocks } from '../core/features';
-import type { Catalog, Layout, Manifest, ModelEntry, RigEntry } from '../core/manifest';
+import type { Catalog, Layout, ModelEntry, RigEntry } from '../core/manifest';
 import { parseManifest } from '../core/manifest';
 import { fromRootSpace, toRootSpace } from '../core/kinematics';
 import { PoseToBones } from '../core/pose';
@@ -20,7 +20,9 @@ import { nearestCharacter, pickTarget } from '../render/picking';
 import { createStage, placements, type Stage } from '../render/scene';
 import { TargetGizmos } from '../render/targets';
 import { SimClient } from '../runtime/client';
-import { frameLayout, HANDS, type BackendChoice, type FrameMessage, type HandName, type Stats } from '../runtime/protocol';
+import {
+  frameLayout, HANDS, type BackendChoice, type FrameMessage, type HandName, type Replies, type Stats,
+} from '../runtime/protocol';
 
 export type Vec3 = [number, number, number];
 
@@ -83,7 +85,7 @@ let viewCounter = 0;
 /** One worker per page unless told otherwise. */
 let sharedClient: SimClient | null = null;
 /** Per client: the models it was initialised with and that init (views on one client share it). */
-const inits = new WeakMap<SimClient, { modelsUrl: string; reply: Promise<{ backend: string; manifest: Manifest }> }>();
+const inits = new WeakMap<SimClient, { modelsUrl: string; reply: Promise<Replies['init']> }>();
 
 export function workerClient(): SimClient {
   if (!sharedClient) {
@@ -154,7 +156,7 @@ export class OneRigView {
       const threads = this.options.threads ?? (globalThis.crossOriginIsolated ? Math.min(4, navigator.hardwareConcurrency || 1) : 1);
       const mine = {
         modelsUrl,
-        reply: this.client.request<{ backend: string; manifest: Manifest }>({
+        reply: this.client.request({
           type: 'init', modelsUrl, ortUrl: this.options.ortUrl, backend: this.options.backend ?? 'auto', threads,
         }),
       };
@@ -304,24 +306,24 @@ export class OneRigView {
   }
 
   async stats(): Promise<Stats> {
-    return this.client.request<Stats>({ type: 'stats' });
+    return this.client.request({ type: 'stats' });
   }
 
   get latestStats(): Stats | null {
     return this.lastStats;
   }
 
-  pause(): Promise<void> {
-    return this.client.request({ type: 'play', playing: false });
+  async pause(): Promise<void> {
+    await this.client.request({ type: 'play', playing: false });
   }
 
-  resume(): Promise<void> {
-    return this.client.request({ type: 'play', playing: true });
+  async resume(): Promise<void> {
+    await this.client.request({ type: 'play', playing: true });
   }
 
   /** Advance the (paused) simulation exactly n frames; resolves once they are drawn. */
   async step(n = 1): Promise<number> {
-    const { frame } = await this.client.request<{ frame: number }>({ type: 'step', frames: n });
+    const { frame } = await this.client.request({ type: 'step', frames: n });
     if (this.lastFrame < frame) await new Promise<void>((resolve) => this.frameWaiters.push({ frame, resolve }));
     return frame;
   }
@@ -337,11 +339,11 @@ export class OneRigView {
     for (const g of new Set(this.slots.map((s) => s.group))) await this.client.request({ type: 'autoplay', on, seed, group: g });
   }
 
-  speed(v: number): Promise<void> {
-    return this.client.request({ type: 'speed', speed: v });
+  async speed(v: number): Promise<void> {
+    await this.client.request({ type: 'speed', speed: v });
   }
 
-  backend(b: BackendChoice): Promise<{ backend: string }> {
+  backend(b: BackendChoice): Promise<Replies['backend']> {
     return this.client.request({ type: 'backend', backend: b });
   }
 

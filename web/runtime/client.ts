@@ -3,11 +3,10 @@
  * with the same id; pushed messages (frame, progress, notice, error) go to listeners. Frame
  * buffers are handed back to the worker after the listeners ran (see RecycleMessage).
  */
-import type { FrameMessage, NoticeMessage, ProgressMessage, Reply, Request, WorkerMessage } from './protocol';
+import type { FrameMessage, NoticeMessage, ProgressMessage, Replies, RequestBody, WorkerMessage } from './protocol';
 
 type Pushed = FrameMessage | ProgressMessage | NoticeMessage | { type: 'error'; message: string };
 type Listener<T extends Pushed['type']> = (m: Extract<Pushed, { type: T }>) => void;
-type DistributiveOmit<T, K extends keyof never> = T extends unknown ? Omit<T, K> : never;
 
 export class SimClient {
   private nextId = 1;
@@ -19,9 +18,10 @@ export class SimClient {
     worker.onerror = (e) => this.emit({ type: 'error', message: `worker: ${e.message || 'failed to start'}` });
   }
 
-  request<T = unknown>(r: DistributiveOmit<Request, 'id'>): Promise<T> {
+  /** Send a request; the promise is typed by its reply (Replies). */
+  request<R extends RequestBody>(r: R): Promise<Replies[R['type']]> {
     const id = this.nextId++;
-    return new Promise<T>((resolve, reject) => {
+    return new Promise<Replies[R['type']]>((resolve, reject) => {
       this.waiting.set(id, { resolve: resolve as (v: unknown) => void, reject });
       this.worker.postMessage({ ...r, id });
     });
@@ -46,7 +46,7 @@ export class SimClient {
 
   private receive(m: WorkerMessage): void {
     if (m.type === 'reply') {
-      const w = this.waiting.get((m as Reply).id);
+      const w = this.waiting.get(m.id);
       if (!w) return;
       this.waiting.delete(m.id);
       if (m.ok) w.resolve(m.result);

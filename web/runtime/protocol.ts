@@ -1,11 +1,13 @@
 /**
  * The typed message protocol between the page (client.ts) and the simulation worker
  * (worker.ts). Requests carry an id and get exactly one Reply with that id (ok or error);
- * the worker also pushes Frame, Progress, Notice and Error messages unprompted.
+ * what an ok reply carries is Replies[request type], for the client and the worker alike.
+ * The worker also pushes Frame, Progress, Notice and Error messages unprompted.
  *
  * A "group" is the set of characters one model drives: they run batched, one session run per
  * frame. Positions and targets are in each character's root space (the page owns placement).
  */
+import type { Manifest } from '../core/manifest';
 
 export type Backend = 'webgpu' | 'wasm';
 export type BackendChoice = Backend | 'auto';
@@ -39,10 +41,14 @@ export interface StatsRequest { type: 'stats' }
 /** Hold one group (e.g. a widget scrolled out of view): it is not stepped until resumed. */
 export interface HoldRequest { type: 'hold'; group: string; held: boolean }
 
-export type Request = (
+/** A request as the page writes it; the client adds the id. */
+export type RequestBody =
   | InitRequest | AddGroupRequest | RemoveGroupRequest | SetTargetRequest | ResetRequest | PlayRequest
-  | StepRequest | SpeedRequest | AutoplayRequest | BackendRequest | StatsRequest | HoldRequest
-) & { id: number };
+  | StepRequest | SpeedRequest | AutoplayRequest | BackendRequest | StatsRequest | HoldRequest;
+export type Request = RequestBody & { id: number };
+export type RequestType = RequestBody['type'];
+/** The request of one type, as the worker receives it. */
+export type RequestOf<T extends RequestType> = Extract<RequestBody, { type: T }> & { id: number };
 
 export interface Stats {
   backend: Backend | null;
@@ -57,7 +63,26 @@ export interface Stats {
   sessions: number;
 }
 
-export interface Reply { type: 'reply'; id: number; ok: boolean; result?: unknown; error?: string }
+/** What the reply to each request type carries. */
+export interface Replies {
+  init: { backend: Backend; manifest: Manifest };
+  addGroup: { group: string; model: string; rig: string; count: number };
+  removeGroup: { groups: number; sessions: number };
+  setTarget: null;
+  reset: null;
+  play: null;
+  step: { frame: number };
+  speed: null;
+  autoplay: null;
+  backend: { backend: Backend };
+  stats: Stats;
+  hold: null;
+}
+
+export type Reply = { type: 'reply'; id: number } & (
+  | { ok: true; result: Replies[RequestType] }
+  | { ok: false; error: string }
+);
 
 /**
  * One group's state after a frame, rows in the model's Layout: data = pose [B*poseWidth] |

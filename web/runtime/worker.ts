@@ -14,7 +14,7 @@ import { parseManifest, type Catalog, type ModelEntry } from '../core/manifest';
 import { Rollout, type RunStep } from '../core/rollout';
 import {
   checkRequest, frameLayout, HANDS, type Backend, type BackendChoice, type ContactEvent, type GroupFrame,
-  type InitRequest, type Request, type Stats, type WorkerMessage,
+  type InitRequest, type Replies, type Request, type RequestOf, type RequestType, type Stats, type WorkerMessage,
 } from './protocol';
 import { stepRunner } from './session';
 
@@ -116,7 +116,7 @@ async function releaseSessions(): Promise<void> {
   for (const s of all) await s.then((x) => x.session.release()).catch(() => undefined);
 }
 
-async function doInit(r: InitRequest): Promise<unknown> {
+async function doInit(r: InitRequest): Promise<Replies['init']> {
   init = r;
   // onnxruntime-web finds its .wasm next to its bundle (an asset Vite emits with the app);
   // ortUrl relocates it (e.g. a widget host that serves the files elsewhere)
@@ -299,83 +299,89 @@ function restartClock() {
   clockFrames = 0;
 }
 
-async function handle(r: Request): Promise<unknown> {
-  switch (r.type) {
-    case 'init':
-      return doInit(r);
-    case 'addGroup':
-      return addGroup(r.group, r.model, r.count);
-    case 'removeGroup':
-      groups.delete(r.group);
-      // sessions no group uses any more are released
-      for (const [id, s] of sessions) {
-        if (![...groups.values()].some((g) => g.model.id === id)) {
-          sessions.delete(id);
-          await s.then((x) => x.session.release()).catch(() => undefined);
-        }
+/** One handler per request type, each typed by its reply (Replies). */
+const handlers: { [T in RequestType]: (r: RequestOf<T>) => Promise<Replies[T]> | Replies[T] } = {
+  init: doInit,
+  addGroup: (r) => addGroup(r.group, r.model, r.count),
+  removeGroup: async (r) => {
+    groups.delete(r.group);
+    // sessions no group uses any more are released
+    for (const [id, s] of sessions) {
+      if (![...groups.values()].some((g) => g.model.id === id)) {
+        sessions.delete(id);
+        await s.then((x) => x.session.release()).catch(() => undefined);
       }
-      return { groups: groups.size, sessions: sessions.size };
-    case 'setTarget': {
+    }
+    return { groups: groups.size, sessions: sessions.size };
+  },
+  setTarget: (r) => {
+    const g = groups.get(r.group);
+    if (!g) throw new Error(`unknown group ${r.group}`);
+    if (r.index < 0 || r.index >= g.rollout.batch) throw new Error(`${r.group}: no character ${r.index}`);
+    setHand(g, r.index, r.hand === 'left' ? 0 : 1, r.position);
+    return null;
+  },
+  reset: (r) => {
+    for (const g of groups.values()) {
+      if (r.group && g.id !== r.group) continue;
+      for (let i = 0; i < g.rollout.batch; i++) g.rollout.reset(i);
+      g.contact.fill(0);
+      g.pending.fill(0);
+      g.reached.fill(0);
+    }
+    return null;
+  },
+  play: (r) => {
+    playing = r.playing;
+    restartClock();
+    return null;
+  },
+  step: async (r) => {
+    for (let k = 0; k < r.frames; k++) await stepFrame(k === r.frames - 1);
+    return { frame };
+  },
+  speed: (r) => {
+    speed = r.speed;
+    restartClock();
+    return null;
+  },
+  autoplay: (r) => {
+    if (r.group) {
       const g = groups.get(r.group);
       if (!g) throw new Error(`unknown group ${r.group}`);
-      if (r.index < 0 || r.index >= g.rollout.batch) throw new Error(`${r.group}: no character ${r.index}`);
-      setHand(g, r.index, r.hand === 'left' ? 0 : 1, r.position);
-      return null;
+      g.autoplayOn = r.on;
+    } else {
+      autoplayOn = r.on;
+      for (const g of groups.values()) g.autoplayOn = r.on;
     }
-    case 'reset':
+    if (r.seed !== undefined) {
+      autoplaySeed = r.seed;
       for (const g of groups.values()) {
-        if (r.group && g.id !== r.group) continue;
-        for (let i = 0; i < g.rollout.batch; i++) g.rollout.reset(i);
-        g.contact.fill(0);
-        g.pending.fill(0);
-        g.reached.fill(0);
+        const rig = catalog!.rigs.get(g.model.rig)!.entry;
+        g.autoplay = g.autoplay.map((_, i) => new Autoplay(rig.reach, g.model.fps, r.seed! + 7919 * i));
       }
-      return null;
-    case 'play':
-      playing = r.playing;
-      restartClock();
-      return null;
-    case 'step':
-      for (let k = 0; k < r.frames; k++) await stepFrame(k === r.frames - 1);
-      return { frame };
-    case 'speed':
-      speed = r.speed;
-      restartClock();
-      return null;
-    case 'autoplay':
-      if (r.group) {
-        const g = groups.get(r.group);
-        if (!g) throw new Error(`unknown group ${r.group}`);
-        g.autoplayOn = r.on;
-      } else {
-        autoplayOn = r.on;
-        for (const g of groups.values()) g.autoplayOn = r.on;
-      }
-      if (r.seed !== undefined) {
-        autoplaySeed = r.seed;
-        for (const g of groups.values()) {
-          const rig = catalog!.rigs.get(g.model.rig)!.entry;
-          g.autoplay = g.autoplay.map((_, i) => new Autoplay(rig.reach, g.model.fps, r.seed! + 7919 * i));
-        }
-      }
-      return null;
-    case 'backend': {
-      const next = await chooseBackend(r.backend);
-      if (next !== backend) {
-        backend = next;
-        await releaseSessions();
-        for (const g of groups.values()) await session(g.model);
-      }
-      return { backend };
     }
-    case 'stats':
-      return stats();
-    case 'hold': {
-      const g = groups.get(r.group);
-      if (g) g.held = r.held;
-      return null;
+    return null;
+  },
+  backend: async (r) => {
+    const next = await chooseBackend(r.backend);
+    if (next !== backend) {
+      backend = next;
+      await releaseSessions();
+      for (const g of groups.values()) await session(g.model);
     }
-  }
+    return { backend: next };
+  },
+  stats: () => stats(),
+  hold: (r) => {
+    const g = groups.get(r.group);
+    if (g) g.held = r.held;
+    return null;
+  },
+};
+
+async function handle<T extends RequestType>(type: T, r: RequestOf<T>): Promise<Replies[T]> {
+  return handlers[type](r);
 }
 
 self.onmessage = (e: MessageEvent) => {
@@ -398,7 +404,7 @@ self.onmessage = (e: MessageEvent) => {
     return;
   }
   const r = msg as Request;
-  serial(() => handle(r)).then(
+  serial(() => handle(r.type, r)).then(
     (result) => post({ type: 'reply', id: r.id, ok: true, result }),
     (err) => post({ type: 'reply', id: r.id, ok: false, error: String((err as Error).message ?? err) }),
   );
