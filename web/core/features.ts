@@ -80,7 +80,7 @@ export function costsFromPose(pose: ArrayLike<number>, po: number, control: Arra
     const cr = oo + c.costRot.start + 3 * k;
     for (let a = 0; a < 3; a++) {
       const dot = m1[a] * m2[a] + m1[3 + a] * m2[3 + a] + m1[6 + a] * m2[6 + a]; // column a
-      out[cr + a] = Math.acos(Math.min(Math.max(dot, -1 + 1e-6), 1 - 1e-6)) / Math.PI;
+      out[cr + a] = Math.acos(Math.min(Math.max(dot, -1), 1)) / Math.PI; // the value: no guard (onerig rotation_cost)
     }
   }
 }
