@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from onerig.rigs import RigError
+from onerig.errors import OneRigError
 
 
 def cmd_rigs(args: argparse.Namespace) -> int:
@@ -34,7 +34,7 @@ def cmd_import_rig(args: argparse.Namespace) -> int:
 
 
 def cmd_data(args: argparse.Namespace) -> int:
-    from onerig.data.dataset import generate_cli
+    from onerig.data.generate import generate_cli
 
     return generate_cli(args)
 
@@ -47,7 +47,7 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from onerig.train.config import TrainConfig
-    from onerig.train.loop import TrainError, train
+    from onerig.train.loop import train
 
     cfg = TrainConfig(model=args.model, rig=args.rig, experiment=args.experiment, profile=args.profile,
                       data=args.data, runs=args.runs, warm_from=args.warm_from, ae_from=args.ae_from, seed=args.seed,
@@ -55,61 +55,20 @@ def cmd_train(args: argparse.Namespace) -> int:
                       lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align, window_fraction=args.window_fraction,
                       lr_step=args.lr_step, ema=args.ema, cost_weight=args.cost_weight, window=args.window,
                       ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
-    try:
-        run = train(cfg)
-    except (TrainError, ValueError) as e:
-        raise RigError(str(e)) from None
-    print(f"{run}: done")
+    print(f"{train(cfg)}: done")
     return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    import json
-    from pathlib import Path
+    from onerig.eval import eval_cli
 
-    from onerig.eval import evaluate
-    from onerig.train.loop import CHECKPOINT, model_from_checkpoint
-
-    if args.ground_truth:
-        res = evaluate(None, Path(args.data) / f"{args.ground_truth}.npz", args.split, args.max_clips)
-        out = Path(args.out or f"{args.data}/{args.ground_truth}.eval-{args.split}.json")
-    else:
-        if not args.run:
-            raise RigError("eval: give a run folder or checkpoint, or --ground-truth RIG")
-        ck = Path(args.run)
-        ck = ck / CHECKPOINT if ck.is_dir() else ck
-        if not ck.exists():
-            raise RigError(f"{ck}: no checkpoint")
-        model = model_from_checkpoint(ck)
-        cfg = json.loads((ck.parent / "config.json").read_text())["train"]
-        res = evaluate(model, Path(args.data) / f"{cfg['rig']}.npz", args.split, args.max_clips)
-        res["run"] = ck.parent.name
-        if args.stability:
-            from onerig.eval import stability
-            res["stability"] = stability(model, Path(args.data) / f"{cfg['rig']}.npz", args.stability)
-            print(f"stability: {res['stability']}")
-        out = Path(args.out or ck.parent / f"eval-{args.split}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=1) + "\n")
-    cl = res["closed_loop"]
-    if "contact_accuracy_when_late" in res:
-        print("contact accuracy of the data itself, k frames late: " + ", ".join(
-            f"{k}: {v:.3f}" for k, v in res["contact_accuracy_when_late"].items()))
-    print(f"{out}: contact accuracy {cl['contact_accuracy']:.3f} (ground truth {cl['contact_accuracy_ground_truth']:.3f}), "
-          f"reconstruction {cl['reconstruction']:.4f}, position error {cl['position_error_m']:.3f} m"
-          + (f"; reactive closed loop: contact accuracy {res['reactive']['contact_accuracy']:.3f}"
-             if res.get("reactive", {}).get("contact_accuracy") is not None else ""))
-    return 0
+    return eval_cli(args)
 
 
 def cmd_train_set(args: argparse.Namespace) -> int:
     from onerig.train.demo_set import train_set_cli
-    from onerig.train.loop import TrainError
 
-    try:
-        return train_set_cli(args)
-    except (TrainError, ValueError) as e:
-        raise RigError(str(e)) from None
+    return train_set_cli(args)
 
 
 def cmd_results(args: argparse.Namespace) -> int:
@@ -220,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", default="data", help="datasets (test clips give the check inputs and fixtures)")
     s.add_argument("--out", default="public/models")
     s.add_argument("--fixtures", default="tests/fixtures")
-    s.add_argument("--metrics", default="results/runs", help="per-run metrics JSONs for the manifest's headline metrics")
+    s.add_argument("--workers", type=int, default=2, help="packed models evaluated at a time for the headline metrics")
     s.add_argument("--only", nargs="+", metavar="ID", help="export only these models (e.g. R1-fe-moe-E1)")
     s.set_defaults(func=cmd_export)
 
@@ -249,6 +208,6 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except RigError as e:
+    except OneRigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

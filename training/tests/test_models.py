@@ -1,7 +1,6 @@
 """OMG models and training (tiny profile): registry, MoE forms, normalisation, freezing, resume."""
 import csv
 import json
-import os
 import re
 
 import numpy as np
@@ -14,8 +13,8 @@ from onerig.models import REGISTRY, build, parse_name
 from onerig.models.layers import MoE
 from onerig.rigs import load_rig
 from onerig.train.config import TrainConfig
-from onerig.train.loop import (CHECKPOINT, TrainError, kept_windows, load_checkpoint, model_from_checkpoint, train,
-                               windows)
+from onerig.train.checkpoint import CHECKPOINT, load_checkpoint, load_model
+from onerig.train.loop import TrainError, kept_windows, train, windows
 
 
 @pytest.fixture(scope="module")
@@ -111,16 +110,6 @@ def test_resume_refuses_a_source_retrained_since(data_dir, tmp_path):
     with pytest.raises(TrainError, match="ae_from run was retrained since this run started"):
         train(cut, progress=False)
     assert load_checkpoint(run / CHECKPOINT)["epoch"] == 1  # nothing was overwritten
-    # a checkpoint written before digests were kept goes by its file time
-    ck = load_checkpoint(run / CHECKPOINT)
-    del ck["sources"]
-    torch.save(ck, run / CHECKPOINT)
-    t = (e0 / CHECKPOINT).stat().st_mtime
-    os.utime(run / CHECKPOINT, (t - 1, t - 1))
-    with pytest.raises(TrainError, match="ae_from run was retrained since this run started"):
-        train(cut, progress=False)
-    os.utime(run / CHECKPOINT, (t + 1, t + 1))  # written after its source: it resumes
-    assert load_checkpoint(train(cut, progress=False) / CHECKPOINT)["epoch"] == 2
 
 
 def test_window_fraction_trains_a_random_share_of_the_windows():
@@ -177,10 +166,10 @@ def test_lr_decays_every_lr_step_optimiser_steps(data_dir, tmp_path):
 @pytest.mark.parametrize("model", ["fe-moe", "fs-moe", "fc-cat-rbf-moe"])
 def test_e3_freezes_the_core_and_e4_trains_it(data_dir, tmp_path, model):
     src = train(_cfg(data_dir, tmp_path, model=model), progress=False)
-    source = model_from_checkpoint(src / CHECKPOINT)
-    e3 = model_from_checkpoint(train(_cfg(data_dir, tmp_path, model=model, rig="R4", experiment="E3",
+    source = load_model(src / CHECKPOINT)
+    e3 = load_model(train(_cfg(data_dir, tmp_path, model=model, rig="R4", experiment="E3",
                                           warm_from=str(src)), progress=False) / CHECKPOINT)
-    e4 = model_from_checkpoint(train(_cfg(data_dir, tmp_path, model=model, rig="R4", experiment="E4",
+    e4 = load_model(train(_cfg(data_dir, tmp_path, model=model, rig="R4", experiment="E4",
                                           warm_from=str(src)), progress=False) / CHECKPOINT)
     shared = ["cost_enc", "mogen"] + (["cluster"] if source.cluster is not None else []) + (
         ["enc"] if model.startswith("fs") else [])
@@ -198,14 +187,13 @@ def test_e3_freezes_the_core_and_e4_trains_it(data_dir, tmp_path, model):
 def test_config_differences_names_fields_and_fills_new_ones():
     from onerig.train.loop import config_differences
     cfg = TrainConfig(epochs=3, window_fraction=1.0)
-    stored = cfg.to_dict()
-    del stored["window_fraction"]  # a run written before the field existed used every window
-    assert config_differences(json.loads(json.dumps(stored)), cfg) == ""
+    stored = json.loads(json.dumps(cfg.to_dict()))  # as config.json holds it
+    assert config_differences(stored, cfg) == ""
     assert config_differences(stored, TrainConfig(epochs=3, window_fraction=0.5)) == "window_fraction 1.0 -> 0.5"
     assert config_differences(stored, TrainConfig(epochs=4, window_fraction=1.0, runs="elsewhere")) == "epochs 3 -> 4"
-    del stored["ema"]  # and one written before `ema` existed kept no average
-    assert config_differences(stored, TrainConfig(epochs=3, window_fraction=1.0, ema=0.0)) == ""
-    assert config_differences(stored, TrainConfig(epochs=3, window_fraction=1.0, ema=0.999)) == "ema 0.0 -> 0.999"
+    del stored["ema"]  # a field added after a run was written takes the dataclass's default
+    assert config_differences(stored, TrainConfig(epochs=3, window_fraction=1.0)) == ""
+    assert config_differences(stored, TrainConfig(epochs=3, window_fraction=1.0, ema=0.999)) == "ema None -> 0.999"
 
 
 def test_ema_follows_the_trained_weights_and_is_what_a_run_ships(data_dir, tmp_path):
@@ -226,7 +214,7 @@ def test_ema_follows_the_trained_weights_and_is_what_a_run_ships(data_dir, tmp_p
             torch.testing.assert_close(ck["ema"][k], d * p1[k] + (1 - d) * p2[k], rtol=1e-5, atol=1e-7)
             moved += not torch.equal(p1[k], p2[k])
     assert moved > 10
-    shipped = model_from_checkpoint(avg / CHECKPOINT)
+    shipped = load_model(avg / CHECKPOINT)
     for k, v in shipped.state_dict().items():
         assert torch.equal(v, ck["ema"][k]), k
     # what validates is the average too
@@ -234,13 +222,13 @@ def test_ema_follows_the_trained_weights_and_is_what_a_run_ships(data_dir, tmp_p
     val = torch.from_numpy(ds["X"][ds["split"] == 1][:4])  # the run's validation clips (load_clips)
     history = json.loads(ck["history"])
     assert validate(shipped, val, 13) == pytest.approx(history[-1]["val_recon"], rel=1e-6)
-    assert validate(model_from_checkpoint(plain / CHECKPOINT), val, 13) != pytest.approx(history[-1]["val_recon"])
+    assert validate(load_model(plain / CHECKPOINT), val, 13) != pytest.approx(history[-1]["val_recon"])
     # and what is packed for export: the average, not the trained weights (moved 1 apart here)
-    from onerig.train.pack import load_packed, pack_run
+    from onerig.train.pack import pack_run
     weights = [k for k, v in ck["ema"].items() if v.is_floating_point() and k not in ("mean", "std")]
     ck["ema"].update({k: ck["ema"][k] + 1 for k in weights})
     torch.save(ck, avg / CHECKPOINT)
-    packed = load_packed(pack_run(avg, tmp_path)).state_dict()
+    packed = load_model(pack_run(avg, tmp_path)).state_dict()
     assert len(weights) > 10 and all(float((packed[k] - ck["ema"][k]).abs().max()) < 0.05 for k in weights)
 
 
@@ -248,7 +236,7 @@ def test_checkpoint_loads_without_pickle(data_dir, tmp_path):
     run = train(_cfg(data_dir, tmp_path), progress=False)
     ck = torch.load(run / CHECKPOINT, weights_only=True)  # raises on any pickled object
     assert json.loads(ck["config"])["model"] == "fe-moe"
-    m = model_from_checkpoint(run / CHECKPOINT)
+    m = load_model(run / CHECKPOINT)
     assert not m.training
     assert np.isfinite(json.loads((run / "metrics.json").read_text())["final"]["val_recon"])
 
@@ -304,18 +292,6 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     last = r.stderr.strip().splitlines()[-1]
     assert r.returncode != 0 and re.search(r"R\d-fe-moe-E[34]-tiny-s2021: its warm_from run was retrained", last), last
     src.write_bytes(kept_src)
-    # a run written before digests were kept goes by its file times: a source newer than it was retrained
-    legacy = tmp_path / "runs" / "R2-fe-moe-E3-tiny-s2021" / "metrics.json"
-    kept_m = legacy.read_text()
-    legacy.write_text(json.dumps({k: v for k, v in json.loads(kept_m).items() if k != "sources"}))
-    t = src.stat().st_mtime - 1
-    os.utime(legacy, (t, t))
-    r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
-                        "--runs", str(tmp_path / "runs"), "--workers", "2"], capture_output=True, text=True)
-    last = r.stderr.strip().splitlines()[-1]
-    assert r.returncode != 0 and re.search(r"R2-fe-moe-E3-tiny-s2021: its (ae_from and )?warm_from run was retrained",
-                                           last), last
-    legacy.write_text(kept_m)
     # and the results table over them
     r = subprocess.run([sys.executable, "-m", "onerig", "results", "--runs", str(tmp_path / "runs"), "--data", str(d2),
                         "--out", str(tmp_path / "results")], capture_output=True, text=True)
@@ -346,14 +322,13 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     r = subprocess.run([sys.executable, "-m", "onerig", "pack", "--runs", str(tmp_path / "runs"),
                         "--out", str(tmp_path / "ck")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
-    from onerig.train.pack import load_packed
     packed = sorted((tmp_path / "ck").glob("*.pt"))
     assert len(packed) == 24  # the two clustering layers not chosen are not shipped
     e3 = next(p for p in packed if p.name.startswith("R4-fe-moe-E3"))
     e1 = tmp_path / "ck" / e3.name.replace("R4-fe-moe-E3", "R1-fe-moe-E1")
     assert e3.stat().st_size < 0.6 * e1.stat().st_size
-    full = model_from_checkpoint(tmp_path / "runs" / e3.stem / CHECKPOINT)
-    small = load_packed(e3)
+    full = load_model(tmp_path / "runs" / e3.stem / CHECKPOINT)
+    small = load_model(e3)
     x = torch.from_numpy(np.load(d2 / "R4.npz")["X"][:2, 0])
     sl = full.sl
     a = full.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])["pose"]
@@ -364,7 +339,7 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
 def test_e0_trains_only_the_autoencoder_and_e1_starts_from_it(data_dir, tmp_path):
     e0 = train(_cfg(data_dir, tmp_path, experiment="E0", epochs=3), progress=False)
     assert len((e0 / "loss.csv").read_text().splitlines()) == 4
-    ae = model_from_checkpoint(e0 / CHECKPOINT)
+    ae = load_model(e0 / CHECKPOINT)
     torch.manual_seed(2021)  # train() seeds like this before building the model
     init = build("fe-moe", ae.cfg.joints, ae.cfg.selected, ae.cfg.key)
 
@@ -373,7 +348,7 @@ def test_e0_trains_only_the_autoencoder_and_e1_starts_from_it(data_dir, tmp_path
     assert same(ae.mogen, init.mogen) and same(ae.cost_enc, init.cost_enc)  # the core did not train
     assert not same(ae.enc, init.enc) and not same(ae.dec, init.dec)
     # E1 from E0 (lr 0, so nothing moves): its autoencoder is E0's, its core the fresh one
-    e1 = model_from_checkpoint(train(_cfg(data_dir, tmp_path, epochs=1, lr=0.0, ae_from=str(e0),
+    e1 = load_model(train(_cfg(data_dir, tmp_path, epochs=1, lr=0.0, ae_from=str(e0),
                                           discriminator=False), progress=False) / CHECKPOINT)
     assert same(e1.enc, ae.enc) and same(e1.dec, ae.dec) and same(e1.mogen, init.mogen)
 
@@ -389,7 +364,7 @@ def test_aligned_e3_pulls_the_latent_to_the_source_and_keeps_the_core(data_dir, 
     assert "align" in (aligned / "loss.csv").read_text().splitlines()[0]
     source, poses = source_pairs(cfg.resolved(), load_dataset(data_dir / "R4.npz"))
     x = torch.from_numpy(np.load(data_dir / "R4.npz")["X"][:4])
-    m_plain, m_aligned = model_from_checkpoint(plain / CHECKPOINT), model_from_checkpoint(aligned / CHECKPOINT)
+    m_plain, m_aligned = load_model(plain / CHECKPOINT), load_model(aligned / CHECKPOINT)
     sl = m_plain.sl
     with torch.no_grad():
         err = [float(align_loss(m, source, x[..., sl["S"]], poses[:4])) for m in (m_plain, m_aligned)]

@@ -20,8 +20,9 @@ from pathlib import Path
 import torch
 from scipy.stats import mannwhitneyu
 
+from onerig.data.dataset import dataset_path
 from onerig.eval import EVAL_VERSION, evaluate
-from onerig.train.loop import CHECKPOINT, checkpoint_digest, model_from_checkpoint
+from onerig.train.checkpoint import checkpoint_digest, load_model, run_config, run_summary
 
 COLUMNS = (("fe-moe", "E2"), ("fe-moe", "E3"), ("fe-moe", "E4"), ("fc-cat", "E3"), ("fs-moe", "E3"),
            ("fe-moe", "E3+align"))
@@ -37,9 +38,9 @@ def run_metrics(run: Path, data: str) -> dict:
         res = json.loads(cached.read_text())
         if res.get("checkpoint_sha256") == digest and res.get("eval_version") == EVAL_VERSION:
             return res
-    cfg = json.loads((run / "config.json").read_text())["train"]
-    res = evaluate(model_from_checkpoint(run / CHECKPOINT), Path(data) / f"{cfg['rig']}.npz", "test")
-    res.update(run=run.name, train=cfg, final=json.loads((run / "metrics.json").read_text())["final"],
+    cfg = run_config(run)
+    res = evaluate(load_model(run), dataset_path(data, cfg["rig"]), "test")
+    res.update(run=run.name, train=cfg, final=run_summary(run)["final"],
                checkpoint_sha256=digest)
     cached.write_text(json.dumps(res, indent=1) + "\n")
     return res

@@ -11,7 +11,7 @@ exactly the weights the PyTorch model has. Normalisation is inside (the model's 
 
 Fused, not split into adapter + shared core: with int8 weights all 24 models fit the 60 MB
 budget as fused graphs, and a split step would be three session runs per frame instead of
-one (benchmarks/bench_runtime.mjs measures both).
+one (benchmarks/bench_runtime.ts prints the session-run overhead a split would add).
 
 Uses the TorchScript-based exporter (torch.onnx.export(dynamo=False)): it needs no extra
 dependency, handles nn.LSTM with external state, and gives plain opset-17 graphs.
@@ -25,15 +25,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from onerig.errors import OneRigError
 from onerig.models.omg import OMG
-from onerig.train.pack import unpack_tensor
+from onerig.train.checkpoint import unpack_tensor
 
 OPSET = 17
 TOLERANCE = 1e-5  # max abs difference onnxruntime vs PyTorch at export time, raw units
 
 
-class ExportError(RuntimeError):
-    pass
+class ExportError(OneRigError):
+    """A checkpoint or dataset cannot be exported, or its graph differs from PyTorch."""
 
 
 def io_names(model: OMG) -> tuple[list[str], list[str]]:

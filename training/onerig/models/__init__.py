@@ -4,6 +4,7 @@ A name is technique[-cluster]-mogen; `build(name, joints, selected, key)` return
 """
 from __future__ import annotations
 
+from onerig.errors import OneRigError
 from onerig.models.layers import CLUSTERS
 from onerig.models.omg import OMG, OMGConfig
 
@@ -23,7 +24,7 @@ REGISTRY = _names()
 
 def parse_name(name: str) -> dict:
     if name not in REGISTRY:
-        raise ValueError(f"unknown model {name!r}; known: {', '.join(REGISTRY)}")
+        raise OneRigError(f"unknown model {name!r}; known: {', '.join(REGISTRY)}")
     parts = name.split("-")
     mogen = parts[-1]
     if parts[0] == "fc":

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from onerig.errors import OneRigError
+
 FORMAT = "onerig.rig"
 VERSION = 1
 RIG_DIR = Path(__file__).resolve().parent
@@ -43,7 +45,7 @@ ROT_AXES = ("x", "y", "z")
 TRANS_AXES = ("tx", "ty", "tz")
 
 
-class RigError(ValueError):
+class RigError(OneRigError):
     """A rig file is malformed; str() is one line naming the file and the problem."""
 
 

@@ -18,6 +18,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from onerig.errors import OneRigError
+
 EXPERIMENTS = ("E0", "E1", "E2", "E3", "E4")
 
 
@@ -34,32 +36,22 @@ class Budget:
 
 
 PROFILES = {
-    # experiment group (or "E1:<model>" for one model's reference run) -> budget
+    # experiment group (or "E1:<model>" for one model's reference run) -> budget; the
+    # measurements behind each choice are in docs/training.md ("Training")
     "paper": {"E0": Budget(200, ()), "E1": Budget(51, (20, 40)), "E2": Budget(31, (10, 20))},
-    # cpu: ~1.4 s per 32-clip batch on one core. E1 24 batches (768 clips) per epoch, E2-E4 5
-    # batches (154 clips), E0 40 epochs of 4096 poses. Window fractions below 1 spend the same
-    # compute on more optimiser steps (measured on R1 FE-MoE: closed-loop contact accuracy 0.292
-    # at 20 x 1, 0.471 at 80 x 1/4 for the same compute; docs/training.md). Early
-    # autoregression raised R1's contact accuracy from 0.127 (milestones 12/24) to 0.312 (4/8)
-    # and 0.382 (1/2). The demo set's measured time is in docs/training.md.
+    # cpu: fits the demo set in 90 minutes on 2 cores. Window fractions below 1 spend the same
+    # compute on more optimiser steps; autoregression starts early (epochs 1 and 2)
     "cpu": {"E0": Budget(40, ()), "E1": Budget(40, (1, 2), window_fraction=0.25),
             "E2": Budget(40, (1, 2), window_fraction=0.5),
-            # the core every demo rig runs on gets four times the others' compute: 160 epochs of
-            # a quarter of the windows (3840 steps; 0.459 at 40 x 1, 0.621 at 160 x 1/4), its
-            # learning rate decayed every 160 steps instead of 80 (reactive contact accuracy on
-            # validation clips 0.781 and 0.774 at seeds 2021 and 2022, against 0.716 and 0.726;
-            # docs/training.md), and evaluated as the moving average of its weights (decay 0.999,
-            # about the last 1,000 steps): on validation clips at seeds 2021 and 2022, hand jerk
-            # 826 and 772 against 1,236 and 1,233 m/s^3, clip-schedule contact accuracy 0.642 and
-            # 0.614 against 0.627 and 0.585, reactive 0.771 and 0.731 against 0.781 and 0.774
+            # the core every demo rig runs on: four times the others' compute, a slower
+            # learning-rate decay, and the moving average of its weights is what ships
             "E1:fe-moe": Budget(160, (1, 2), window_fraction=0.25, lr_step=160, ema=0.999),
-            # the LSTM keeps every window: at 20 epochs its contact accuracy fell from 0.337 (all
-            # windows) to 0.197 (half) and 0.127 (a quarter) in measured runs (docs/training.md)
+            # the LSTM keeps every window (fewer cost it contact accuracy)
             "E1:fe-lstm": Budget(20, (1, 2))},
     "tiny": {"E0": Budget(2, (), 4), "E1": Budget(2, (1,), 4), "E2": Budget(2, (1,), 4)},
 }
 # learning rate per profile: the thesis's 1e-4, or 1e-3 where the step budget is small
-# (measured: 3 epochs of R1 FE-MoE reach validation reconstruction 0.136 at 1e-3, 0.319 at 1e-4)
+# (docs/training.md)
 PROFILE_LR = {"paper": 1e-4, "cpu": 1e-3, "tiny": 1e-3}
 
 
@@ -110,9 +102,9 @@ class TrainConfig:
     def resolved(self) -> "TrainConfig":
         """Fill epochs/milestones/max_clips from the profile where not set."""
         if self.experiment not in EXPERIMENTS:
-            raise ValueError(f"unknown experiment {self.experiment!r}; known: {', '.join(EXPERIMENTS)}")
+            raise OneRigError(f"unknown experiment {self.experiment!r}; known: {', '.join(EXPERIMENTS)}")
         if self.profile not in PROFILES:
-            raise ValueError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
+            raise OneRigError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
         group = self.experiment if self.experiment in ("E0", "E1") else "E2"
         prof = PROFILES[self.profile]
         b = prof.get(f"{group}:{self.model}", prof[group])

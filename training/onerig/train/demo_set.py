@@ -26,6 +26,7 @@ import signal
 import sys
 from pathlib import Path
 
+from onerig.train.checkpoint import run_config, run_summary
 from onerig.train.config import TrainConfig
 
 TARGET_RIGS = ("R2", "R3", "R4", "R5")
@@ -57,7 +58,7 @@ def best_cluster(base: TrainConfig, clusters=CLUSTER_CHOICES) -> str:
     scores = {}
     for c in clusters:
         cfg = dataclasses.replace(base, model=f"fc-cat-{c}-moe", rig="R1", experiment="E1").resolved()
-        m = json.loads((Path(base.runs) / cfg.run_name() / "metrics.json").read_text())
+        m = run_summary(Path(base.runs) / cfg.run_name())
         scores[c] = m["final"]["val_recon"]
     return min(scores, key=scores.get)
 
@@ -87,22 +88,22 @@ def studies(base: TrainConfig) -> list[TrainConfig]:
 def _run(cfg: TrainConfig) -> str:
     from onerig.train.loop import TrainError, changed_sources, config_differences, source_digests, train
     resolved = cfg.resolved()
-    done = Path(cfg.runs) / resolved.run_name() / "metrics.json"
-    if done.exists():
+    run = Path(cfg.runs) / resolved.run_name()
+    done = run_summary(run)
+    if done is not None:
         # a finished run counts only if it was trained with today's profile and options, from
         # the sources there are today
-        diff = config_differences(json.loads((done.parent / "config.json").read_text())["train"], resolved)
+        diff = config_differences(run_config(run), resolved)
         if diff:
-            raise TrainError(f"{done.parent}: trained with a different config ({diff}); "
+            raise TrainError(f"{run}: trained with a different config ({diff}); "
                              "move it away to retrain it, or use another --runs folder")
-        changed = changed_sources(json.loads(done.read_text()).get("sources", {}), source_digests(resolved),
-                                  resolved, done)
+        changed = changed_sources(done["sources"], source_digests(resolved))
         if changed:
-            raise TrainError(f"{done.parent}: its {' and '.join(changed)} run was retrained since; "
+            raise TrainError(f"{run}: its {' and '.join(changed)} run was retrained since; "
                              "move it away to retrain it, or use another --runs folder")
-        return f"{done.parent.name}: already trained"
+        return f"{run.name}: already trained"
     train(cfg, progress=False)
-    return f"{done.parent.name}: trained"
+    return f"{run.name}: trained"
 
 
 def _exit_on_sigterm(signum, frame):

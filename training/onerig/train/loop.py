@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -28,22 +27,22 @@ import torch
 from torch.nn import functional as F
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from onerig.data.dataset import load_dataset
+from onerig.data.dataset import TRAIN, dataset_path, load_dataset, split_indices
+from onerig.errors import OneRigError
 from onerig.models import build
 from onerig.models.layers import Discriminator
-from onerig.models.omg import OMG, OMGConfig
+from onerig.models.omg import OMG
 from onerig.rigs import parse_rig
+from onerig.train.checkpoint import CHECKPOINT, CONFIG, METRICS, checkpoint_digest, load_checkpoint, load_model, run_config
 from onerig.train.config import TrainConfig
 
-CHECKPOINT = "checkpoint.pt"
 
-
-class TrainError(ValueError):
-    pass
+class TrainError(OneRigError):
+    """A run cannot start or resume (missing data or source run, changed config or source)."""
 
 
 def _dataset(data: str, rig: str) -> tuple[Path, dict]:
-    path = Path(data) / f"{rig}.npz"
+    path = dataset_path(data, rig)
     if not path.exists():
         raise TrainError(f"{path}: no dataset (run `python -m onerig data --rig {rig}` first)")
     return path, load_dataset(path)
@@ -51,14 +50,14 @@ def _dataset(data: str, rig: str) -> tuple[Path, dict]:
 
 def train_indices(cfg: TrainConfig, d: dict) -> np.ndarray:
     """The clip indices cfg trains on (the same on every rig: splits and subsets are by clip)."""
-    train = np.nonzero(d["subset16"] if cfg.clips == "subset16" else d["split"] == 0)[0]
+    train = np.nonzero(d["subset16"] if cfg.clips == "subset16" else d["split"] == TRAIN)[0]
     return train[:cfg.max_clips] if cfg.max_clips else train
 
 
 def load_clips(cfg: TrainConfig):
     """The rig's dataset: (rig, train clips [N, T, F], val clips, mean, std, the whole dataset)."""
     path, d = _dataset(cfg.data, cfg.rig)
-    val = np.nonzero(d["split"] == 1)[0][:max(4, (cfg.max_clips or 10 ** 9) // 4)]
+    val = split_indices(d, "val")[:max(4, (cfg.max_clips or 10 ** 9) // 4)]
     x = d["X"]
     return (parse_rig(d["schema"]["rig"], str(path)), torch.from_numpy(x[train_indices(cfg, d)]),
             torch.from_numpy(x[val]), d["mean"], d["std"], d)
@@ -67,14 +66,14 @@ def load_clips(cfg: TrainConfig):
 def source_pairs(cfg: TrainConfig, mine: dict):
     """For latent alignment: (source model, its rig's poses of cfg's training clips [N, T, 12J']).
     mine: cfg's own rig's dataset (load_dataset), whose clips the source's must pair with."""
-    src_cfg = json.loads((Path(cfg.warm_from) / "config.json").read_text())["train"]
+    src_cfg = run_config(cfg.warm_from)
     path, d = _dataset(cfg.data, src_cfg["rig"])
     if d["X"].shape[:2] != mine["X"].shape[:2] or not np.array_equal(d["subset16"], mine["subset16"]):
         raise TrainError(f"{path}: {d['X'].shape[0]} clips of {d['X'].shape[1]} frames, {cfg.rig} has "
                          f"{mine['X'].shape[0]} of {mine['X'].shape[1]}; alignment needs datasets generated with the "
                          "same clip settings")
     x = d["X"][train_indices(cfg, d)]
-    src = model_from_checkpoint(Path(cfg.warm_from) / CHECKPOINT)
+    src = load_model(cfg.warm_from)
     for p in src.parameters():
         p.requires_grad_(False)
     return src, torch.from_numpy(x[..., src.sl["S"]])
@@ -89,15 +88,11 @@ def align_loss(model: OMG, src: OMG, pose: torch.Tensor, src_pose: torch.Tensor)
             + F.mse_loss(model.dec(z_src), model.normalise(pose, "S")))
 
 
-# what a run written before a field existed was trained with
-LEGACY_DEFAULTS = {"window_fraction": 1.0, "ema": 0.0}
-
-
 def config_differences(stored: dict, cfg: TrainConfig) -> str:
-    """'' if a run's stored train config is cfg (fields added since it was written take
-    LEGACY_DEFAULTS, else the dataclass's), else the differing fields as 'name stored -> wanted'."""
+    """'' if a run's stored train config is cfg (fields added since it was written take the
+    dataclass's default), else the differing fields as 'name stored -> wanted'."""
     known = {f.name for f in dataclasses.fields(TrainConfig)}
-    stored = {**LEGACY_DEFAULTS, **{k: v for k, v in stored.items() if k in known}}
+    stored = {k: v for k, v in stored.items() if k in known}
     old = json.loads(json.dumps(TrainConfig(**stored).to_dict()))
     new = json.loads(json.dumps(cfg.to_dict()))
     # `runs` only says where the folder was written; a run folder moved elsewhere is the same run
@@ -111,27 +106,9 @@ def model_for(cfg: TrainConfig, rig, mean, std) -> OMG:
     return model
 
 
-def load_checkpoint(path: str | Path) -> dict:
-    """Checkpoints hold only tensors and plain data: no pickled code runs on load."""
-    return torch.load(Path(path), map_location="cpu", weights_only=True)
-
-
-def deployed_state(ck: dict) -> dict:
-    """The weights a checkpoint's run is evaluated and shipped with: the moving average when
-    the run kept one (TrainConfig.ema), else the trained weights."""
-    return ck["ema"] if "ema" in ck else ck["model"]
-
-
-def model_from_checkpoint(path: str | Path) -> OMG:
-    ck = load_checkpoint(path)
-    model = OMG(OMGConfig(**json.loads(ck["model_config"])))
-    model.load_state_dict(deployed_state(ck))
-    return model.eval()
-
-
 def warm_start(model: OMG, source: str | Path, freeze: bool) -> None:
     """Copy the source run's core (and for FS its encoder) into model; freeze it for E3."""
-    src = model_from_checkpoint(Path(source) / CHECKPOINT)
+    src = load_model(source)
     if parse_name_of(src) != parse_name_of(model):
         raise TrainError(f"{source}: warm start from a different architecture")
     shared = model.core_modules() + ([model.enc] if model.cfg.technique == "fs" else [])
@@ -217,7 +194,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
     model = model_for(cfg, rig, mean, std)
     sources = source_digests(cfg)  # what this run starts from, before anything is loaded
     if cfg.ae_from:
-        ae = model_from_checkpoint(Path(cfg.ae_from) / CHECKPOINT)
+        ae = load_model(cfg.ae_from)
         model.enc.load_state_dict(ae.enc.state_dict())
         model.dec.load_state_dict(ae.dec.state_dict())
     if cfg.warm:
@@ -247,12 +224,10 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
         diff = config_differences(json.loads(ck["config"]), cfg)
         if diff:
             raise TrainError(f"{ck_path}: existing run has a different config ({diff}); use another --runs folder")
-        was = json.loads(ck.get("sources", "{}"))  # absent in checkpoints written before it was kept
-        changed = changed_sources(was, sources, cfg, ck_path)
+        changed = changed_sources(json.loads(ck["sources"]), sources)
         if changed:
             raise TrainError(f"{ck_path}: its {' and '.join(changed)} run was retrained since this run started; "
                              "move it away to retrain it, or use another --runs folder")
-        sources = was or sources
         model.load_state_dict(ck["model"])
         if ema:
             ema.module.load_state_dict(ck["ema"])
@@ -265,7 +240,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
         gen.set_state(ck["gen"])
         torch.set_rng_state(ck["torch_rng"])
         start_epoch, history = ck["epoch"], json.loads(ck["history"])
-    (run / "config.json").write_text(json.dumps({"train": cfg.to_dict(), "model": model.cfg.to_dict()}, indent=1))
+    (run / CONFIG).write_text(json.dumps({"train": cfg.to_dict(), "model": model.cfg.to_dict()}, indent=1))
 
     poses = train_x.reshape(-1, train_x.shape[-1])[:, model.sl["S"]] if cfg.experiment == "E0" else None
     n = len(train_x) if poses is None else len(poses)
@@ -319,17 +294,12 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
             bar.close()
             return run
     bar.close()
-    (run / "metrics.json").write_text(json.dumps({"run": cfg.run_name(), "commit": source_commit(),
+    (run / METRICS).write_text(json.dumps({"run": cfg.run_name(), "commit": source_commit(),
                                                   "sources": sources,
                                                   "final": history[-1] if history else {},
                                                   "parameters": sum(p.numel() for p in model.parameters()),
                                                   "trainable": sum(p.numel() for p in params)}, indent=1))
     return run
-
-
-def checkpoint_digest(run: str | Path) -> str:
-    """sha256 of a run folder's checkpoint file."""
-    return hashlib.sha256((Path(run) / CHECKPOINT).read_bytes()).hexdigest()
 
 
 def source_digests(cfg: TrainConfig) -> dict:
@@ -338,14 +308,10 @@ def source_digests(cfg: TrainConfig) -> dict:
     return {k: checkpoint_digest(getattr(cfg, k)) for k in ("ae_from", "warm_from") if getattr(cfg, k)}
 
 
-def changed_sources(was: dict, now: dict, cfg: TrainConfig, written: str | Path) -> list[str]:
+def changed_sources(was: dict, now: dict) -> list[str]:
     """The sources whose checkpoint differs now (`now`: source_digests(cfg)) from the digests
-    recorded in `was`. A run written before digests were kept (`was` empty) has only its file
-    `written` to go by: a source whose checkpoint is newer than it was retrained since."""
-    if was:
-        return [k for k, v in now.items() if k in was and was[k] != v]
-    t = Path(written).stat().st_mtime
-    return [k for k in now if (Path(getattr(cfg, k)) / CHECKPOINT).stat().st_mtime > t]
+    recorded in `was` when the run started."""
+    return [k for k, v in now.items() if was.get(k) != v]
 
 
 def source_commit() -> str:

@@ -5,8 +5,8 @@ Each shipped run becomes `<out>/<run>.pt`: weight matrices as int8 with one fp16
 the model and training configs as JSON; nothing pickled (loads with weights_only=True). int8
 is what fits the 24 shipped models in the 40 MB budget (fp16 alone would need about 48 MB);
 the LSTM's gate matrices stay fp16 because the LSTM is the most sensitive to rounding.
-`unpack_state` is the one dequantisation: loading here and the exported ONNX graphs (which
-keep the int8 tensors and dequantise in-graph) use it, so both compute with the same floats. An E3 run's
+`checkpoint.unpack_state` is the one dequantisation: loading (`checkpoint.load_run`) and the exported
+ONNX graphs (which keep the int8 tensors and dequantise in-graph) use it, so both compute with the same floats. An E3 run's
 frozen core is bit-identical to its source's, so it is stored once, in the source's file, and
 the E3 file names it in `core_from`. Export reads these files, so it works on a fresh clone
 without retraining.
@@ -19,10 +19,8 @@ from pathlib import Path
 
 import torch
 
-from onerig.models.omg import OMG, OMGConfig
-from onerig.train.loop import CHECKPOINT, deployed_state, load_checkpoint
+from onerig.train.checkpoint import CHECKPOINT, deployed_state, load_checkpoint, run_summary, shared_prefixes
 
-CORE_PREFIXES = ("cost_enc.", "cluster.", "mogen.")
 INT8_MIN_SIZE = 4096  # smaller tensors (biases, gate layers) stay fp16: int8 would save little
 
 
@@ -34,23 +32,6 @@ def pack_tensor(key: str, v: torch.Tensor):
         scale = (v.abs().amax(-1, keepdim=True) / 127).clamp_min(1e-12).half()
         return torch.round(v / scale.float()).clamp(-127, 127).to(torch.int8), scale
     return v.half(), None
-
-
-def unpack_tensor(v: torch.Tensor, scale: torch.Tensor | None) -> torch.Tensor:
-    """One packed tensor -> float32 (traced as Cast/Mul when exporting)."""
-    if scale is not None:
-        return v.float() * scale.float()
-    return v.float() if v.is_floating_point() else v
-
-
-def unpack_state(state: dict, scales: dict) -> dict:
-    """Packed state -> float32 state dict."""
-    return {k: unpack_tensor(v, scales.get(k)) for k, v in state.items()}
-
-
-def shared_prefixes(model_config: dict) -> tuple[str, ...]:
-    """State-dict prefixes an E3 run shares with its source (FS also shares its encoder)."""
-    return CORE_PREFIXES + (("enc.",) if model_config["technique"] == "fs" else ())
 
 
 def pack_run(run: Path, out: Path) -> Path:
@@ -67,36 +48,13 @@ def pack_run(run: Path, out: Path) -> Path:
         packed[k], sc = pack_tensor(k, v)
         if sc is not None:
             scales[k] = sc
-    metrics = run / "metrics.json"
-    commit = json.loads(metrics.read_text()).get("commit", "") if metrics.exists() else ""
+    commit = (run_summary(run) or {}).get("commit", "")
     dst = out / f"{run.name}.pt"
     tmp = dst.with_name(dst.name + ".tmp")
     torch.save({"model_config": json.dumps(model_cfg), "train_config": json.dumps(train_cfg),
                 "core_from": core_from, "commit": commit, "state": packed, "scales": scales}, tmp)
     os.replace(tmp, dst)
     return dst
-
-
-def read_packed(path: str | Path) -> tuple[dict, dict, dict]:
-    """-> (model config, packed state, row scales), with a shared core pulled from its source."""
-    path = Path(path)
-    p = torch.load(path, map_location="cpu", weights_only=True)
-    cfg = json.loads(p["model_config"])
-    state, scales = dict(p["state"]), dict(p["scales"])
-    if p["core_from"]:
-        src = torch.load(path.with_name(f"{p['core_from']}.pt"), map_location="cpu", weights_only=True)
-        shared = shared_prefixes(cfg)
-        state.update({k: v for k, v in src["state"].items() if k.startswith(shared)})
-        scales.update({k: v for k, v in src["scales"].items() if k.startswith(shared)})
-    return cfg, state, scales
-
-
-def load_packed(path: str | Path) -> OMG:
-    """A packed model as float32 OMG in eval mode."""
-    cfg, state, scales = read_packed(path)
-    model = OMG(OMGConfig(**cfg))
-    model.load_state_dict(unpack_state(state, scales))
-    return model.eval()
 
 
 def pack_cli(args) -> int:
