@@ -38,6 +38,14 @@ def axis_angle_to_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tenso
     return eye + s * k + (1 - c) * (k @ k)
 
 
+def rotvec_to_matrix(v: torch.Tensor) -> torch.Tensor:
+    """Rotation vector (axis * angle) [..., 3] -> [..., 3, 3]; the zero vector gives identity."""
+    ang = v.norm(dim=-1)
+    axis = v / ang.clamp_min(1e-12)[..., None]
+    axis = torch.where((ang > 1e-12)[..., None], axis, torch.tensor([1.0, 0, 0], dtype=v.dtype))
+    return axis_angle_to_matrix(axis, ang)
+
+
 def matrix_to_axis_angle(r: torch.Tensor) -> torch.Tensor:
     """[..., 3, 3] -> rotation vector [..., 3] (axis * angle), via quaternions for stability."""
     q = matrix_to_quat(r)

@@ -43,7 +43,7 @@ def test_ground_truth_scores_perfectly_against_itself(data):
     # a hand frozen at its first pose misses what it never approaches
     x = load_dataset_x(d / "R4.npz")
     still = np.repeat(x[:, :1], x.shape[1], 1)
-    ms = metrics(rig, still, x, None, 60.0, np.zeros(x.shape[-1]), np.ones(x.shape[-1]))
+    ms = metrics(rig, still, x, 60.0, np.zeros(x.shape[-1]), np.ones(x.shape[-1]), 0.1)
     assert ms["contact_accuracy"] < cl["contact_accuracy"] and ms["missed_while_approaching"] < 0.2
     assert all(v[0] == v[1] < 1 for v in cl["distance_left_after_frames"].values())  # the hands approach
     late = res["contact_accuracy_when_late"]  # on time scores the same; far too late cannot touch
@@ -96,7 +96,7 @@ def test_metrics_see_a_pose_error(data):
     bad = x.copy()
     j = rig.num_joints
     bad[:, 1:, 8:8 + 3 * j] += 0.05  # every joint 5 cm off along x, y and z
-    m = metrics(rig, bad, x, dd["target_pos"][:3], 60.0, dd["mean"], dd["std"])
+    m = metrics(rig, bad, x, 60.0, dd["mean"], dd["std"], 0.1)
     assert abs(m["position_error_m"] - 0.05 * 3 ** 0.5) < 1e-5 and m["reconstruction"] > 0
 
 
@@ -176,8 +176,8 @@ class Replay:
     exactly as good as the data, only slower."""
 
     def __init__(self, rig, x, k):
-        from onerig.models.omg import feature_slices
-        self.sl, self.rig, self.x, self.k, self.t = feature_slices(rig.num_joints), rig, x, k, 0
+        from onerig.data.features import groups
+        self.sl, self.rig, self.x, self.k, self.t = groups(rig.num_joints), rig, x, k, 0
 
     def eval(self):
         self.t = 0
@@ -201,7 +201,7 @@ def test_reactive_loop_waits_for_a_late_hand(data):
     on_time = reactive_metrics(rig, Replay(rig, torch.from_numpy(x), 0), x, cfg)
     late = reactive_metrics(rig, Replay(rig, torch.from_numpy(x), 8), x, cfg)
     gt = evaluate(None, d / "R4.npz", "train")
-    fixed_late = metrics(rig, delayed(x, 8), x, None, 60.0, dd["mean"], dd["std"])["contact_accuracy"]
+    fixed_late = metrics(rig, delayed(x, 8), x, 60.0, dd["mean"], dd["std"], cfg.contact_radius)["contact_accuracy"]
     # 8 frames late misses nearly everything on the clip's schedule, not on the reactive one
     assert fixed_late < 0.2 * gt["closed_loop"]["contact_accuracy_ground_truth"]
     assert late["contact_accuracy"] > 0.8 * on_time["contact_accuracy"] > 0.2

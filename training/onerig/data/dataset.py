@@ -23,7 +23,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import sys
 import time
 import zipfile
 from pathlib import Path
@@ -34,7 +33,8 @@ import torch
 from onerig.data.features import BLOCKS, compute_features, layout
 from onerig.data.reaching import ReachConfig, ReachingGenerator
 from onerig.kinematics import matrix_to_quat
-from onerig.rigs import KEY_ROLES, SELECTED_ROLES, Rig, RigError, load_rig
+from onerig.errors import OneRigError
+from onerig.rigs import KEY_ROLES, SELECTED_ROLES, Rig
 
 SCHEMA = "onerig.dataset"
 SCHEMA_VERSION = 1
@@ -42,10 +42,33 @@ SPLIT_SEED = 2021
 GENERATOR_VERSION = 6  # bump when the generator's output changes, so old files are regenerated
 EVENT_COLUMNS = ("clip", "hand", "rep", "spawn_frame", "contact_frame", "reachable", "point", "outcome")
 OUTCOMES = ("contacted", "missed", "cut_off", "not_spawned")  # outcome column codes 0..3
+CONTACTED, MISSED, CUT_OFF, NOT_SPAWNED = range(len(OUTCOMES))
+SPLITS = ("train", "val", "test")  # split column codes 0..2
+TRAIN, VAL, TEST = range(len(SPLITS))
 
 
-class DatasetError(ValueError):
-    pass
+class DatasetError(OneRigError):
+    """A file is not a readable dataset of this schema."""
+
+
+def dataset_path(data: str | Path, rig: str) -> Path:
+    """The dataset file of a rig (by name) in a data folder: <data>/<rig>.npz."""
+    return Path(data) / f"{rig}.npz"
+
+
+def split_indices(d: dict, split: str) -> np.ndarray:
+    """Clip indices of one split ("train", "val" or "test") of a loaded dataset."""
+    return np.nonzero(d["split"] == SPLITS.index(split))[0]
+
+
+def generator_config(d: dict) -> ReachConfig:
+    """The generator settings a loaded dataset was made with (contact radius, cylinder, ...)."""
+    return ReachConfig.from_json(d["schema"]["generator"])
+
+
+def event_column(events: np.ndarray, name: str) -> np.ndarray:
+    """One column of the events array [E, 8] by its name in EVENT_COLUMNS."""
+    return events[:, EVENT_COLUMNS.index(name)]
 
 
 def column_names(rig: Rig) -> list[str]:
@@ -66,9 +89,9 @@ def split_clips(n: int, seed: int = SPLIT_SEED):
     """Clip-level split: [N] int8 (0 train, 1 val, 2 test) and the 16% subset mask."""
     perm = np.random.default_rng(seed).permutation(n)
     n_train, n_val = int(round(0.8 * n)), int(round(0.1 * n))
-    split = np.full(n, 2, dtype=np.int8)
-    split[perm[:n_train]] = 0
-    split[perm[n_train:n_train + n_val]] = 1
+    split = np.full(n, TEST, dtype=np.int8)
+    split[perm[:n_train]] = TRAIN
+    split[perm[n_train:n_train + n_val]] = VAL
     subset = np.zeros(n, dtype=bool)
     subset[perm[:int(round(0.2 * n_train))]] = True
     return split, subset
@@ -76,7 +99,7 @@ def split_clips(n: int, seed: int = SPLIT_SEED):
 
 def train_stats(x: np.ndarray, split: np.ndarray):
     """Mean and std [F] over all frames of the train clips; near-constant columns get std 1."""
-    tr = x[split == 0].reshape(-1, x.shape[-1]).astype(np.float64)
+    tr = x[split == TRAIN].reshape(-1, x.shape[-1]).astype(np.float64)
     mean, std = tr.mean(0), tr.std(0)
     std = np.where(std < 1e-5, 1.0, std)
     return mean.astype(np.float32), std.astype(np.float32)
@@ -90,13 +113,13 @@ def config_hash(rig: Rig, cfg: ReachConfig) -> str:
 
 def event_outcomes(events: np.ndarray, frames: int, fps: float, cfg: ReachConfig) -> np.ndarray:
     """Outcome code per event: contacted, missed (gave up), cut off by the clip end, not spawned."""
-    spawn, contact = events[:, 3], events[:, 4]
-    out = np.full(len(events), 1)
-    out[contact >= 0] = 0
+    spawn, contact = event_column(events, "spawn_frame"), event_column(events, "contact_frame")
+    out = np.full(len(events), MISSED)
+    out[contact >= 0] = CONTACTED
     # an uncontacted target spawned too late to give up before the clip ended was cut off
     late = spawn + (cfg.reach_time_max + cfg.give_up_after) * fps >= frames
-    out[(contact < 0) & late] = 2
-    out[spawn < 0] = 3
+    out[(contact < 0) & late] = CUT_OFF
+    out[spawn < 0] = NOT_SPAWNED
     return out
 
 
@@ -119,7 +142,7 @@ def generate_rig(rig: Rig, cfg: ReachConfig, progress=None) -> dict:
     ev = clips.events
     events = np.concatenate([ev, event_outcomes(ev, cfg.frames, cfg.fps, cfg)[:, None]], 1).astype(np.int32)
     # a target the dynamic run touched is reachable whatever the static check said
-    events[events[:, 7] == 0, 5] = 1
+    events[event_column(events, "outcome") == CONTACTED, EVENT_COLUMNS.index("reachable")] = 1
     lay = layout(rig)
     schema = {
         "schema": SCHEMA, "version": SCHEMA_VERSION, "rig": rig.to_json(), "fps": cfg.fps,
@@ -182,72 +205,3 @@ def existing_hash(path: Path) -> str | None:
             return json.loads(str(z["schema"])).get("config_hash")
     except (OSError, ValueError, KeyError, EOFError):
         return None
-
-
-def _run_one(job):
-    """Worker: generate, save, report one rig. job = (rig name/path, cfg, out dir, report, queue)."""
-    name, cfg, out, report, force, queue = job
-    torch.set_num_threads(1)  # one core per rig process
-    rig = load_rig(name)
-    path = out / f"{rig.name}.npz"
-    shape = (cfg.clips, cfg.frames, layout(rig)["V"][1])
-    if not force and path.exists() and existing_hash(path) == config_hash(rig, cfg):
-        queue.put((rig.name, cfg.frames, "kept"))
-        return rig.name, "kept", 0.0, shape
-    t0 = time.time()
-    last = [0]
-
-    def progress(done, total):
-        queue.put((rig.name, done - last[0], None))
-        last[0] = done
-
-    arrays = generate_rig(rig, cfg, progress)
-    save_dataset(path, arrays)
-    if report:
-        from onerig.data.report import write_report
-        write_report(path, arrays)
-    return rig.name, "generated", time.time() - t0, shape
-
-
-def generate_cli(args) -> int:
-    import multiprocessing as mp
-
-    from tqdm import tqdm
-
-    from onerig.rigs import BUILTIN
-
-    names = list(BUILTIN) if args.all else args.rig
-    for n in names:
-        load_rig(n)  # fail fast, one line, before any work
-    if args.clips < 1:
-        raise RigError(f"--clips: must be at least 1 (got {args.clips})")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = ReachConfig(clips=args.clips, seed=args.seed)
-    workers = args.workers or min(len(names), os.cpu_count() or 1)
-    t0 = time.time()
-    ctx = mp.get_context("spawn")
-    with ctx.Manager() as mgr:
-        queue = mgr.Queue()
-        jobs = [(n, cfg, out, not args.no_report, args.force, queue) for n in names]
-        bar = tqdm(total=len(names) * cfg.frames, unit="frame-steps", desc="generating", file=sys.stderr)
-        with ctx.Pool(workers) as pool:
-            res = pool.map_async(_run_one, jobs)
-            while not res.ready() or not queue.empty():
-                try:
-                    rig, n, _ = queue.get(timeout=0.2)
-                    bar.update(n)
-                    bar.set_postfix_str(rig)
-                except Exception:
-                    pass
-            results = res.get()
-        bar.close()
-    total = time.time() - t0
-    frames = 0
-    for name, status, secs, (n, t, f) in results:
-        frames += n * t
-        print(f"{out / name}.npz: {status}, {n} clips x {t} frames x {f} features"
-              + (f" in {secs:.1f} s" if status == "generated" else ""))
-    print(f"total {total:.1f} s for {frames} frames: {frames / total:.0f} frames/s "
-          f"({frames / 60.0 / total:.0f}x real time at 60 fps)")
-    return 0

@@ -11,11 +11,14 @@ right foot):
   cost_pos     X^V  3K  target - joint position
   cost_rot     X^V  3K  angles between the target's and the joint's right, up and forward
                         axes, divided by pi
-Every block is joint-major (joint 0's xyz, then joint 1's ...). `layout(rig)` is the one place
-the slices are defined; the dataset schema and the manifest carry it on.
+Every block is joint-major (joint 0's xyz, then joint 1's ...). This module is the one place
+the layout is defined: `layout` (absolute columns of a frame), `groups` (the three groups and
+the costs as slices) and `input_layout` (the blocks inside each graph input, what the manifest
+carries to the runtime) all derive from BLOCKS.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -36,46 +39,109 @@ BLOCKS = (  # (name, group, width per joint, per "joint" or "key")
     ("cost_pos", "V", 3, "key"),
     ("cost_rot", "V", 3, "key"),
 )
+INPUTS = {"P": "phase", "S": "pose", "V": "control"}  # feature group -> the step graph's input
+COST_BLOCKS = ("cost_pos", "cost_rot")  # the part of X^V the model predicts and the loop recomputes
+TARGET_BLOCKS = ("target_pos", "target_rot")  # the part of X^V the page sets
 
 
-def layout(rig: Rig) -> dict[str, tuple[int, int]]:
-    """Feature block name -> (start, stop) columns; also "P", "S", "V" for the three groups."""
+def _width(names, joints: int = 0) -> int:
+    return sum(w * (joints if per == "joint" else K) for n, g, w, per in BLOCKS if n in names or g in names)
+
+
+N_PHASE, N_CONTROL = _width(("P",)), _width(("V",))  # 8, 60 (rig-independent: per key joint)
+N_COST, N_TARGETS = _width(COST_BLOCKS), _width(TARGET_BLOCKS)  # 24, 36
+
+
+def pose_width(joints: int) -> int:
+    """Width of X^S, the pose block (12J)."""
+    return _width(("S",), joints)
+
+
+@functools.lru_cache(maxsize=None)
+def _layout(joints: int) -> tuple:
     out, start = {}, 0
     groups: dict[str, list[int]] = {}
     for name, group, width, per in BLOCKS:
-        n = width * (rig.num_joints if per == "joint" else K)
+        n = width * (joints if per == "joint" else K)
         out[name] = (start, start + n)
         groups.setdefault(group, []).extend([start, start + n])
         start += n
     for g, v in groups.items():
         out[g] = (min(v), max(v))
-    return out
+    return tuple(out.items())
 
 
-def num_features(rig: Rig) -> int:
+def layout(rig: Rig | int) -> dict[str, tuple[int, int]]:
+    """Feature block name -> (start, stop) columns of a frame; also "P", "S", "V" for the
+    three groups. rig: a Rig or its joint count J."""
+    return dict(_layout(rig if isinstance(rig, int) else rig.num_joints))
+
+
+def num_features(rig: Rig | int) -> int:
     return layout(rig)["V"][1]
 
 
+def groups(joints: int) -> dict[str, slice]:
+    """Slices of a frame: the groups "P", "S", "V" and "cost" (the costs inside X^V)."""
+    lay = layout(joints)
+    out = {g: slice(*lay[g]) for g in INPUTS}
+    out["cost"] = slice(lay[COST_BLOCKS[0]][0], lay[COST_BLOCKS[-1]][1])
+    return out
+
+
+def input_layout(joints: int) -> dict[str, dict[str, list[int]]]:
+    """The blocks inside each step-graph input, offsets relative to the input:
+    {"phase": {"phase": [0, 8]}, "pose": {"pos": [0, 3J], ...}, "control": {...}}."""
+    lay = layout(joints)
+    out: dict[str, dict[str, list[int]]] = {name: {} for name in INPUTS.values()}
+    for block, group, _, _ in BLOCKS:
+        g0 = lay[group][0]
+        out[INPUTS[group]][block] = [lay[block][0] - g0, lay[block][1] - g0]
+    return out
+
+
+def joint_positions(pose, joints: int):
+    """Joint positions [..., J, 3] of pose blocks X^S [..., 12J] (numpy or torch)."""
+    a, b = input_layout(joints)["pose"]["pos"]
+    return pose[..., a:b].reshape(tuple(pose.shape[:-1]) + (joints, 3))
+
+
+def joint_rotations(pose, joints: int):
+    """Joint rotations as 6D (forward, up) [..., J, 6] of pose blocks X^S [..., 12J]."""
+    a, b = input_layout(joints)["pose"]["rot"]
+    return pose[..., a:b].reshape(tuple(pose.shape[:-1]) + (joints, 6))
+
+
 def rotation_cost(target_rot: torch.Tensor, joint_rot: torch.Tensor) -> torch.Tensor:
-    """Angles between matching axes (right, up, forward) / pi. [..., 3, 3] x2 -> [..., 3]."""
+    """Angles between matching axes (right, up, forward) / pi. [..., 3, 3] x2 -> [..., 3].
+
+    The value is arccos of the dot product clamped to [-1, 1] (0 at perfect alignment), in the
+    data and in every rollout alike. When a gradient is taken, it flows through arccos clamped
+    to +-(1 - 1e-6), where its derivative is finite (a straight-through guard: the value stays
+    the exact one)."""
     dot = (target_rot * joint_rot).sum(-2)  # column-wise dot products
-    return torch.arccos(dot.clamp(-1.0, 1.0)) / math.pi
+    exact = torch.arccos(dot.clamp(-1.0, 1.0))
+    if torch.is_grad_enabled() and dot.requires_grad:
+        safe = torch.arccos(dot.clamp(-1 + 1e-6, 1 - 1e-6))
+        exact = safe + (exact - safe).detach()
+    return exact / math.pi
 
 
 def costs_from_pose(pose: torch.Tensor, control: torch.Tensor, joints: int, key: list[int]) -> torch.Tensor:
     """Cost features recomputed from a (decoded) pose and the targets, differentiably.
 
-    pose [..., 12J] (the X^S block: pos 3J | rot 6J | vel 3J), control [..., 15K] (the X^V block)
-    -> [..., 6K] = cost_pos (3K) | cost_rot (3K). Used by the closed-loop rollout (a moved
-    target takes effect through it) and by autoregressive training.
+    pose [..., 12J] (the X^S block), control [..., 15K] (the X^V block) -> [..., 6K] =
+    cost_pos (3K) | cost_rot (3K). Used by the closed-loop rollout (a moved target takes effect
+    through it) and by autoregressive training.
     """
+    c = input_layout(joints)["control"]
     key_t = torch.as_tensor(key)
-    pos = pose[..., :3 * joints].unflatten(-1, (joints, 3))[..., key_t, :]
-    rot = sixd_to_matrix(pose[..., 3 * joints:9 * joints].unflatten(-1, (joints, 6))[..., key_t, :])
-    tp = control[..., :3 * K].unflatten(-1, (K, 3))
-    tr = sixd_to_matrix(control[..., 3 * K:9 * K].unflatten(-1, (K, 6)))
-    dot = (tr * rot).sum(-2).clamp(-1 + 1e-6, 1 - 1e-6)  # finite arccos gradient
-    return torch.cat([(tp - pos).flatten(-2), (torch.arccos(dot) / math.pi).flatten(-2)], -1)
+    pos = joint_positions(pose, joints)[..., key_t, :]
+    rot = sixd_to_matrix(joint_rotations(pose, joints)[..., key_t, :])
+    tp = control[..., slice(*c["target_pos"])].unflatten(-1, (K, 3))
+    tr = sixd_to_matrix(control[..., slice(*c["target_rot"])].unflatten(-1, (K, 6)))
+    costs = {"cost_pos": (tp - pos).flatten(-2), "cost_rot": rotation_cost(tr, rot).flatten(-2)}
+    return torch.cat([costs[b] for b in COST_BLOCKS], -1)
 
 
 def key_targets(rig: Rig, hand_pos: torch.Tensor, hand_rot: torch.Tensor):

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from onerig.data.dataset import CONTACTED, TEST, dataset_path, event_column, load_dataset
 from onerig.rigs import BUILTIN, Rig, load_rig
 
 LEFT, RIGHT, BONE = "#e4572e", "#2e86ab", "#3b3b3b"
@@ -62,7 +63,6 @@ def clip_figure(data_file: Path, path: Path, clip: int | None = None, frames: in
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from onerig.data.dataset import load_dataset
     from onerig.rigs import parse_rig
 
     d = load_dataset(data_file)
@@ -72,15 +72,17 @@ def clip_figure(data_file: Path, path: Path, clip: int | None = None, frames: in
     ta, tb = s["features"]["target_pos"]
     ev_all = d["events"]
     if clip is None:  # a test clip with one far, low reach in front: it shows leaning and bowing
-        first = ev_all[(ev_all[:, 2] == 0) & (ev_all[:, 1] == 0) & (ev_all[:, 7] == 0)]
-        good = [int(e[0]) for e in first if d["split"][e[0]] == 2 and d["clip_reps"][e[0]] == 1
-                and abs(float(d["clip_radius"][e[0]]) - 0.7) < 1e-6 and e[6] // 8 <= 1 and e[6] % 8 in (0, 1, 7)]
+        col = {c: event_column(ev_all, c) for c in ("clip", "hand", "rep", "outcome", "point")}
+        first = (col["rep"] == 0) & (col["hand"] == 0) & (col["outcome"] == CONTACTED)
+        good = [int(c) for c, p in zip(col["clip"][first], col["point"][first])
+                if d["split"][c] == TEST and d["clip_reps"][c] == 1
+                and abs(float(d["clip_radius"][c]) - 0.7) < 1e-6 and p // 8 <= 1 and p % 8 in (0, 1, 7)]
         clip = good[0] if good else 0
     x = d["X"][clip]
     pos = x[:, a:b].reshape(len(x), -1, 3)
     tgt = x[:, ta:tb].reshape(len(x), -1, 3)[:, :2]
-    ev = ev_all[ev_all[:, 0] == clip]
-    end = int(min(len(x) - 1, max(ev[:, 4].max() + 40, 60))) if len(ev) else len(x) - 1
+    ev = ev_all[event_column(ev_all, "clip") == clip]
+    end = int(min(len(x) - 1, max(event_column(ev, "contact_frame").max() + 40, 60))) if len(ev) else len(x) - 1
     picks = np.linspace(0, end, frames).astype(int)
     fig, axes = plt.subplots(1, frames, figsize=(1.6 * frames, 3.4))
     for ax, t in zip(axes, picks):
@@ -101,7 +103,7 @@ def figures_cli(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rigs_figure(out / "rigs-rest.png")
-    data_file = Path(args.data) / f"{args.rig}.npz"
+    data_file = dataset_path(args.data, args.rig)
     clip_figure(data_file, out / f"reach-strip-{args.rig}.png", args.clip)
     print(f"wrote {out / 'rigs-rest.png'} and {out / f'reach-strip-{args.rig}.png'}")
     return 0

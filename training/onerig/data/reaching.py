@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from onerig.data.ik import IKConfig, ReachIK
-from onerig.kinematics import axis_angle_to_matrix, matrix_to_axis_angle, rotation_between
+from onerig.kinematics import matrix_to_axis_angle, rotation_between, rotvec_to_matrix
 from onerig.rigs import Rig
 
 REFERENCE_HIPS_HEIGHT = 1.0  # m
@@ -130,6 +130,44 @@ def min_jerk(tau: torch.Tensor) -> torch.Tensor:
 def reach_seconds(cfg: ReachConfig, dist: torch.Tensor, scale: float) -> torch.Tensor:
     """Duration of a hand path to a goal `dist` away (Fitts-like, capped)."""
     return (cfg.reach_time[0] + cfg.reach_time[1] * dist / scale).clamp(max=cfg.reach_time_max)
+
+
+class HandPaths:
+    """Each hand's current path, n clips x 2 hands: a min-jerk curve from a start position and
+    velocity to a goal, over a start frame and a duration (frames), and a rotation slerped from
+    a start to a goal rotation with the same weight."""
+
+    def __init__(self, home_pos: torch.Tensor, home_rot: torch.Tensor):
+        n = home_pos.shape[0]
+        self.p0, self.v0, self.p1 = home_pos.clone(), torch.zeros(n, 2, 3, dtype=torch.float64), home_pos.clone()
+        self.f0, self.dur = torch.zeros((n, 2)), torch.ones((n, 2))
+        self.r0, self.r1 = home_rot.clone(), home_rot.clone()
+
+    def start(self, mask: torch.Tensor, frame: int, pos, vel, rot, goal_pos, goal_rot, frames: torch.Tensor) -> None:
+        """New paths for the hands in mask [n, 2]: from (pos, vel, rot) to (goal_pos, goal_rot)
+        over `frames`, starting at `frame`."""
+        m3 = mask[..., None]
+        self.p0 = torch.where(m3, pos, self.p0)
+        self.v0 = torch.where(m3, vel, self.v0)
+        self.p1 = torch.where(m3, goal_pos, self.p1)
+        self.f0 = torch.where(mask, torch.full_like(self.f0, frame), self.f0)
+        self.dur = torch.where(mask, frames, self.dur)
+        self.r0 = torch.where(m3[..., None], rot, self.r0)
+        self.r1 = torch.where(m3[..., None], goal_rot, self.r1)
+
+    def at(self, t: int, fps: float):
+        """-> (hand positions [n, 2, 3], rotations [n, 2, 3, 3], min-jerk weights [n, 2]) at frame t."""
+        tau = ((t - self.f0) / self.dur).clamp(0, 1)
+        s = min_jerk(tau)
+        hp = self.p0 + (self.p1 - self.p0) * s[..., None]
+        # velocity carried into the path: + v0 * T * (tau - 6 tau^3 + 8 tau^4 - 3 tau^5)
+        hp = hp + self.v0 * (self.dur / fps)[..., None] * (tau - 6 * tau ** 3 + 8 * tau ** 4 - 3 * tau ** 5)[..., None]
+        rel = matrix_to_axis_angle(self.r0.transpose(-1, -2) @ self.r1)
+        return hp, self.r0 @ rotvec_to_matrix(rel * s[..., None]), s
+
+    def ended(self, t: int) -> torch.Tensor:
+        """[n, 2]: the path's time is over at frame t."""
+        return t > self.f0 + self.dur
 
 
 class TargetSchedule:
@@ -251,8 +289,8 @@ class ReachingGenerator:
                 point[c, r] = il, ir
                 if s.random_rotation:
                     for h in range(2):
-                        rot[c, r, h] = axis_angle_to_matrix(
-                            *_axis_angle(random_rotation(rng, cfg.random_rotation_deg))).numpy()
+                        rot[c, r, h] = rotvec_to_matrix(
+                            torch.tensor(random_rotation(rng, cfg.random_rotation_deg))).numpy()
         # Orientation: the hand as if the arm pointed straight at the target with a neutral
         # wrist (the minimal rotation of the rest arm direction onto shoulder -> target), then,
         # for random-rotation clips, a random rotation of up to random_rotation_deg on top.
@@ -281,6 +319,20 @@ class ReachingGenerator:
         d = (wp[:, self.ik.hands] - p).norm(dim=-1)
         return (d < self.cfg.contact_radius).numpy(), q
 
+    def _posture(self, state: torch.Tensor, s: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
+        """The posture prior's preferred pose [n, D]: it follows each hand's key pose (key
+        [n, 2, D], the static solution of its repetition) with the hand path's own min-jerk
+        weight s [n, 2]: toward the key while reaching, back while returning, so the body bows
+        and twists with the reach as keyframed animation would. Arm DOFs follow their hand;
+        shared DOFs (spine, hip hinge, neck) follow the hands weighted by their progress."""
+        w = torch.where((state == REACH) | (state == HOLD), s, torch.where(state == RETURN, 1 - s, 0.0))
+        dk = (key - self.ik.q_pref) * w[..., None]  # [n, 2, D]
+        shared = (dk * w[..., None]).sum(1) / w.sum(1, keepdim=True).clamp_min(1e-9)
+        pref = self.ik.q_pref + shared
+        for h, mask in enumerate(self.ik.arm_dofs):
+            pref[:, mask] = self.ik.q_pref[mask] + dk[:, h, mask]
+        return pref
+
     def generate(self, progress=None) -> Clips:
         cfg, kin = self.cfg, self.kin
         specs = clip_specs(cfg)
@@ -308,10 +360,7 @@ class ReachingGenerator:
         q_last = q.clone()
         guide = torch.zeros((n, 1), dtype=torch.float64)
         key = self.ik.q_pref.expand(n, 2, -1).clone()  # per hand: the key pose it moves toward
-        # path: start pos/vel, end, start frame, duration (frames); rotation start/end
-        p0, v0, p1 = home_pos.clone(), torch.zeros(n, 2, 3, dtype=torch.float64), home_pos.clone()
-        f0, dur = torch.zeros((n, 2)), torch.ones((n, 2))
-        r0, r1 = home_rot.clone(), home_rot.clone()
+        paths = HandPaths(home_pos, home_rot)
 
         out_q = np.zeros((n, t_len, kin.rig.num_dof), dtype=np.float64)
         out_tp = np.zeros((n, t_len, 2, 3))
@@ -323,54 +372,27 @@ class ReachingGenerator:
         # rotation), so the IK objective stays continuous and the pose never jumps
         des_pos, des_prev, des_rot = home_pos.clone(), home_pos.clone(), home_rot.clone()
 
-        def start_path(mask, frame):
-            nonlocal p0, v0, p1, f0, dur, r0, r1
-            m3 = mask[..., None]
-            goal_pos, goal_rot = sched.current[..., :3], sched.current[..., 3:].unflatten(-1, (3, 3))
-            vel = (des_pos - des_prev) * fps
-            secs = reach_seconds(cfg, (goal_pos - hand_now).norm(dim=-1), self.scale)
-            p0 = torch.where(m3, des_pos, p0)
-            v0 = torch.where(m3, vel, v0)
-            p1 = torch.where(m3, goal_pos, p1)
-            f0 = torch.where(mask, torch.full_like(f0, frame), f0)
-            dur = torch.where(mask, secs * fps, dur)
-            r0 = torch.where(m3[..., None], des_rot, r0)
-            r1 = torch.where(m3[..., None], goal_rot, r1)
-
         for t in range(t_len):
             # ---- events decided on the state at the start of this frame ----------------
             spawn, despawn, r_i = sched.begin_frame(t, hand_now)
             if spawn.any():
                 key = torch.where(spawn[..., None], q_star[b_idx, r_i], key)
             if (spawn | despawn).any():  # new paths toward the new targets (spawned or home)
-                start_path(spawn | despawn, t)
+                goal_pos, goal_rot = sched.current[..., :3], sched.current[..., 3:].unflatten(-1, (3, 3))
+                secs = reach_seconds(cfg, (goal_pos - hand_now).norm(dim=-1), self.scale)
+                paths.start(spawn | despawn, t, des_pos, (des_pos - des_prev) * fps, des_rot, goal_pos, goal_rot,
+                            secs * fps)
             state = sched.state
 
             # ---- desired hand pose on the paths, then IK ---------------------------------
-            tau = ((t - f0) / dur).clamp(0, 1)
-            s = min_jerk(tau)
-            hp = p0 + (p1 - p0) * s[..., None]
-            # velocity carried into the path: + v0 * T * (tau - 6 tau^3 + 8 tau^4 - 3 tau^5)
-            hp = hp + v0 * (dur / fps)[..., None] * (tau - 6 * tau ** 3 + 8 * tau ** 4 - 3 * tau ** 5)[..., None]
-            rel = matrix_to_axis_angle(r0.transpose(-1, -2) @ r1)
-            hr = r0 @ _rotvec_matrix(rel * s[..., None])
+            hp, hr, s = paths.at(t, fps)
             des_prev, des_pos, des_rot = des_pos, hp, hr
             active = (state == REACH) | (state == HOLD)
             look = torch.where(active[..., None], sched.current[..., :3], self.idle_look).mean(1)
-            # Posture: the prior's preferred pose follows each hand's key pose (the static
-            # solution of its repetition) with the hand path's own min-jerk weight: toward the
-            # key while reaching, back while returning, so the body bows and twists with the
-            # reach as keyframed animation would. Arm DOFs follow their hand; shared DOFs
-            # (spine, hip hinge, neck) follow the hands weighted by their progress.
-            w = torch.where((state == REACH) | (state == HOLD), s, torch.where(state == RETURN, 1 - s, 0.0))
-            dk = (key - self.ik.q_pref) * w[..., None]  # [n, 2, D]
-            shared = (dk * w[..., None]).sum(1) / w.sum(1, keepdim=True).clamp_min(1e-9)
-            pref = self.ik.q_pref + shared
-            for h, mask in enumerate(self.ik.arm_dofs):
-                pref[:, mask] = self.ik.q_pref[mask] + dk[:, h, mask]
+            pref = self._posture(state, s, key)
             # a hand still short of its target after its path ended relaxes the prior (within
             # relax_time, rate-limited both ways so the posture never snaps)
-            late = ((t > f0 + dur) & (state == REACH)).any(1, keepdim=True)
+            late = (paths.ended(t) & (state == REACH)).any(1, keepdim=True)
             rate = 1.0 / (cfg.relax_time * fps)
             guide = torch.where(late, guide + rate, guide - rate).clamp(0.0, 1.0)
             prior = 1 - (1 - cfg.prior_relaxed) * guide
@@ -393,15 +415,3 @@ class ReachingGenerator:
                           dtype=np.int64).reshape(-1, 7)
         return Clips(out_q, out_tp, out_tr, out_c, events, specs)
 
-
-def _axis_angle(v: np.ndarray):
-    t = torch.tensor(v)
-    ang = t.norm()
-    return (t / ang if ang > 0 else torch.tensor([1.0, 0, 0], dtype=torch.float64)), ang
-
-
-def _rotvec_matrix(v: torch.Tensor) -> torch.Tensor:
-    ang = v.norm(dim=-1)
-    axis = v / ang.clamp_min(1e-12)[..., None]
-    axis = torch.where((ang > 1e-12)[..., None], axis, torch.tensor([1.0, 0, 0], dtype=v.dtype))
-    return axis_angle_to_matrix(axis, ang)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from onerig.data.dataset import OUTCOMES, load_dataset
+from onerig.data.dataset import CONTACTED, MISSED, NOT_SPAWNED, OUTCOMES, event_column, load_dataset
 from onerig.rigs import parse_rig
 
 FOOT_SKATE_H = 0.03  # m, height scale of the foot-skating weight (2 - 2^(h/H))
@@ -31,18 +31,18 @@ def quality_metrics(data: dict) -> dict:
 
     # targets: success over reachable targets whose attempt was resolved inside the clip
     ev = data["events"]
-    outcome = ev[:, 7]
-    reachable = ev[:, 5] == 1
-    resolved = (outcome == 0) | (outcome == 1)
+    outcome = event_column(ev, "outcome")
+    reachable = event_column(ev, "reachable") == 1
+    resolved = (outcome == CONTACTED) | (outcome == MISSED)
     denom = int((reachable & resolved).sum())
-    contacted = int((outcome == 0).sum())
+    contacted = int((outcome == CONTACTED).sum())
     targets = {k: int((outcome == i).sum()) for i, k in enumerate(OUTCOMES)}
     targets.update({
-        "spawned": int((outcome != 3).sum()),
+        "spawned": int((outcome != NOT_SPAWNED).sum()),
         "reachable_resolved": denom,
         "unreachable": int((~reachable & resolved).sum()),
         "contact_rate_of_reachable": contacted / denom if denom else None,
-        "contact_rate_of_spawned": contacted / max(1, int((outcome != 3).sum())),
+        "contact_rate_of_spawned": contacted / max(1, int((outcome != NOT_SPAWNED).sum())),
     })
 
     # joint limits on the raw DOF values
@@ -135,12 +135,14 @@ def _plots(data: dict, folder: Path) -> None:
     ev = data["events"]
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
     for ax, radius in zip(axes, (0.7, 0.35)):
-        sel = (data["clip_radius"][ev[:, 0]].round(2) == radius) & np.isin(ev[:, 7], (0, 1))
+        outcome = event_column(ev, "outcome")
+        sel = ((data["clip_radius"][event_column(ev, "clip")].round(2) == radius)
+               & np.isin(outcome, (CONTACTED, MISSED)))
         grid = np.full((5, 8), np.nan)
         for p in range(40):
-            e = ev[sel & (ev[:, 6] == p)]
-            if len(e):
-                grid[p // 8, p % 8] = (e[:, 7] == 0).mean()
+            e = sel & (event_column(ev, "point") == p)
+            if e.any():
+                grid[p // 8, p % 8] = (outcome[e] == CONTACTED).mean()
         im = ax.imshow(grid, origin="lower", vmin=0, vmax=1, cmap="viridis")
         ax.set_title(f"contact rate, radius {radius}", fontsize=9)
         ax.set_xlabel("spawn angle (0 = front, 2 = left, 4 = back)")

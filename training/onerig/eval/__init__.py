@@ -1,7 +1,8 @@
 """Closed-loop evaluation of OMG checkpoints and of the ground-truth data (thesis 4.4.1).
 
-`python -m onerig eval RUN_OR_CHECKPOINT [--data data] [--clips test] [--out metrics.json]`
-`python -m onerig eval --ground-truth R1` evaluates the data itself with the same metric code
+`python -m onerig eval RUN_OR_CHECKPOINT [--data data] [--split test] [--out metrics.json]` takes a
+run folder, a run's checkpoint or a packed checkpoint (training/checkpoints/*.pt, what the page
+runs); `python -m onerig eval --ground-truth R1` evaluates the data itself with the same metric code
 (its contact accuracy is the ceiling a model can reach).
 
 Closed loop: only a clip's first frame and its targets are given; each later input is the
@@ -20,15 +21,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from onerig.data.dataset import load_dataset
-from onerig.data.features import K, layout
+from onerig.data.dataset import dataset_path, generator_config, load_dataset, split_indices
+from onerig.data.features import (K, N_COST, N_TARGETS, groups, input_layout, joint_positions, joint_rotations,
+                                  layout)
 from onerig.data.reaching import ReachConfig, TargetSchedule, rig_scale
 from onerig.data.report import FOOT_SKATE_H
 from onerig.kinematics import sixd_to_matrix
-from onerig.models.omg import N_COST, OMG, feature_slices
+from onerig.models.omg import OMG
 from onerig.rigs import Rig, parse_rig
 
-CONTACT_M = 0.1
 EVAL_VERSION = 2  # bumped when a metric is added or changes: cached evaluations are redone
 LEFT_AFTER = (10, 20, 30)  # frames after a spawn at which the distance still to go is reported
 
@@ -100,13 +101,13 @@ def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule) 
     cols = hand_target_columns(rig) - sl["V"].start  # within X^V
     phase, pose, targets = x[:, 0, sl["P"]], x[:, 0, sl["S"]], x[:, 0, sl["V"]].clone()
     out_x, state = x.clone(), None
-    hand = pose[:, :3 * j].view(-1, j, 3)[:, hands]
+    hand = joint_positions(pose, j)[:, hands]
     for t in range(x.shape[1]):
         if t:
             out = model.step(phase, pose, control, state)
             state, phase, pose = out["state"], out["phase"], out["pose"]
         sched.begin_frame(t, hand)  # events on the hands of the frame before
-        hand = pose[:, :3 * j].view(-1, j, 3)[:, hands]
+        hand = joint_positions(pose, j)[:, hands]
         sched.end_frame(t, hand)
         for h in range(2):
             targets[:, cols[h]] = sched.current[:, h]
@@ -121,9 +122,8 @@ def reactive_metrics(rig: Rig, model: OMG, x: np.ndarray, cfg: ReachConfig) -> d
     sched, order = clip_schedule(rig, torch.from_numpy(x), cfg)
     reactive_loop(model, rig, torch.from_numpy(x), sched)
     j = rig.num_joints
-    sl = feature_slices(j)
     hands = [rig.role("left_hand"), rig.role("right_hand")]
-    t_pos = x[..., sl["S"]][..., :3 * j].reshape(x.shape[:2] + (j, 3))
+    t_pos = joint_positions(x[..., groups(j)["S"]], j)
     tp = layout(rig)["target_pos"][0]
     hit, frames, per_clip = [], [], np.zeros((x.shape[0], 2))
     for c, h, r, a, b in order:
@@ -131,9 +131,9 @@ def reactive_metrics(rig: Rig, model: OMG, x: np.ndarray, cfg: ReachConfig) -> d
         hit.append(ok)
         per_clip[c] += (float(ok), 1.0)
         d_true = np.linalg.norm(t_pos[c, a:b, hands[h]] - x[c, a:b, tp + 3 * h:tp + 3 * h + 3], axis=-1)
-        if ok and (d_true < CONTACT_M).any():
+        if ok and (d_true < cfg.contact_radius).any():
             frames.append((int(sched.contact_frame[c, h, r] - sched.spawn_frame[c, h, r]),
-                           int(np.argmax(d_true < CONTACT_M))))
+                           int(np.argmax(d_true < cfg.contact_radius))))
     return {
         "contact_accuracy": float(np.mean(hit)) if hit else None,
         "targets": len(hit),
@@ -192,62 +192,33 @@ def target_events(target_pos: np.ndarray, home: np.ndarray):
     return ev
 
 
-def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.ndarray, fps: float,
-            mean: np.ndarray, std: np.ndarray) -> dict:
-    """Thesis metrics of predicted clips against the ground truth, both [N, T, F] raw."""
-    j = rig.num_joints
-    sl = feature_slices(j)
-    p_pos = pred[..., sl["S"]][..., :3 * j].reshape(pred.shape[:2] + (j, 3))
-    t_pos = truth[..., sl["S"]][..., :3 * j].reshape(truth.shape[:2] + (j, 3))
-    p_rot = sixd_to_matrix(torch.from_numpy(pred[..., sl["S"]][..., 3 * j:9 * j].reshape(pred.shape[:2] + (j, 6))))
-    t_rot = sixd_to_matrix(torch.from_numpy(truth[..., sl["S"]][..., 3 * j:9 * j].reshape(truth.shape[:2] + (j, 6))))
-    rel = (p_rot.transpose(-1, -2) @ t_rot).diagonal(dim1=-2, dim2=-1).sum(-1)
-    rot_err = torch.arccos(((rel - 1) / 2).clamp(-1, 1)).numpy()  # [N, T, J] rad
-    pos_err = np.linalg.norm(p_pos - t_pos, axis=-1)
-    cols = np.r_[sl["P"], sl["S"], sl["cost"]]
-    recon_clip = (((pred[:, 1:, cols] - truth[:, 1:, cols]) / std[cols]) ** 2).mean((1, 2))
-    recon = float(recon_clip.mean())
-
+def reach_metrics(rig: Rig, p_pos: np.ndarray, t_pos: np.ndarray, truth: np.ndarray, contact_radius: float) -> dict:
+    """Contact with the clips' own target schedule: p_pos, t_pos [N, T, J, 3] the predicted and
+    true joint positions, truth [N, T, F] the clips (their targets)."""
     hands = [rig.role("left_hand"), rig.role("right_hand")]
-    home = truth[0, 0, sl["V"]][:3 * K].reshape(K, 3)[:2]  # hand targets at frame 0 are home
-    tp = truth[..., sl["V"]][..., :3 * K].reshape(truth.shape[:2] + (K, 3))[..., :2, :]
-    ev = target_events(tp, home)
+    tp = truth[..., slice(*layout(rig)["target_pos"])].reshape(truth.shape[:2] + (K, 3))[..., :2, :]  # hand targets
+    ev = target_events(tp, tp[0, 0])  # hand targets at frame 0 are home
     hit_p, hit_t, closest, approaching = [], [], [], []
     left = {k: [] for k in LEFT_AFTER}  # (model, data) distance left k frames after a spawn / at the spawn
     for c, h, a, b in ev:
         dist = np.linalg.norm(p_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1)
         d_true = np.linalg.norm(t_pos[c, a:b, hands[h]] - tp[c, a:b, h], axis=-1)
-        hit_p.append((dist < CONTACT_M).any())
-        hit_t.append((d_true < CONTACT_M).any())
+        hit_p.append((dist < contact_radius).any())
+        hit_t.append((d_true < contact_radius).any())
         closest.append(dist.min())
         approaching.append(bool(dist.argmin() >= len(dist) - 3))  # closest in the last 3 frames up
         for k in LEFT_AFTER:
             if k < b - a:
                 left[k].append((dist[k] / d_true[0], d_true[k] / d_true[0]))
-    hits = np.full((pred.shape[0], 2), 0.0)
+    hits = np.full((truth.shape[0], 2), 0.0)
     for (c, _, _, _), hp in zip(ev, hit_p):
         hits[c] += (float(hp), 1.0)
-    cost = pred[..., sl["cost"]]
-    feet = [rig.role("left_foot"), rig.role("right_foot")]
-    fp = p_pos[:, :, feet]
-    step = np.linalg.norm(np.diff(fp[..., [0, 2]], axis=1), axis=-1)
-    h_ = fp[:, 1:, :, 1] - t_pos[:, :1, feet, 1]
-    skate = float((step * np.clip(2 - 2 ** (h_ / FOOT_SKATE_H), 0, None)).mean())
-    jerk = float(np.linalg.norm(np.diff(p_pos[:, :, hands], n=3, axis=1) * fps ** 3, axis=-1).mean())
-    par = rig.parents
-    child = np.nonzero(par >= 0)[0]
-    bl = np.linalg.norm(p_pos[:, :, child] - p_pos[:, :, par[child]], axis=-1)
     return {
-        "clips": int(pred.shape[0]), "frames": int(pred.shape[0] * pred.shape[1]),
-        "reconstruction": recon,
-        "position_error_m": float(pos_err[:, 1:].mean()),
-        "rotation_error_rad": float(rot_err[:, 1:].mean()),
-        "rotation_error_variance": float(rot_err[:, 1:].var()),
         "contact_accuracy": float(np.mean(hit_p)) if ev else None,
         "contact_accuracy_ground_truth": float(np.mean(hit_t)) if ev else None,
         "targets": len(ev),
         # the hand's closest approach to each spawned target while it is up (median, m): unlike
-        # contact accuracy, not a cliff at the 0.1 m threshold and the despawn time
+        # contact accuracy, not a cliff at the contact radius and the despawn time
         "closest_approach_m": float(np.median(closest)) if ev else None,
         # median fraction of the distance at a spawn that is left k frames later: [model, data]
         "distance_left_after_frames": {str(k): np.median(np.array(v), 0).tolist() for k, v in left.items() if v},
@@ -255,14 +226,56 @@ def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, target_pos_world: np.
         # (too slow rather than elsewhere)
         "missed_while_approaching": (float(np.mean([a for a, hp in zip(approaching, hit_p) if not hp]))
                                      if ev and not all(hit_p) else None),
-        "cost_sum": float(np.abs(cost[..., :3 * K]).sum(-1).mean() + cost[..., 3 * K:].sum(-1).mean()),
-        "foot_skating": skate,
-        "hand_jerk_m_s3": jerk,
+        "per_clip_contact_accuracy": [float(a / n) if n else None for a, n in hits],
+    }
+
+
+def motion_metrics(rig: Rig, p_pos: np.ndarray, t_pos: np.ndarray, fps: float) -> dict:
+    """Naturalness of predicted joint positions p_pos [N, T, J, 3] (t_pos: the truth's, for the
+    ground height): foot skating, hand jerk, bone-length error."""
+    hands = [rig.role("left_hand"), rig.role("right_hand")]
+    feet = [rig.role("left_foot"), rig.role("right_foot")]
+    fp = p_pos[:, :, feet]
+    step = np.linalg.norm(np.diff(fp[..., [0, 2]], axis=1), axis=-1)
+    h_ = fp[:, 1:, :, 1] - t_pos[:, :1, feet, 1]
+    par = rig.parents
+    child = np.nonzero(par >= 0)[0]
+    bl = np.linalg.norm(p_pos[:, :, child] - p_pos[:, :, par[child]], axis=-1)
+    return {
+        "foot_skating": float((step * np.clip(2 - 2 ** (h_ / FOOT_SKATE_H), 0, None)).mean()),
+        "hand_jerk_m_s3": float(np.linalg.norm(np.diff(p_pos[:, :, hands], n=3, axis=1) * fps ** 3, axis=-1).mean()),
         "bone_length_error_m": float(np.abs(bl - rig.bone_lengths).mean()),
+    }
+
+
+def metrics(rig: Rig, pred: np.ndarray, truth: np.ndarray, fps: float, mean: np.ndarray, std: np.ndarray,
+            contact_radius: float) -> dict:
+    """Thesis metrics of predicted clips against the ground truth, both [N, T, F] raw."""
+    j = rig.num_joints
+    sl = groups(j)
+    p_pos, t_pos = joint_positions(pred[..., sl["S"]], j), joint_positions(truth[..., sl["S"]], j)
+    p_rot = sixd_to_matrix(torch.from_numpy(joint_rotations(pred[..., sl["S"]], j)))
+    t_rot = sixd_to_matrix(torch.from_numpy(joint_rotations(truth[..., sl["S"]], j)))
+    rel = (p_rot.transpose(-1, -2) @ t_rot).diagonal(dim1=-2, dim2=-1).sum(-1)
+    rot_err = torch.arccos(((rel - 1) / 2).clamp(-1, 1)).numpy()  # [N, T, J] rad
+    pos_err = np.linalg.norm(p_pos - t_pos, axis=-1)
+    cols = np.r_[sl["P"], sl["S"], sl["cost"]]
+    recon_clip = (((pred[:, 1:, cols] - truth[:, 1:, cols]) / std[cols]) ** 2).mean((1, 2))
+    reach = reach_metrics(rig, p_pos, t_pos, truth, contact_radius)
+    cost = pred[..., sl["cost"]]
+    return {
+        "clips": int(pred.shape[0]), "frames": int(pred.shape[0] * pred.shape[1]),
+        "reconstruction": float(recon_clip.mean()),
+        "position_error_m": float(pos_err[:, 1:].mean()),
+        "rotation_error_rad": float(rot_err[:, 1:].mean()),
+        "rotation_error_variance": float(rot_err[:, 1:].var()),
+        **{k: v for k, v in reach.items() if k != "per_clip_contact_accuracy"},
+        "cost_sum": float(np.abs(cost[..., :3 * K]).sum(-1).mean() + cost[..., 3 * K:].sum(-1).mean()),
+        **motion_metrics(rig, p_pos, t_pos, fps),
         "finite": bool(np.isfinite(pred).all()),
         # per clip, for significance tests over test clips (None: the clip had no target)
         "per_clip_reconstruction": [float(r) for r in recon_clip],
-        "per_clip_contact_accuracy": [float(a / n) if n else None for a, n in hits],
+        "per_clip_contact_accuracy": reach["per_clip_contact_accuracy"],
     }
 
 
@@ -316,19 +329,18 @@ def delayed(x: np.ndarray, k: int) -> np.ndarray:
 def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_clips: int | None = None) -> dict:
     d = load_dataset(data_file)
     rig = parse_rig(d["schema"]["rig"], str(data_file))
-    idx = np.nonzero(d["split"] == {"train": 0, "val": 1, "test": 2}[split])[0][:max_clips]
-    x = d["X"][idx]
-    fps = d["schema"]["fps"]
+    x = d["X"][split_indices(d, split)[:max_clips]]
+    fps, cfg = d["schema"]["fps"], generator_config(d)
 
     def score(pred):
-        return metrics(rig, pred, x, d["target_pos"][idx], fps, d["mean"], d["std"])
+        return metrics(rig, pred, x, fps, d["mean"], d["std"], cfg.contact_radius)
     if model is None:  # the ground truth evaluated by the same code
         return {"rig": rig.name, "model": "ground-truth", "split": split, "closed_loop": score(x),
                 "contact_accuracy_when_late": {str(k): score(delayed(x, k))["contact_accuracy"] for k in LATE_FRAMES}}
     xt = torch.from_numpy(x)
     return {"rig": rig.name, "split": split, "eval_version": EVAL_VERSION,
             "closed_loop": score(closed_loop(model, xt).numpy()),
-            "reactive": reactive_metrics(rig, model, x, ReachConfig.from_json(d["schema"]["generator"])),
+            "reactive": reactive_metrics(rig, model, x, cfg),
             "one_step": score(one_step(model, xt).numpy()), **complexity(model)}
 
 
@@ -343,11 +355,13 @@ def stability(model: OMG, data_file: str | Path, frames: int = 10_000, seed: int
     """
     d = load_dataset(data_file)
     rig = parse_rig(d["schema"]["rig"], str(data_file))
-    sl = model.sl
-    test = d["X"][d["split"] == 2]
-    v = test[..., sl["V"]]
-    home = v[0, 0, :9 * K].copy()
-    spawned = v[np.abs(v[..., :6] - home[:6]).max(-1) > 1e-4][:, :9 * K]  # frames with a hand target out
+    sl, radius = model.sl, generator_config(d).contact_radius
+    test = d["X"][split_indices(d, "test")]
+    v = test[..., sl["V"]]  # X^V starts with the targets (target_pos | target_rot, N_TARGETS), then the costs
+    home = v[0, 0, :N_TARGETS].copy()
+    tp0 = input_layout(rig.num_joints)["control"]["target_pos"][0]
+    hand_pos = slice(tp0, tp0 + 3 * 2)  # the hands' target positions (the first two key joints)
+    spawned = v[np.abs(v[..., hand_pos] - home[hand_pos]).max(-1) > 1e-4][:, :N_TARGETS]  # a hand target out
     rng = np.random.default_rng(seed)
     x = torch.from_numpy(test[:1, 0])
     phase, pose = x[:, sl["P"]], x[:, sl["S"]]
@@ -370,14 +384,56 @@ def stability(model: OMG, data_file: str | Path, frames: int = 10_000, seed: int
         state, phase, pose = out["state"], out["phase"], out["pose"]
         if not torch.isfinite(pose).all():
             return {"frames": t, "finite": False}
-        p = pose[0, :3 * j].view(j, 3).numpy()
+        p = joint_positions(pose[0], j).numpy()
         worst = max(worst, float(np.abs(p).max()))
         bone = max(bone, float(np.abs(np.linalg.norm(p[child] - p[par[child]], axis=-1) - rig.bone_lengths).max()))
         if out_block:
-            tp = targets[0, :6].view(2, 3).numpy()
-            now = np.linalg.norm(p[hands] - tp, axis=-1) < CONTACT_M
+            tp = targets[0, hand_pos].view(2, 3).numpy()
+            now = np.linalg.norm(p[hands] - tp, axis=-1) < radius
             touched += int((now & ~touching).sum())
             touching |= now
     return {"frames": frames, "finite": True, "max_abs_position_m": worst, "max_bone_length_error_m": bone,
             "target_blocks": int(blocks), "hand_targets": int(2 * blocks), "hand_targets_touched": touched,
             "rig": rig.name}
+
+
+def eval_cli(args) -> int:
+    """`python -m onerig eval`: a run folder or checkpoint of either form (or --ground-truth RIG)
+    evaluated on a split of its rig's dataset, written as a metrics JSON, summarised in one line."""
+    import json
+
+    from onerig.errors import OneRigError
+    from onerig.train.checkpoint import load_run
+
+    if args.ground_truth:
+        res = evaluate(None, dataset_path(args.data, args.ground_truth), args.split, args.max_clips)
+        out = Path(args.out or f"{args.data}/{args.ground_truth}.eval-{args.split}.json")
+    else:
+        if not args.run:
+            raise OneRigError("eval: give a run folder or checkpoint, or --ground-truth RIG")
+        model, train_cfg = load_run(args.run)
+        data = dataset_path(args.data, train_cfg["rig"])
+        res = evaluate(model, data, args.split, args.max_clips)
+        src = Path(args.run)
+        res["run"] = src.name if src.is_dir() else (src.parent.name if src.name == "checkpoint.pt" else src.stem)
+        if args.stability:
+            res["stability"] = stability(model, data, args.stability)
+            print(f"stability: {res['stability']}")
+        out = Path(args.out or (src if src.is_dir() else src.parent) / f"eval-{args.split}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1) + "\n")
+    print(summary_line(out, res))
+    return 0
+
+
+def summary_line(where, res: dict) -> str:
+    """One line of an evaluation's headline numbers."""
+    cl = res["closed_loop"]
+    late = res.get("contact_accuracy_when_late")
+    reactive = res.get("reactive", {}).get("contact_accuracy")
+    return (("contact accuracy of the data itself, k frames late: "
+             + ", ".join(f"{k}: {v:.3f}" for k, v in late.items()) + "\n" if late else "")
+            + f"{where}: contact accuracy {cl['contact_accuracy']:.3f} (ground truth "
+            f"{cl['contact_accuracy_ground_truth']:.3f}), reconstruction {cl['reconstruction']:.4f}, position error "
+            f"{cl['position_error_m']:.3f} m"
+            + (f"; reactive closed loop: contact accuracy {reactive:.3f}" if reactive is not None else ""))

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from onerig.data.features import K, costs_from_pose
+from onerig.data.features import N_TARGETS, costs_from_pose, groups, joint_positions, joint_rotations
 from onerig.data.reaching import target_rotation
 from onerig.eval import closed_loop
 from onerig.export.step_graph import example_inputs, io_names
@@ -44,14 +44,14 @@ def feature_fixture(rig: Rig, x_test: np.ndarray, home: dict) -> dict:
     """home: the manifest rig entry's "home" (root space), which the browser uses."""
     j = rig.num_joints
     f = torch.from_numpy(rounded(x_test[0, 40])).double()  # one mid-reach frame
-    pose, control = f[2 * K:2 * K + 12 * j], f[2 * K + 12 * j:]
-    six = pose[3 * j:9 * j].view(j, 6)
+    sl = groups(j)
+    pose, control = f[sl["S"]], f[sl["V"]]
+    six = joint_rotations(pose, j)
     mat = sixd_to_matrix(six)
     quat = matrix_to_quat(mat)
     local = local_from_global(rig.parents, mat)
-    root_pos = pose[:3]
-    fk_pos, fk_rot = forward_kinematics(rig.parents, torch.tensor(rig.offsets), local, root_pos)
-    pos = pose[:3 * j].view(j, 3)
+    pos = joint_positions(pose, j)
+    fk_pos, fk_rot = forward_kinematics(rig.parents, torch.tensor(rig.offsets), local, pos[0])
     hips = [rig.role("left_thigh"), rig.role("right_thigh")]
     # a turned, shifted character: its hips in a world frame, and points/rotations into root space
     yaw = torch.tensor([[0.8, 0.0, 0.6], [0.0, 1.0, 0.0], [-0.6, 0.0, 0.8]], dtype=torch.float64)
@@ -97,11 +97,11 @@ def rollout_fixture(model: OMG, x_test: np.ndarray, frames: int) -> dict:
     x = torch.from_numpy(rounded(x_test[:1, :frames]))
     sl = model.sl
     pred = closed_loop(model, x)[0]
-    tgt = x[0, :, sl["V"]][:, :9 * K]  # target_pos 3K | target_rot 6K per frame
+    tgt = x[0, :, sl["V"]][:, :N_TARGETS]  # target_pos 3K | target_rot 6K per frame (X^V starts with them)
     changes = [0] + [t for t in range(1, frames) if not torch.equal(tgt[t], tgt[t - 1])]
     j = model.cfg.joints
     key = model.cfg.key
-    pos = pred[:, sl["S"]][:, :3 * j].reshape(frames, j, 3)[:, key]
+    pos = joint_positions(pred[:, sl["S"]], j)[:, key]
     return {"frames": frames, "phase": r(x[0, 0, sl["P"]]), "pose": r(x[0, 0, sl["S"]]),
             "targets": [{"frame": t, "data": r(tgt[t])} for t in changes],
             "key_positions": r(pos.reshape(frames, 3 * len(key))),

@@ -16,11 +16,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from onerig.data.features import K, costs_from_pose
+from onerig.data.features import N_COST, N_CONTROL, N_PHASE, costs_from_pose, groups, input_layout, pose_width
 from onerig.models.layers import CLUSTERS, MLP3, LSTMGen, MoE
 
 TECHNIQUES = ("fe", "fc-in", "fc-cat", "fs")
-N_PHASE, N_CONTROL, N_COST = 2 * K, 15 * K, 6 * K  # 8, 60, 24
 
 
 @dataclass
@@ -48,19 +47,13 @@ class OMGConfig:
         return dataclasses.asdict(self)
 
 
-def feature_slices(joints: int) -> dict[str, slice]:
-    """The three groups of the feature vector and the parts of X^V the model uses."""
-    s0, v0 = N_PHASE, N_PHASE + 12 * joints
-    return {"P": slice(0, s0), "S": slice(s0, v0), "V": slice(v0, v0 + N_CONTROL),
-            "cost": slice(v0 + 9 * K, v0 + N_CONTROL)}
-
-
 def selected_columns(joints: int, selected: list[int]) -> list[int]:
     """Columns of the pose block X^S (pos 3J | rot 6J | vel 3J) that belong to `selected`."""
     cols = []
-    for base, width in ((0, 3), (3 * joints, 6), (9 * joints, 3)):
+    for a, b in input_layout(joints)["pose"].values():
+        width = (b - a) // joints
         for j in selected:
-            cols += range(base + width * j, base + width * (j + 1))
+            cols += range(a + width * j, a + width * (j + 1))
     return cols
 
 
@@ -72,7 +65,7 @@ class OMG(nn.Module):
         if cfg.technique.startswith("fc") != (cfg.cluster is not None):
             raise ValueError("fc-in/fc-cat need a clustering layer; fe/fs take none")
         self.cfg = cfg
-        n_pose = 12 * cfg.joints
+        n_pose = pose_width(cfg.joints)
         n_feat = N_PHASE + n_pose + N_CONTROL
         self.register_buffer("mean", torch.zeros(n_feat))
         self.register_buffer("std", torch.ones(n_feat))
@@ -95,7 +88,7 @@ class OMG(nn.Module):
             self.mogen = LSTMGen(N_PHASE, n_in, n_out, cfg.lstm_layers, cfg.hidden, cfg.dropout)
         else:
             raise ValueError(f"unknown MoGen {cfg.mogen!r}")
-        self.sl = feature_slices(cfg.joints)
+        self.sl = groups(cfg.joints)
 
     # ---- normalisation (frozen buffers, set from the rig's train split) -------------------
     def set_stats(self, mean, std) -> None:

@@ -28,7 +28,9 @@ from pathlib import Path
 from urllib.parse import unquote
 
 import numpy as np
+import torch
 
+from onerig.kinematics import rotation_between
 from onerig.rigs import FORMAT, VERSION, Rig, RigError, parse_rig
 from onerig.rigs.roles import classify, detect_roles, missing_roles
 
@@ -204,7 +206,8 @@ def _orientation(pos: np.ndarray, parents: list[int], role: dict) -> tuple[np.nd
     axis = int(np.argmax(np.abs(up)))
     snapped = np.zeros(3)
     snapped[axis] = np.sign(up[axis]) or 1.0
-    R = _rotation_between(snapped, np.array([0.0, 1.0, 0.0]))
+    # snapped is an axis, so the rotation onto +Y is a signed permutation: rounded, it is exact
+    R = np.round(rotation_between(torch.from_numpy(snapped), torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)).numpy())
     lr = [pos[role[f"left_{r}"]] - pos[role[f"right_{r}"]] for r in ("thigh", "upper_arm")]
     left = R @ np.sum(lr, axis=0)
     if np.hypot(left[0], left[2]) > 1e-12:
@@ -236,20 +239,6 @@ def _swap_side(role: str) -> str:
         if role.startswith(a):
             return b + role[len(a):]
     return role
-
-
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[3, 3] rotation taking unit vector a to unit vector b."""
-    v, c = np.cross(a, b), float(a @ b)
-    if c > 1 - 1e-12:
-        return np.eye(3)
-    if c < -1 + 1e-12:  # opposite: half turn about an axis perpendicular to a
-        p = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-        p -= a * (p @ a)
-        p /= np.linalg.norm(p)
-        return 2 * np.outer(p, p) - np.eye(3)
-    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + K + K @ K / (1 + c)
 
 
 # ---- DOF defaults ---------------------------------------------------------------------------
