@@ -7,13 +7,14 @@ import pytest
 import torch
 
 from onerig.data.dataset import generate_rig, save_dataset
-from onerig.data.reaching import ReachConfig
+from onerig.data.reaching import ReachConfig, rig_scale
 from onerig.export import ExportError, export_all, validate_manifest
 from onerig.export.fixtures import rollout_fixture, step_fixture
 from onerig.export.step_graph import export_step
 from onerig.models import build
 from onerig.rigs import load_rig
-from onerig.train.pack import pack_tensor, unpack_state
+from onerig.train.checkpoint import unpack_state
+from onerig.train.pack import pack_tensor
 
 
 @pytest.fixture(scope="module")
@@ -102,15 +103,21 @@ def test_export_fails_loudly_when_onnxruntime_disagrees(data_dir, monkeypatch):
         sg.export_step(m, state, scales, test[0, :3], test[1, 5:10])
 
 
-def test_export_all_writes_a_valid_manifest_or_nothing(data_dir, tmp_path):
-    ck = tmp_path / "ck"
-    ck.mkdir()
-    m, state, scales = packed_model()
-    tcfg = {"rig": "R4", "model": "fe-moe", "experiment": "E2", "profile": "tiny", "epochs": 1, "seed": 0}
+def packed_checkpoint(folder, rig="R4"):
+    """A packed checkpoint file of a random model, as `onerig pack` writes them."""
+    folder.mkdir(parents=True, exist_ok=True)
+    m, state, scales = packed_model(rig=rig)
+    tcfg = {"rig": rig, "model": "fe-moe", "experiment": "E2", "profile": "tiny", "epochs": 1, "seed": 0}
+    path = folder / f"{rig}-fe-moe-E2-tiny-s0.pt"
     torch.save({"model_config": json.dumps(m.cfg.to_dict()), "train_config": json.dumps(tcfg), "core_from": "",
-                "commit": "abc", "state": state, "scales": scales}, ck / "R4-fe-moe-E2-tiny-s0.pt")
+                "commit": "abc", "state": state, "scales": scales}, path)
+    return path
+
+
+def test_export_all_writes_a_valid_manifest_or_nothing(data_dir, tmp_path):
+    ck = packed_checkpoint(tmp_path / "ck").parent
     out, fix = tmp_path / "models", tmp_path / "fixtures"
-    manifest = export_all(ck, data_dir, out, fix, tmp_path / "none")
+    manifest = export_all(ck, data_dir, out, fix, workers=1)
     assert [x["id"] for x in manifest["models"]] == ["R4-fe-moe-E2"]
     assert manifest["models"][0]["start"] == "cold" and manifest["models"][0]["training"]["commit"] == "abc"
     validate_manifest(json.loads((out / "manifest.json").read_text()), "manifest.json")
@@ -122,17 +129,72 @@ def test_export_all_writes_a_valid_manifest_or_nothing(data_dir, tmp_path):
     # a failing export leaves the previous output untouched
     before = (out / "manifest.json").read_text()
     with pytest.raises(ExportError, match="missing"):
-        export_all(ck, tmp_path / "no-data", out, fix, tmp_path / "none")
+        export_all(ck, tmp_path / "no-data", out, fix, workers=1)
     assert (out / "manifest.json").read_text() == before
 
 
-def test_headline_metrics_carry_both_closed_loops(tmp_path):
+def test_headline_metrics_carry_both_closed_loops():
     from onerig.export import headline
-    (tmp_path / "run-a.json").write_text(json.dumps({
+    assert headline({
         "closed_loop": {"contact_accuracy": 0.5, "reconstruction": 0.2, "per_clip_reconstruction": [0.1]},
-        "reactive": {"contact_accuracy": 0.75, "per_clip_contact_accuracy": [1.0]}}))
-    (tmp_path / "run-b.json").write_text(json.dumps({"closed_loop": {"contact_accuracy": 0.5}}))
-    assert headline(tmp_path, "run-a") == {"contact_accuracy": 0.5, "reconstruction": 0.2,
-                                           "reactive_contact_accuracy": 0.75}
-    assert headline(tmp_path, "run-b") == {"contact_accuracy": 0.5}  # evaluated before the reactive loop
-    assert headline(tmp_path, "run-c") is None
+        "reactive": {"contact_accuracy": 0.75, "per_clip_contact_accuracy": [1.0]}}) == {
+            "contact_accuracy": 0.5, "reconstruction": 0.2, "reactive_contact_accuracy": 0.75}
+    assert headline({"closed_loop": {"contact_accuracy": 0.5}}) == {"contact_accuracy": 0.5}
+
+
+def test_manifest_headline_metrics_are_the_packed_models_and_are_kept_while_nothing_changed(data_dir, tmp_path,
+                                                                                           monkeypatch):
+    """The manifest reports what the page runs: the packed model evaluated on the test clips."""
+    import onerig.export as ex
+    from onerig.eval import evaluate
+    from onerig.train.checkpoint import load_model
+    path = packed_checkpoint(tmp_path / "ck")
+    out, fix = tmp_path / "models", tmp_path / "fixtures"
+    m = export_all(path.parent, data_dir, out, fix, workers=1)["models"][0]
+    want = ex.headline(evaluate(load_model(path), data_dir / "R4.npz", "test"))
+    assert m["metrics"] == want and "reactive_contact_accuracy" in want
+    # a second export of the same checkpoint and data keeps them without evaluating again ...
+    monkeypatch.setattr(ex, "_evaluate_packed", lambda job: pytest.fail("evaluated again"))
+    assert export_all(path.parent, data_dir, out, fix, workers=1)["models"][0]["metrics"] == want
+    # ... and a changed checkpoint is evaluated anew
+    ck = torch.load(path, weights_only=True)
+    ck["state"]["dec.l3.bias"] = ck["state"]["dec.l3.bias"] + 0.5
+    torch.save(ck, path)
+    monkeypatch.setattr(ex, "_evaluate_packed", lambda job: {"contact_accuracy": 0.25})
+    assert export_all(path.parent, data_dir, out, fix, workers=1)["models"][0]["metrics"] == {"contact_accuracy": 0.25}
+
+
+def test_eval_takes_the_packed_checkpoints_that_ship(data_dir, tmp_path):
+    """`onerig eval` on a packed checkpoint (what training/checkpoints holds) gives the packed
+    model's metrics, as it does for a run folder."""
+    from onerig.cli import main
+    from onerig.eval import evaluate
+    from onerig.train.checkpoint import load_model
+    path = packed_checkpoint(tmp_path / "ck")
+    out = tmp_path / "eval.json"
+    assert main(["eval", str(path), "--data", str(data_dir), "--out", str(out)]) == 0
+    got = json.loads(out.read_text())
+    want = evaluate(load_model(path), data_dir / "R4.npz", "test")
+    assert got["run"] == path.stem and got["reactive"]["contact_accuracy"] == want["reactive"]["contact_accuracy"]
+    assert got["closed_loop"]["reconstruction"] == want["closed_loop"]["reconstruction"]
+    # and a file that is no checkpoint is one line and exit 2
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert main(["eval", str(tmp_path / "junk.pt"), "--data", str(data_dir)]) == 2
+
+
+def test_manifest_rig_entry_follows_the_datasets_generator_settings(data_dir, tmp_path):
+    """A dataset made with another contact radius and reach cylinder gets a manifest that says so."""
+    from onerig.data.dataset import load_dataset
+    d = load_dataset(data_dir / "R4.npz")
+    d["schema"]["generator"].update(contact_radius=0.07, radii=[0.6, 0.3], cylinder_height=0.5)
+    d["schema"] = np.array(json.dumps(d["schema"]))
+    other = tmp_path / "data"
+    other.mkdir()
+    save_dataset(other / "R4.npz", d)
+    path = packed_checkpoint(tmp_path / "ck")
+    m = export_all(path.parent, other, tmp_path / "models", tmp_path / "fixtures", workers=1)
+    reach = m["rigs"]["R4"]["reach"]
+    scale = rig_scale(load_rig("R4"))
+    assert reach["contact_radius"] == 0.07
+    assert reach["radii"] == pytest.approx([0.6 * scale, 0.3 * scale])
+    assert reach["height"][1] - reach["height"][0] == pytest.approx(0.5 * scale)

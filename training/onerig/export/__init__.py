@@ -10,10 +10,13 @@ The manifest (schema: schemas/manifest.schema.json) is the whole contract with t
 the rigs (their rig file, key and selected joints, where the hands rest and how a target's
 orientation is chosen, the reach cylinder, a start frame), and the models (rig, technique,
 MoGen, start, file, input/output names and shapes, the feature layout as named slices, fps,
-training commit and profile, headline metrics).
+training commit and profile, headline metrics). The headline metrics are those of the packed
+model the page runs, evaluated on the rig's test clips when it is exported (kept from the
+previous manifest while the checkpoint, the dataset and the evaluation are unchanged).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -24,13 +27,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from onerig.data.features import K, layout
+from onerig.data.dataset import DatasetError, dataset_path, load_dataset, split_indices
+from onerig.data.features import N_COST, N_TARGETS, input_layout, layout
 from onerig.data.reaching import ReachConfig, ReachingGenerator
+from onerig.eval import EVAL_VERSION, evaluate
 from onerig.kinematics import root_frame, to_root_space
 from onerig.export.step_graph import TOLERANCE, ExportError, export_step, io_names
 from onerig.models.omg import OMG, OMGConfig
 from onerig.rigs import Rig, parse_rig
-from onerig.train.pack import read_packed, unpack_state
+from onerig.train.checkpoint import read_packed, unpack_state
 
 MANIFEST_FORMAT = "onerig.manifest"
 MANIFEST_VERSION = 1
@@ -46,21 +51,25 @@ def model_id(train_cfg: dict) -> str:
     return f"{train_cfg['rig']}-{train_cfg['model']}-{train_cfg['experiment']}"
 
 
-def load_dataset(data: Path, rig_name: str) -> tuple[Rig, np.ndarray, dict]:
-    """-> (rig, test clips X [N, T, F], schema) of data/<rig>.npz; one-line error if missing."""
-    path = data / f"{rig_name}.npz"
+def test_clips(data: Path, rig_name: str) -> tuple[Rig, np.ndarray, dict, Path]:
+    """-> (rig, test clips X [N, T, F], schema, file) of the rig's dataset; one-line error if it
+    is missing or not a dataset."""
+    path = dataset_path(data, rig_name)
     if not path.exists():
         raise ExportError(f"{path}: missing; generate it with `python -m onerig data --all`")
-    d = np.load(path)
-    schema = json.loads(str(d["schema"]))
-    rig = parse_rig(schema["rig"], str(path))
-    return rig, d["X"][d["split"] == 2], schema
+    try:
+        d = load_dataset(path)
+    except DatasetError as e:
+        raise ExportError(str(e)) from None
+    rig = parse_rig(d["schema"]["rig"], str(path))
+    return rig, d["X"][split_indices(d, "test")], d["schema"], path
 
 
-def rig_entry(rig: Rig, x_test: np.ndarray, fps: float) -> dict:
+def rig_entry(rig: Rig, x_test: np.ndarray, schema: dict) -> dict:
     """What the page needs to draw, pose and drive one rig, all in root space (the generator
-    works in world space with the root fixed; its root frame comes from the rest hips)."""
-    gen = ReachingGenerator(rig, ReachConfig())
+    works in world space with the root fixed; its root frame comes from the rest hips), with
+    the settings its dataset was generated with (reach cylinder, contact radius, timing)."""
+    gen = ReachingGenerator(rig, ReachConfig.from_json(schema["generator"]))
     cfg = gen.cfg
     rest = torch.tensor(rig.rest_positions())
     hips = [rig.role("left_thigh"), rig.role("right_thigh")]
@@ -71,6 +80,7 @@ def rig_entry(rig: Rig, x_test: np.ndarray, fps: float) -> dict:
     centre, _ = to_root_space(torch.tensor(gen.centre)[None], None, rp, rr)
     lay = layout(rig)
     first = x_test[0, 0]
+    v0 = lay["V"][0]
     half = gen.scale * cfg.cylinder_height / 2
     return {
         "rig": rig.to_json(),
@@ -81,32 +91,21 @@ def rig_entry(rig: Rig, x_test: np.ndarray, fps: float) -> dict:
         # hands at rest and the target orientation rule of the training data: R = rotation
         # taking (home hand - shoulder) onto (target - shoulder), times the home hand rotation
         "home": {"hand_pos": home.tolist(), "hand_rot": home_rot.reshape(2, 9).tolist(), "shoulder": sh.tolist(),
-                 "targets": first[slice(lay["V"][0], lay["V"][0] + 9 * K)].tolist()},
+                 "targets": first[v0:v0 + N_TARGETS].tolist()},
         "reach": {"centre": centre[0].tolist(), "radii": [gen.scale * r for r in cfg.radii],
                   "height": [float(centre[0, 1] - half), float(centre[0, 1] + half)],
                   "levels": cfg.levels, "points_per_level": cfg.points_per_level,
                   "contact_radius": cfg.contact_radius, "reach_time": list(cfg.reach_time)},
         "start": {"phase": first[slice(*lay["P"])].tolist(), "pose": first[slice(*lay["S"])].tolist()},
-        "fps": fps,
+        "fps": schema["fps"],
     }
-
-
-def feature_slices(rig: Rig) -> dict:
-    """Named slices inside each graph input: phase / pose / control (start, stop)."""
-    lay = layout(rig)
-    groups = {"phase": ("P", ["phase"]), "pose": ("S", ["pos", "rot", "vel"]),
-              "control": ("V", ["target_pos", "target_rot", "cost_pos", "cost_rot"])}
-    out = {}
-    for name, (g, blocks) in groups.items():
-        g0 = lay[g][0]
-        out[name] = {b: [lay[b][0] - g0, lay[b][1] - g0] for b in blocks}
-    return out
 
 
 def io_spec(model: OMG) -> tuple[list[dict], list[dict]]:
     c = model.cfg
-    widths = {"phase": 2 * K, "pose": 12 * c.joints, "control": 15 * K, "next_phase": 2 * K,
-              "next_pose": 12 * c.joints, "next_cost": 6 * K, "gating": c.experts if c.mogen == "moe" else 1}
+    widths = {name: max(b for _, b in blocks.values()) for name, blocks in input_layout(c.joints).items()}
+    widths.update({"next_phase": widths["phase"], "next_pose": widths["pose"], "next_cost": N_COST,
+                   "gating": c.experts if c.mogen == "moe" else 1})
     ins, outs = io_names(model)
     state = [c.lstm_layers, "batch", c.hidden]
 
@@ -115,21 +114,30 @@ def io_spec(model: OMG) -> tuple[list[dict], list[dict]]:
     return [spec(n) for n in ins], [spec(n) for n in outs]
 
 
-def headline(metrics_dir: Path, run: str) -> dict | None:
-    """Closed-loop test metrics of the run (results/runs/<run>.json, from `onerig results`), the
-    reactive closed loop's contact accuracy among them."""
-    path = metrics_dir / f"{run}.json"
-    if not path.exists():
-        return None
-    res = json.loads(path.read_text())
-    m = res.get("closed_loop", {})
-    keys = ("contact_accuracy", "contact_accuracy_ground_truth", "reconstruction", "position_error_m",
+HEADLINE = ("contact_accuracy", "contact_accuracy_ground_truth", "reconstruction", "position_error_m",
             "rotation_error_rad", "foot_skating", "bone_length_error_m", "hand_jerk_m_s3", "closest_approach_m")
-    out = {k: m[k] for k in keys if isinstance(m.get(k), (int, float))}
-    reactive = res.get("reactive", {}).get("contact_accuracy")  # targets that wait for the hand, as in the page
+
+
+def headline(res: dict) -> dict:
+    """The manifest's headline metrics of an evaluation (eval.evaluate's result): the closed
+    loop on the clips' schedule, and the reactive closed loop's contact accuracy (targets that
+    wait for the hand, as in the page)."""
+    m = res.get("closed_loop", {})
+    out = {k: m[k] for k in HEADLINE if isinstance(m.get(k), (int, float))}
+    reactive = res.get("reactive", {}).get("contact_accuracy")
     if isinstance(reactive, (int, float)):
         out["reactive_contact_accuracy"] = reactive
     return out
+
+
+def metrics_key(checkpoint: Path, schema: dict) -> dict:
+    """What a model's headline metrics depend on: its packed checkpoint (with the source file of
+    a shared core), its dataset's settings and the evaluation code's version."""
+    h = hashlib.sha256(checkpoint.read_bytes())
+    core = torch.load(checkpoint, map_location="cpu", weights_only=True)["core_from"]
+    if core:
+        h.update(checkpoint.with_name(f"{core}.pt").read_bytes())
+    return {"checkpoint_sha256": h.hexdigest(), "dataset": schema["config_hash"], "eval_version": EVAL_VERSION}
 
 
 def validate_manifest(manifest: dict, where: str) -> None:
@@ -142,17 +150,34 @@ def validate_manifest(manifest: dict, where: str) -> None:
         raise ExportError(f"{where}: manifest does not validate at {path}: {e.message}") from None
 
 
-def export_all(checkpoints: Path, data: Path, out: Path, fixtures: Path, metrics_dir: Path,
-               only: list[str] | None = None) -> dict:
+def export_all(checkpoints: Path, data: Path, out: Path, fixtures: Path, only: list[str] | None = None,
+               workers: int = 2) -> dict:
     stage_models, stage_fix = out.with_name(out.name + ".tmp"), fixtures.with_name(fixtures.name + ".tmp")
     try:
-        return _export_all(checkpoints, data, out, fixtures, metrics_dir, only, stage_models, stage_fix)
+        return _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix)
     finally:  # nothing half-written: the staging folders go, whatever happened
         for d in (stage_models, stage_fix):
             shutil.rmtree(d, ignore_errors=True)
 
 
-def _export_all(checkpoints, data, out, fixtures, metrics_dir, only, stage_models, stage_fix) -> dict:
+def previous_entries(manifest: Path) -> dict:
+    """Model id -> entry of the manifest an export replaces ({} if there is none or it is unreadable)."""
+    try:
+        return {m["id"]: m for m in json.loads(manifest.read_text())["models"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
+def _evaluate_packed(job) -> dict:
+    """Worker: the headline test metrics of one packed checkpoint. job = (checkpoint, dataset file)."""
+    from onerig.train.checkpoint import load_model
+    checkpoint, data_file = job
+    return headline(evaluate(load_model(checkpoint), data_file, "test"))
+
+
+def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix) -> dict:
+    import multiprocessing as mp
+
     from onerig.export.fixtures import feature_fixture, rollout_fixture, step_fixture
 
     files = sorted(checkpoints.glob("*.pt"))
@@ -164,15 +189,16 @@ def _export_all(checkpoints, data, out, fixtures, metrics_dir, only, stage_model
         shutil.rmtree(d, ignore_errors=True)
         (d / "steps").mkdir(parents=True) if d is stage_fix else d.mkdir(parents=True)
     (stage_fix / "rollouts").mkdir()
-    rigs, models, datasets = {}, [], {}
+    previous = previous_entries(out / "manifest.json")
+    rigs, models, datasets, to_evaluate = {}, [], {}, []
     for i, f in enumerate(files, 1):
         p = torch.load(f, map_location="cpu", weights_only=True)
         tcfg = json.loads(p["train_config"])
         mid = model_id(tcfg)
         rig_name = tcfg["rig"]
         if rig_name not in datasets:
-            datasets[rig_name] = load_dataset(data, rig_name)
-        rig, x_test, schema = datasets[rig_name]
+            datasets[rig_name] = test_clips(data, rig_name)
+        rig, x_test, schema, data_file = datasets[rig_name]
         cfg, state, scales = read_packed(f)
         model = OMG(OMGConfig(**cfg))
         model.load_state_dict(unpack_state(state, scales))
@@ -185,26 +211,44 @@ def _export_all(checkpoints, data, out, fixtures, metrics_dir, only, stage_model
         (stage_models / name).write_bytes(onnx_bytes)
         ins, outs = io_spec(model)
         if rig_name not in rigs:
-            rigs[rig_name] = rig_entry(rig, x_test, schema["fps"])
+            rigs[rig_name] = rig_entry(rig, x_test, schema)
             (stage_fix / f"features-{rig_name}.json").write_text(json.dumps(feature_fixture(rig, x_test, rigs[rig_name]["home"])))
         (stage_fix / "steps" / f"{mid}.json").write_text(json.dumps(step_fixture(model, x_test, STEP_BATCH)))
         (stage_fix / "rollouts" / f"{mid}.json").write_text(json.dumps(rollout_fixture(model, x_test, ROLLOUT_FRAMES)))
-        run = f.stem
+        key = metrics_key(f, schema)
+        was = previous.get(mid, {})
+        metrics = was["metrics"] if was.get("metrics_of") == key and was.get("metrics") else None
+        if metrics is None:
+            to_evaluate.append((len(models), f, data_file))
         models.append({
             "id": mid, "rig": rig_name, "technique": cfg["technique"], "cluster": cfg["cluster"],
             "mogen": cfg["mogen"], "start": STARTS[tcfg["experiment"]], "experiment": tcfg["experiment"],
             "file": name, "bytes": len(onnx_bytes), "sha256": hashlib.sha256(onnx_bytes).hexdigest(),
-            "inputs": ins, "outputs": outs, "layout": feature_slices(rig),
+            "inputs": ins, "outputs": outs, "layout": input_layout(rig.num_joints),
             "state": {"layers": cfg["lstm_layers"], "hidden": cfg["hidden"]} if cfg["mogen"] == "lstm" else None,
             "experts": cfg["experts"] if cfg["mogen"] == "moe" else 0,
             "phase_blend": cfg["phase_blend"], "fps": schema["fps"],
-            "training": {"run": run, "commit": tcfg.get("commit") or p.get("commit", ""),
+            "training": {"run": f.stem, "commit": tcfg.get("commit") or p.get("commit", ""),
                          "profile": tcfg["profile"], "epochs": tcfg["epochs"], "seed": tcfg["seed"],
                          "core_from": p["core_from"] or None},
-            "metrics": headline(metrics_dir, run),
+            "metrics": metrics, "metrics_of": key,
         })
         print(f"[{i}/{len(files)}] {name}: {len(onnx_bytes) / 1e6:.2f} MB, onnxruntime within {TOLERANCE:.0e}",
               file=sys.stderr, flush=True)
+    if to_evaluate:  # each evaluation is a closed-loop rollout of every test clip on one core
+        print(f"evaluating {len(to_evaluate)} packed models on their test clips ({workers} at a time)",
+              file=sys.stderr, flush=True)
+        jobs = [(f, d) for _, f, d in to_evaluate]
+        with contextlib.ExitStack() as stack:
+            if workers > 1 and len(jobs) > 1:
+                results = stack.enter_context(mp.get_context("spawn").Pool(
+                    workers, initializer=torch.set_num_threads, initargs=(1,))).imap(_evaluate_packed, jobs)
+            else:
+                results = map(_evaluate_packed, jobs)
+            for n, ((i, f, _), m) in enumerate(zip(to_evaluate, results), 1):
+                models[i]["metrics"] = m
+                print(f"  [{n}/{len(jobs)}] {f.stem}: reactive contact {m.get('reactive_contact_accuracy', 0):.3f}",
+                      file=sys.stderr, flush=True)
     ids = {m["id"] for m in models}
     manifest = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "opset": 17,
                 "default_view": [m for m in DEFAULT_VIEW if m in ids] or [models[0]["id"]],
@@ -223,12 +267,8 @@ def _export_all(checkpoints, data, out, fixtures, metrics_dir, only, stage_model
 
 
 def export_cli(args) -> int:
-    try:
-        m = export_all(Path(args.checkpoints), Path(args.data), Path(args.out), Path(args.fixtures),
-                       Path(args.metrics), args.only)
-    except ExportError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    m = export_all(Path(args.checkpoints), Path(args.data), Path(args.out), Path(args.fixtures), args.only,
+                   args.workers)
     total = sum(x["bytes"] for x in m["models"])
     default = sum(x["bytes"] for x in m["models"] if x["id"] in m["default_view"])
     print(f"{len(m['models'])} models, {total / 1e6:.1f} MB in {args.out} (default view {default / 1e6:.1f} MB); "
