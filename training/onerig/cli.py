@@ -54,6 +54,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
                       lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align, window_fraction=args.window_fraction,
                       lr_step=args.lr_step, ema=args.ema, cost_weight=args.cost_weight, window=args.window,
+                      skeleton=args.skeleton,
                       ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
     print(f"{train(cfg)}: done")
     return 0
@@ -110,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--all", action="store_true", help="all built-in rigs R1..R5")
     s.add_argument("--clips", type=int, default=960, help="clips per rig (default 960)")
     s.add_argument("--seed", type=int, default=2021)
+    s.add_argument("--spawn", default="grid", choices=["grid", "offgrid"],
+                   help="target spawn points: the thesis's grid, or held-out points anywhere in the reach volume and "
+                        "near the body (e.g. --spawn offgrid --clips 96 --seed 7 --out data/offgrid)")
     s.add_argument("--out", default="data", help="output folder (default: data/)")
     s.add_argument("--no-report", action="store_true", help="skip the quality report and plots")
     s.add_argument("--workers", type=int, default=0, help="parallel rig processes (default: CPU count)")
@@ -144,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "optimiser step (default: the profile's; 0: none, the thesis)")
     s.add_argument("--cost-weight", type=float, default=0.0, metavar="WEIGHT",
                    help="weight of the costs recomputed from the decoded pose against the data's (0: the thesis)")
+    s.add_argument("--skeleton", action=argparse.BooleanOptionalAction, default=None,
+                   help="feed back and score the rig's skeleton posed by the decoded rotations (default: the profile's)")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
     s.add_argument("--align", type=float, default=0.0, metavar="WEIGHT",
                    help="E3/E4: weight of the latent alignment with the source rig's paired clips (0: the thesis)")
@@ -167,7 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("run", nargs="?", help="run folder or checkpoint file")
     s.add_argument("--ground-truth", metavar="RIG", help="evaluate the dataset itself instead")
     s.add_argument("--data", default="data")
-    s.add_argument("--split", default="test", choices=["train", "val", "test"])
+    s.add_argument("--split", default="test", choices=["train", "val", "test", "all"],
+                   help="clips to evaluate (all: every clip, for a held-out set such as data --spawn offgrid)")
     s.add_argument("--max-clips", type=int)
     s.add_argument("--out", help="metrics JSON (default: in the run folder)")
     s.add_argument("--stability", type=int, metavar="FRAMES",

@@ -218,6 +218,31 @@ def forward_kinematics(parents: list[int], offsets: torch.Tensor, local_rot: tor
     return torch.stack(pos, -2), torch.stack(rot, -3)
 
 
+def ancestor_matrix(parents: list[int]) -> torch.Tensor:
+    """[J, J]: entry (j, a) is 1 where joint a is j itself or one of its ancestors, the root
+    excepted (the root has no bone). Joint positions are then the root's plus this matrix
+    times the bone vectors (skeleton_positions)."""
+    j = len(parents)
+    a = torch.zeros(j, j, dtype=torch.float64)
+    for k in range(j):
+        i = k
+        while parents[i] >= 0:
+            a[k, i] = 1.0
+            i = parents[i]
+    return a
+
+
+def skeleton_positions(rot: torch.Tensor, root_pos: torch.Tensor, parents: torch.Tensor, offsets: torch.Tensor,
+                       ancestors: torch.Tensor) -> torch.Tensor:
+    """Joint positions [..., J, 3] of the skeleton whose root-space (global) joint rotations are
+    rot [..., J, 3, 3], its root joint at root_pos [..., 3]: pos_j = pos_parent + R_parent
+    offset_j, what forward_kinematics of local_from_global(rot) gives, in three batched ops (bone
+    vectors, one matmul with the ancestor matrix, the root) instead of a loop over the joints.
+    parents [J] (the root's clamped to 0), offsets [J, 3] (the root's zero), ancestors [J, J]."""
+    bones = (rot[..., parents, :, :] @ offsets[..., None])[..., 0]  # [..., J, 3], the root's zero
+    return root_pos[..., None, :] + ancestors @ bones
+
+
 def local_from_global(parents: list[int], rot: torch.Tensor) -> torch.Tensor:
     """Global (or root-space) joint rotations [..., J, 3, 3] -> local rotations (R_parent^T R);
     the root keeps its own. What the renderer feeds to forward kinematics with the rig's

@@ -25,10 +25,13 @@ def data_dir(tmp_path_factory):
 
 
 def packed_model(name="fe-moe", rig="R4", seed=0):
-    """A random model, packed and unpacked the way shipped checkpoints are."""
+    """A random model, packed and unpacked the way shipped checkpoints are ("+skeleton": the
+    model returns its rig's skeleton posed by the decoded rotations)."""
     torch.manual_seed(seed)
     r = load_rig(rig)
-    m = build(name, r.num_joints, r.selected_joints, r.key_joints).eval()
+    name, _, opt = name.partition("+")
+    sk = {"skeleton": True, "parents": r.parents.tolist(), "offsets": r.offsets.tolist()} if opt == "skeleton" else {}
+    m = build(name, r.num_joints, r.selected_joints, r.key_joints, **sk).eval()
     state, scales = {}, {}
     for k, v in m.state_dict().items():
         state[k], s = pack_tensor(k, v)
@@ -50,7 +53,7 @@ def test_int8_packing_is_close_and_exactly_what_the_model_uses():
     assert 0 < rel < 1 / 200  # int8 rounding: at most half a step of 1/127 of the row maximum
 
 
-@pytest.mark.parametrize("name", ["fe-moe", "fe-lstm", "fc-cat-dec-moe", "fs-moe"])
+@pytest.mark.parametrize("name", ["fe-moe", "fe-lstm", "fc-cat-dec-moe", "fs-moe", "fe-moe+skeleton"])
 def test_step_fixture_matches_an_independent_onnxruntime_run(data_dir, name):
     x = np.load(data_dir / "R4.npz")
     test = x["X"][x["split"] == 2]

@@ -117,3 +117,33 @@ def test_target_schedule_follows_the_thesis_rule():
     # the right hand's 1 m target: path 1.0 s, given up after 2.8 s = frame 168
     assert sched.spawn_frame[0, 1].tolist() == [0, -1] and sched.contact_frame[0, 1].tolist() == [-1, -1]
     assert states[168][1] == REACH and states[169][1] == HOME  # despawned; its hand never left home
+
+
+def test_offgrid_targets_are_held_out_points_of_the_reach_volume_and_near_the_body():
+    """spawn="offgrid": no thesis grid point; each target is either in the reach volume (between
+    the radii, within the cylinder's heights, in front) or 0.25-0.4 (scaled) m from its resting hand."""
+    rig = load_rig("R3")
+    cfg = ReachConfig(clips=48, frames=300, spawn="offgrid", seed=7)
+    gen = ReachingGenerator(rig, cfg)
+    specs = clip_specs(cfg)
+    pos, _, point = gen._targets(specs)
+    valid = np.arange(pos.shape[1])[None, :] < np.array([s.reps for s in specs])[:, None]
+    p, idx = pos[valid], point[valid]  # [M, 2, 3], [M, 2]
+    assert (idx == -1).all()
+    grid = np.array([spawn_point(cfg, i, r, gen.centre, gen.scale) for r in cfg.radii for i in range(40)])
+    assert np.min(np.linalg.norm(p.reshape(-1, 1, 3) - grid[None], axis=-1)) > 1e-6  # none on the grid
+    rel = p - gen.centre
+    radius, s = np.hypot(rel[..., 0], rel[..., 2]), gen.scale
+    in_volume = ((radius >= s * min(cfg.radii) - 1e-9) & (radius <= s * max(cfg.radii) + 1e-9)
+                 & (np.abs(rel[..., 1]) <= s * cfg.cylinder_height / 2 + 1e-9) & (rel[..., 2] >= -1e-9))
+    home = gen.home.numpy()
+    d_home = np.minimum(np.linalg.norm(p - home[0], axis=-1), np.linalg.norm(p - home[1], axis=-1))
+    near = (d_home >= 0.25 * s - 1e-9) & (d_home <= 0.4 * s + 1e-9)
+    assert (in_volume | near).all()
+    assert (near & ~in_volume).mean() > 0.05 and (in_volume & ~near).mean() > 0.3  # both kinds occur
+    assert (p[:, 0, 0] >= p[:, 1, 0]).all()  # the left hand takes the point further left
+    # the grid stays the default and is untouched by the option
+    g = ReachingGenerator(rig, ReachConfig(clips=48, frames=300))._targets(clip_specs(ReachConfig(clips=48)))
+    assert (g[2][valid] >= 0).all()
+    with pytest.raises(ValueError, match="unknown spawn"):
+        ReachingGenerator(rig, ReachConfig(spawn="anywhere"))

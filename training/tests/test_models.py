@@ -371,3 +371,31 @@ def test_aligned_e3_pulls_the_latent_to_the_source_and_keeps_the_core(data_dir, 
     assert err[1] < 0.75 * err[0], err  # the same clips on R1 and R4 now meet in one latent
     for a, b in zip(source.mogen.state_dict().values(), m_aligned.mogen.state_dict().values()):
         assert torch.equal(a, b)  # still E3: the core is frozen
+
+
+def test_skeleton_pose_is_the_rigs_skeleton_under_the_decoded_rotations():
+    """OMGConfig.skeleton: the pose a step returns has the positions forward kinematics of its
+    own rotations gives (what the page draws), exact bone lengths, orthonormal rotations."""
+    from onerig.data.features import joint_positions, joint_rotations
+    from onerig.kinematics import forward_kinematics, local_from_global, sixd_to_matrix
+    rig = load_rig("R5")
+    torch.manual_seed(0)
+    m = build("fe-moe", rig.num_joints, rig.selected_joints, rig.key_joints, skeleton=True,
+              parents=rig.parents.tolist(), offsets=rig.offsets.tolist()).eval()
+    plain = build("fe-moe", rig.num_joints, rig.selected_joints, rig.key_joints).eval()
+    plain.load_state_dict(m.state_dict())
+    x = torch.randn(6, m.mean.numel())
+    with torch.no_grad():
+        pose = m.step(x[:, m.sl["P"]], x[:, m.sl["S"]], x[:, m.sl["V"]])["pose"].double()
+        raw = plain.step(x[:, m.sl["P"]], x[:, m.sl["S"]], x[:, m.sl["V"]])["pose"].double()
+    j, par = rig.num_joints, list(rig.parents)
+    pos, rot = joint_positions(pose, j), sixd_to_matrix(joint_rotations(pose, j))
+    fk, _ = forward_kinematics(par, torch.tensor(rig.offsets), local_from_global(par, rot), pos[:, 0])
+    assert (pos - fk).abs().max() < 1e-5
+    child = np.nonzero(rig.parents >= 0)[0]
+    bones = (pos[:, child] - pos[:, rig.parents[child]]).norm(dim=-1)
+    assert (bones - torch.tensor(rig.bone_lengths)).abs().max() < 1e-5
+    # the rotations are the decoded ones, orthonormalised; the root and velocities are the decoded ones
+    assert torch.allclose(rot, sixd_to_matrix(joint_rotations(raw, j)), atol=1e-6)
+    assert torch.allclose(pos[:, 0], joint_positions(raw, j)[:, 0], atol=1e-6)
+    assert (pos - joint_positions(raw, j)).abs().max() > 1e-3  # a random network's own positions are not the skeleton's

@@ -57,7 +57,10 @@ def dataset_path(data: str | Path, rig: str) -> Path:
 
 
 def split_indices(d: dict, split: str) -> np.ndarray:
-    """Clip indices of one split ("train", "val" or "test") of a loaded dataset."""
+    """Clip indices of one split ("train", "val" or "test") of a loaded dataset, or of all its
+    clips ("all": for a held-out set such as the off-grid targets, every clip is a test clip)."""
+    if split == "all":
+        return np.arange(len(d["split"]))
     return np.nonzero(d["split"] == SPLITS.index(split))[0]
 
 

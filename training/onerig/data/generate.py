@@ -59,7 +59,7 @@ def generate_cli(args) -> int:
         raise RigError(f"--clips: must be at least 1 (got {args.clips})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = ReachConfig(clips=args.clips, seed=args.seed)
+    cfg = ReachConfig(clips=args.clips, seed=args.seed, spawn=args.spawn)
     workers = args.workers or min(len(names), os.cpu_count() or 1)
     t0 = time.time()
     ctx = mp.get_context("spawn")

@@ -34,6 +34,7 @@ from onerig.rigs import Rig
 REFERENCE_HIPS_HEIGHT = 1.0  # m
 SETTINGS = [(reps, rot, radius, mode)
             for reps in (1, 2, 3) for rot in (False, True) for radius in (0.7, 0.35) for mode in ("adjacent", "opposite")]
+SPAWNS = ("grid", "offgrid")
 # hand state machine
 WAIT, REACH, HOLD, RETURN, HOME, DONE = range(6)
 
@@ -49,6 +50,12 @@ class ReachConfig:
     levels: int = 5
     points_per_level: int = 8
     contact_radius: float = 0.1
+    # where targets spawn: "grid", the thesis's cylinder points (levels x points_per_level on two
+    # radii); "offgrid", held-out targets anywhere a user might click: random points of the
+    # reach volume (between and on both radii, heights of the cylinder, front +-90 degrees) and,
+    # with probability near_body, points 0.25-0.4 (scaled) metres from the resting hand
+    spawn: str = "grid"
+    near_body: float = 0.3
     hold_frames: int = 5
     start_delay_frames: int = 15  # each hand starts after a random 0..N frame delay
     reach_time: tuple = (0.40, 0.60)  # T = a + b * distance / scale (s), Fitts-like
@@ -257,6 +264,8 @@ class Clips:
 
 class ReachingGenerator:
     def __init__(self, rig: Rig, cfg: ReachConfig):
+        if cfg.spawn not in SPAWNS:
+            raise ValueError(f"unknown spawn {cfg.spawn!r}; known: {', '.join(SPAWNS)}")
         self.rig, self.cfg = rig, cfg
         self.ik = ReachIK(rig, cfg.ik)
         self.kin = self.ik.kin
@@ -281,8 +290,11 @@ class ReachingGenerator:
         point = np.zeros((n, rmax, 2), dtype=np.int64)
         for c, s in enumerate(specs):
             for r, (a, b) in enumerate(s.points):
-                pa = spawn_point(cfg, a, s.radius, self.centre, self.scale)
-                pb = spawn_point(cfg, b, s.radius, self.centre, self.scale)
+                if cfg.spawn == "offgrid":  # index -1: not a grid point
+                    (pa, a), (pb, b) = (self._offgrid_point(rng, 0), -1), (self._offgrid_point(rng, 1), -1)
+                else:
+                    pa = spawn_point(cfg, a, s.radius, self.centre, self.scale)
+                    pb = spawn_point(cfg, b, s.radius, self.centre, self.scale)
                 # the point further to the character's left (+X) goes to the left hand
                 (pl, il), (pr, ir) = ((pa, a), (pb, b)) if pa[0] >= pb[0] else ((pb, b), (pa, a))
                 pos[c, r] = pl, pr
@@ -299,6 +311,19 @@ class ReachingGenerator:
         natural = target_rotation(torch.tensor(pos), torch.tensor(sh), torch.tensor(home[self.ik.hands]), self.home_rot)
         rot = (natural @ torch.tensor(rot)).numpy()
         return pos, rot, point
+
+    def _offgrid_point(self, rng: np.random.Generator, hand: int) -> np.ndarray:
+        """A held-out target off the thesis's grid (ReachConfig.spawn "offgrid"), world space."""
+        cfg = self.cfg
+        if rng.uniform() < cfg.near_body:  # near the resting hand, in front of the body's plane
+            d = rng.normal(size=3)
+            d[2] = abs(d[2])
+            d /= np.linalg.norm(d)
+            return self.home[hand].numpy() + self.scale * rng.uniform(0.25, 0.4) * d
+        phi = math.radians(rng.uniform(-90.0, 90.0))  # from +Z (forward) toward +X (left)
+        r = self.scale * rng.uniform(min(cfg.radii), max(cfg.radii))
+        y = self.centre[1] + self.scale * cfg.cylinder_height * rng.uniform(-0.5, 0.5)
+        return np.array([self.centre[0] + r * math.sin(phi), y, self.centre[2] + r * math.cos(phi)])
 
     def reachable(self, pos: np.ndarray, rot: np.ndarray):
         """Static check: can both hands reach these targets at once, given unlimited time?

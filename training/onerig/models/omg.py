@@ -16,7 +16,9 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from onerig.data.features import N_COST, N_CONTROL, N_PHASE, costs_from_pose, groups, input_layout, pose_width
+from onerig.data.features import (BLOCKS, N_COST, N_CONTROL, N_PHASE, costs_from_pose, groups, input_layout,
+                                   joint_positions, joint_rotations, pose_width)
+from onerig.kinematics import ancestor_matrix, matrix_to_6d, sixd_to_matrix, skeleton_positions
 from onerig.models.layers import CLUSTERS, MLP3, LSTMGen, MoE
 
 TECHNIQUES = ("fe", "fc-in", "fc-cat", "fs")
@@ -42,6 +44,12 @@ class OMGConfig:
     phase_blend: float = 0.9  # next phase = blend * phase + (1 - blend) * update (thesis eq. 23)
     residual: bool = True  # MoGen predicts the change of the latent: z_next = z + MoGen(...)
     dec_alpha: float = 1.0
+    # skeleton: the pose a step returns (fed back, scored, drawn) is the rig's skeleton posed by
+    # the decoded rotations (OMG.skeleton_pose); parents, offsets [J, 3] and fps of the rig
+    skeleton: bool = False
+    parents: list = field(default_factory=list)
+    offsets: list = field(default_factory=list)
+    fps: float = 60.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -89,6 +97,14 @@ class OMG(nn.Module):
         else:
             raise ValueError(f"unknown MoGen {cfg.mogen!r}")
         self.sl = groups(cfg.joints)
+        if cfg.skeleton:
+            if len(cfg.parents) != cfg.joints or len(cfg.offsets) != cfg.joints:
+                raise ValueError(f"skeleton: {len(cfg.parents)} parents and {len(cfg.offsets)} offsets for {cfg.joints} joints")
+            offsets = torch.tensor(cfg.offsets, dtype=torch.float32)
+            offsets[torch.tensor(cfg.parents) < 0] = 0.0  # the root has no bone
+            self.register_buffer("sk_parents", torch.tensor(cfg.parents).clamp_min(0), persistent=False)
+            self.register_buffer("sk_offsets", offsets, persistent=False)
+            self.register_buffer("sk_ancestors", ancestor_matrix(cfg.parents).float(), persistent=False)
 
     # ---- normalisation (frozen buffers, set from the rig's train split) -------------------
     def set_stats(self, mean, std) -> None:
@@ -122,6 +138,21 @@ class OMG(nn.Module):
         the model's own pose back through this, which is how a moved target takes effect."""
         return torch.cat([control[..., :-N_COST], costs_from_pose(pose, control, self.cfg.joints, self.cfg.key)], -1)
 
+    def skeleton_pose(self, decoded: torch.Tensor) -> torch.Tensor:
+        """The rig's skeleton posed by a decoded pose [B, 12J]: rotations orthonormalised (as the
+        page decodes them), positions by forward kinematics with the rig's offsets from the
+        decoded root joint. What is fed back, scored and drawn is then one pose, with exact bone
+        lengths. The velocities stay the decoded ones: velocities taken as the skeleton's
+        frame-to-frame differences (x fps) amplify every position error 60-fold into the next
+        input, and autoregressive training diverged with them (docs/training.md)."""
+        j = self.cfg.joints
+        rot = sixd_to_matrix(joint_rotations(decoded, j))
+        pos = skeleton_positions(rot, joint_positions(decoded, j)[..., 0, :], self.sk_parents, self.sk_offsets,
+                                 self.sk_ancestors)
+        vel = decoded[..., slice(*input_layout(j)["pose"]["vel"])]
+        blocks = {"pos": pos.flatten(-2), "rot": matrix_to_6d(rot).flatten(-2), "vel": vel}
+        return torch.cat([blocks[b] for b, g, _, _ in BLOCKS if g == "S"], -1)
+
     def step(self, phase, pose, control, state=None):
         """One frame. Returns dict: phase, pose, cost, gating, state, z, z_next, reg (losses)."""
         z = self.encode(pose)
@@ -138,7 +169,10 @@ class OMG(nn.Module):
             z_next = z + z_next
         b = self.cfg.phase_blend
         next_phase = b * phase + (1 - b) * self.denormalise(d_phase, "P")
-        return {"phase": next_phase, "pose": self.decode(z_next), "cost": self.denormalise(cost, "cost"),
+        next_pose = self.decode(z_next)
+        if self.cfg.skeleton:
+            next_pose = self.skeleton_pose(next_pose)
+        return {"phase": next_phase, "pose": next_pose, "cost": self.denormalise(cost, "cost"),
                 "gating": gating, "state": state, "z": z, "z_next": z_next, "reg": reg}
 
     def forward(self, phase, pose, control, state=None):

@@ -33,6 +33,7 @@ class Budget:
     lr_step: int = 80  # optimiser steps between x0.9 learning-rate decays (80: the thesis)
     window: int = 13  # frames per training window (13: the thesis)
     ema: float = 0.0  # decay of the weights' exponential moving average that is evaluated (0: none, the thesis)
+    skeleton: bool = False  # the pose fed back and scored is the rig's skeleton posed by the decoded rotations
 
 
 PROFILES = {
@@ -85,6 +86,10 @@ class TrainConfig:
     # the average is what validates, evaluates, warm-starts and ships, the raw weights only train
     # on. 0: none (the thesis). None: the profile's
     ema: float | None = None
+    # the pose a step returns (fed back, scored, drawn) is the rig's skeleton posed by the decoded
+    # rotations (OMG.skeleton_pose): exact bone lengths, and the page draws what is measured.
+    # False: the decoded positions themselves (the thesis). None: the profile's
+    skeleton: bool | None = None
     seed: int = 2021
     discriminator: bool = True
     phase_blend: float = 0.9
@@ -113,6 +118,7 @@ class TrainConfig:
         return dataclasses.replace(self, epochs=self.epochs or b.epochs, lr=lr, window_fraction=wf,
                                    lr_step=self.lr_step or b.lr_step, window=self.window or b.window,
                                    ema=self.ema if self.ema is not None else b.ema,
+                                   skeleton=self.skeleton if self.skeleton is not None else b.skeleton,
                                    ar_milestones=tuple(self.ar_milestones or b.ar_milestones),
                                    max_clips=self.max_clips if self.max_clips is not None else b.max_clips)
 

@@ -99,9 +99,11 @@ def config_differences(stored: dict, cfg: TrainConfig) -> str:
     return ", ".join(f"{k} {old[k]!r} -> {new[k]!r}" for k in new if old[k] != new[k] and k != "runs")
 
 
-def model_for(cfg: TrainConfig, rig, mean, std) -> OMG:
+def model_for(cfg: TrainConfig, rig, mean, std, fps: float) -> OMG:
+    skeleton = {"skeleton": True, "parents": rig.parents.tolist(), "offsets": rig.offsets.tolist(),
+                "fps": fps} if cfg.skeleton else {}
     model = build(cfg.model, rig.num_joints, rig.selected_joints, rig.key_joints, phase_blend=cfg.phase_blend,
-                  **cfg.model_overrides)
+                  **skeleton, **cfg.model_overrides)
     model.set_stats(mean, std)
     return model
 
@@ -191,7 +193,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
     run.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    model = model_for(cfg, rig, mean, std)
+    model = model_for(cfg, rig, mean, std, dataset["schema"]["fps"])
     sources = source_digests(cfg)  # what this run starts from, before anything is loaded
     if cfg.ae_from:
         ae = load_model(cfg.ae_from)
