@@ -182,15 +182,39 @@ def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generato
     return recon / steps, reg, torch.stack(fakes, 1)
 
 
-def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None = None) -> Path:
-    """Train (or resume) one run; returns its folder. stop_after_epoch simulates an interruption."""
-    from tqdm import tqdm
+@dataclasses.dataclass
+class Run:
+    """One run's training state: what train() sets up, resumes, steps and checkpoints."""
+    cfg: TrainConfig
+    folder: Path
+    model: OMG
+    params: list
+    ema: AveragedModel | None
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LRScheduler
+    disc: Discriminator | None
+    dopt: torch.optim.Optimizer | None
+    gen: torch.Generator
+    sources: dict
+    train_x: torch.Tensor
+    val_x: torch.Tensor
+    src: OMG | None = None  # aligned E3/E4: the source model and its rig's poses of the clips
+    src_poses: torch.Tensor | None = None
+    epoch: int = 0
+    history: list = dataclasses.field(default_factory=list)
 
-    cfg = cfg.resolved()
-    torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
+    @property
+    def shipped(self) -> OMG:
+        """The weights that validate, evaluate and ship: the moving average when kept."""
+        return self.ema.module if self.ema else self.model
+
+
+def setup(cfg: TrainConfig) -> Run:
+    """A resolved config -> its run at epoch 0: data, model (autoencoder and warm start loaded,
+    what does not train frozen), optimisers, random generator, the sources' digests."""
     rig, train_x, val_x, mean, std, dataset = load_clips(cfg)
-    run = Path(cfg.runs) / cfg.run_name()
-    run.mkdir(parents=True, exist_ok=True)
+    folder = Path(cfg.runs) / cfg.run_name()
+    folder.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model = model_for(cfg, rig, mean, std, dataset["schema"]["fps"])
@@ -219,89 +243,118 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
     use_disc = cfg.discriminator and cfg.experiment != "E0"
     disc = Discriminator(cfg.window - 1, model.sl["S"].stop - model.sl["S"].start) if use_disc else None
     dopt = torch.optim.AdamW(disc.parameters(), lr=1e-4) if disc else None
-    start_epoch, history = 0, []
-    ck_path = run / CHECKPOINT
-    if ck_path.exists():
-        ck = load_checkpoint(ck_path)
-        diff = config_differences(json.loads(ck["config"]), cfg)
-        if diff:
-            raise TrainError(f"{ck_path}: existing run has a different config ({diff}); use another --runs folder")
-        changed = changed_sources(json.loads(ck["sources"]), sources)
-        if changed:
-            raise TrainError(f"{ck_path}: its {' and '.join(changed)} run was retrained since this run started; "
-                             "move it away to retrain it, or use another --runs folder")
-        model.load_state_dict(ck["model"])
-        if ema:
-            ema.module.load_state_dict(ck["ema"])
-            ema.n_averaged.fill_(int(ck["ema_updates"]))
-        opt.load_state_dict(ck["optim"])
-        sched.load_state_dict(ck["sched"])
-        if disc:
-            disc.load_state_dict(ck["disc"])
-            dopt.load_state_dict(ck["dopt"])
-        gen.set_state(ck["gen"])
-        torch.set_rng_state(ck["torch_rng"])
-        start_epoch, history = ck["epoch"], json.loads(ck["history"])
-    (run / CONFIG).write_text(json.dumps({"train": cfg.to_dict(), "model": model.cfg.to_dict()}, indent=1))
+    return Run(cfg, folder, model, params, ema, opt, sched, disc, dopt, gen, sources, train_x, val_x, src, src_poses)
 
-    poses = train_x.reshape(-1, train_x.shape[-1])[:, model.sl["S"]] if cfg.experiment == "E0" else None
-    n = len(train_x) if poses is None else len(poses)
+
+def resume(r: Run) -> None:
+    """Continue r from its folder's checkpoint, if there is one: refused if the run was started
+    with another config or its sources were retrained since."""
+    path = r.folder / CHECKPOINT
+    if not path.exists():
+        return
+    ck = load_checkpoint(path)
+    diff = config_differences(json.loads(ck["config"]), r.cfg)
+    if diff:
+        raise TrainError(f"{path}: existing run has a different config ({diff}); use another --runs folder")
+    changed = changed_sources(json.loads(ck["sources"]), r.sources)
+    if changed:
+        raise TrainError(f"{path}: its {' and '.join(changed)} run was retrained since this run started; "
+                         "move it away to retrain it, or use another --runs folder")
+    r.model.load_state_dict(ck["model"])
+    if r.ema:
+        r.ema.module.load_state_dict(ck["ema"])
+        r.ema.n_averaged.fill_(int(ck["ema_updates"]))
+    r.opt.load_state_dict(ck["optim"])
+    r.sched.load_state_dict(ck["sched"])
+    if r.disc:
+        r.disc.load_state_dict(ck["disc"])
+        r.dopt.load_state_dict(ck["dopt"])
+    r.gen.set_state(ck["gen"])
+    torch.set_rng_state(ck["torch_rng"])
+    r.epoch, r.history = ck["epoch"], json.loads(ck["history"])
+
+
+def batch_loss(r: Run, idx: torch.Tensor, p_ar: float, poses: torch.Tensor | None):
+    """The loss of one batch (clip indices idx; E0: pose indices into poses) -> (loss, recon,
+    reg losses, the windows and the model's poses for the discriminator, frames trained)."""
+    model, cfg = r.model, r.cfg
+    if poses is not None:  # E0: reconstruct single poses
+        target = model.normalise(poses[idx], "S")
+        recon = F.mse_loss(model.dec(model.encode(poses[idx])), target)
+        return recon, recon, {}, None, None, len(idx)
+    w = windows(r.train_x[idx], cfg.window)
+    keep = kept_windows(len(w), cfg, r.gen)
+    w = w[keep]
+    recon, reg, fakes = rollout_window(model, w, p_ar, r.gen, cfg.ae_weight, cfg.cost_weight)
+    if r.src is not None:
+        reg["align"] = cfg.align_weight * align_loss(model, r.src, w[..., model.sl["S"]],
+                                                     windows(r.src_poses[idx], cfg.window)[keep])
+    return recon + sum(reg.values(), torch.zeros(())), recon, reg, w, fakes, w.shape[0] * (w.shape[1] - 1)
+
+
+def train_epoch(r: Run, bar) -> dict:
+    """One epoch of optimiser steps -> its history row (losses, speed, validation)."""
+    cfg, model = r.cfg, r.model
+    poses = r.train_x.reshape(-1, r.train_x.shape[-1])[:, model.sl["S"]] if cfg.experiment == "E0" else None
+    n = len(r.train_x) if poses is None else len(poses)
     per = cfg.batch_clips if poses is None else cfg.ae_batch
     batches = (n + per - 1) // per
-    bar = tqdm(total=cfg.epochs * batches, initial=start_epoch * batches, disable=not progress,
-               desc=cfg.run_name(), unit="batch")
-    for epoch in range(start_epoch, cfg.epochs):
-        model.train()
-        p_ar = cfg.ar_probability(epoch)
-        perm = torch.randperm(n, generator=gen)
-        t0, sums, frames = time.time(), {}, 0
-        for b in range(batches):
-            idx = perm[b * per:(b + 1) * per]
-            if poses is not None:  # E0: reconstruct single poses
-                target = model.normalise(poses[idx], "S")
-                recon, reg, fakes, size = F.mse_loss(model.dec(model.encode(poses[idx])), target), {}, None, len(idx)
-            else:
-                w = windows(train_x[idx], cfg.window)
-                keep = kept_windows(len(w), cfg, gen)
-                w = w[keep]
-                recon, reg, fakes = rollout_window(model, w, p_ar, gen, cfg.ae_weight, cfg.cost_weight)
-                if src is not None:
-                    reg["align"] = cfg.align_weight * align_loss(
-                        model, src, w[..., model.sl["S"]], windows(src_poses[idx], cfg.window)[keep])
-                size = w.shape[0] * (w.shape[1] - 1)
-            loss = recon + sum(reg.values(), torch.zeros(()))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            if ema:
-                ema.update_parameters(model)
-            frames += size
-            logs = {"loss": loss.item(), "recon": recon.item(), **{k: float(v.detach()) for k, v in reg.items()}}
-            if disc:
-                logs.update(_disc_step(model, disc, dopt, w, fakes.detach(), gen))
-            for k, v in logs.items():
-                sums[k] = sums.get(k, 0.0) + v
-            bar.update(1)
-            bar.set_postfix(epoch=epoch + 1, loss=f"{logs['loss']:.4f}", p_ar=p_ar)
-        secs = time.time() - t0
-        shipped = ema.module if ema else model
-        row = {"epoch": epoch + 1, "p_ar": p_ar, "lr": sched.get_last_lr()[0], "seconds": round(secs, 2),
-               "frames_per_s": round(frames / secs, 1), **{k: v / batches for k, v in sums.items()},
-               "val_recon": validate_ae(shipped, val_x) if poses is not None else validate(shipped, val_x, cfg.window)}
-        history.append(row)
-        _save(ck_path, cfg, model, ema, opt, sched, disc, dopt, gen, epoch + 1, history, sources)
-        _write_curves(run, history)
-        if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch:
-            bar.close()
-            return run
-    bar.close()
-    (run / METRICS).write_text(json.dumps({"run": cfg.run_name(), "commit": source_commit(),
-                                                  "sources": sources,
-                                                  "final": history[-1] if history else {},
-                                                  "parameters": sum(p.numel() for p in model.parameters()),
-                                                  "trainable": sum(p.numel() for p in params)}, indent=1))
-    return run
+    model.train()
+    p_ar = cfg.ar_probability(r.epoch)
+    perm = torch.randperm(n, generator=r.gen)
+    t0, sums, frames = time.time(), {}, 0
+    for b in range(batches):
+        loss, recon, reg, w, fakes, size = batch_loss(r, perm[b * per:(b + 1) * per], p_ar, poses)
+        r.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        r.opt.step()
+        r.sched.step()
+        if r.ema:
+            r.ema.update_parameters(model)
+        frames += size
+        logs = {"loss": loss.item(), "recon": recon.item(), **{k: float(v.detach()) for k, v in reg.items()}}
+        if r.disc:
+            logs.update(_disc_step(model, r.disc, r.dopt, w, fakes.detach(), r.gen))
+        for k, v in logs.items():
+            sums[k] = sums.get(k, 0.0) + v
+        bar.update(1)
+        bar.set_postfix(epoch=r.epoch + 1, loss=f"{logs['loss']:.4f}", p_ar=p_ar)
+    secs = time.time() - t0
+    val = validate_ae(r.shipped, r.val_x) if poses is not None else validate(r.shipped, r.val_x, cfg.window)
+    return {"epoch": r.epoch + 1, "p_ar": p_ar, "lr": r.sched.get_last_lr()[0], "seconds": round(secs, 2),
+            "frames_per_s": round(frames / secs, 1), **{k: v / batches for k, v in sums.items()}, "val_recon": val}
+
+
+def batches_per_epoch(cfg: TrainConfig, train_x: torch.Tensor) -> int:
+    n, per = (len(train_x) * train_x.shape[1], cfg.ae_batch) if cfg.experiment == "E0" else (len(train_x), cfg.batch_clips)
+    return (n + per - 1) // per
+
+
+def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None = None) -> Path:
+    """Train (or resume) one run; returns its folder. stop_after_epoch simulates an interruption."""
+    from tqdm import tqdm
+
+    cfg = cfg.resolved()
+    torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
+    r = setup(cfg)
+    resume(r)
+    (r.folder / CONFIG).write_text(json.dumps({"train": cfg.to_dict(), "model": r.model.cfg.to_dict()}, indent=1))
+    batches = batches_per_epoch(cfg, r.train_x)
+    with tqdm(total=cfg.epochs * batches, initial=r.epoch * batches, disable=not progress, desc=cfg.run_name(),
+              unit="batch") as bar:
+        while r.epoch < cfg.epochs:
+            r.history.append(train_epoch(r, bar))
+            r.epoch += 1
+            _save(r.folder / CHECKPOINT, cfg, r.model, r.ema, r.opt, r.sched, r.disc, r.dopt, r.gen, r.epoch,
+                  r.history, r.sources)
+            _write_curves(r.folder, r.history)
+            if stop_after_epoch is not None and r.epoch >= stop_after_epoch:
+                return r.folder
+    (r.folder / METRICS).write_text(json.dumps({
+        "run": cfg.run_name(), "commit": source_commit(), "sources": r.sources,
+        "final": r.history[-1] if r.history else {}, "parameters": sum(p.numel() for p in r.model.parameters()),
+        "trainable": sum(p.numel() for p in r.params)}, indent=1))
+    return r.folder
 
 
 def source_digests(cfg: TrainConfig) -> dict:
