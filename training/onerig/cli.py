@@ -177,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="clips to evaluate (all: every clip, for a held-out set such as data --spawn offgrid)")
     s.add_argument("--max-clips", type=int)
     s.add_argument("--out", help="metrics JSON (default: in the run folder)")
+    s.add_argument("--drawn", action="store_true",
+                   help="score the pose the page draws (the skeleton under the predicted rotations), not the model's positions")
     s.add_argument("--stability", type=int, metavar="FRAMES",
                    help="also run a closed loop of FRAMES frames with fresh random targets (e.g. 10000)")
     s.set_defaults(func=cmd_eval)

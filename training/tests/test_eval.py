@@ -217,3 +217,22 @@ def test_reactive_loop_waits_for_a_late_hand(data):
     torch.testing.assert_close(y[:, -1, sl["V"]][..., :3], sched.current[:, 0, :3])
     rec = costs_from_pose(y[:, :, sl["S"]], y[:, :, sl["V"]], rig.num_joints, rig.key_joints)
     torch.testing.assert_close(y[:, :, sl["cost"]], rec)
+
+
+def test_drawn_pose_is_the_skeleton_under_the_rotations(data):
+    """The data is its own skeleton (drawn == stored); a rotation error moves the drawn hand,
+    not the stored positions."""
+    from onerig.data.features import groups, joint_positions
+    from onerig.eval import DrawnPose
+    d, rig = data
+    x = load_dataset_x(d / "R4.npz")[:3]
+    dp = DrawnPose(rig)
+    assert np.abs(dp.clips(x) - x).max() < 1e-5
+    bad = x.copy()
+    sl, j = groups(rig.num_joints)["S"], rig.num_joints
+    rot0 = sl.start + 3 * j + 6 * rig.role("left_upper_arm")
+    bad[..., rot0:rot0 + 3] = [1.0, 0.0, 0.0]  # the upper arm's forward axis turned sideways
+    hand = rig.role("left_hand")
+    moved = joint_positions(dp.clips(bad)[..., sl], j)[..., hand, :] - joint_positions(x[..., sl], j)[..., hand, :]
+    assert np.linalg.norm(moved, axis=-1).min() > 0.05
+    assert np.array_equal(joint_positions(bad[..., sl], j), joint_positions(x[..., sl], j))

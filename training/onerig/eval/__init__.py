@@ -26,7 +26,7 @@ from onerig.data.features import (K, N_COST, N_TARGETS, groups, input_layout, jo
                                   layout)
 from onerig.data.reaching import ReachConfig, TargetSchedule, rig_scale
 from onerig.data.report import FOOT_SKATE_H
-from onerig.kinematics import sixd_to_matrix
+from onerig.kinematics import ancestor_matrix, sixd_to_matrix, skeleton_positions
 from onerig.models.omg import OMG
 from onerig.rigs import Rig, parse_rig
 
@@ -52,6 +52,36 @@ def closed_loop(model: OMG, x: torch.Tensor) -> torch.Tensor:
         control = model.control_for(pose, x[:, t, sl["V"]])
         out_x[:, t, sl["P"]], out_x[:, t, sl["S"]], out_x[:, t, sl["V"]] = phase, pose, control
     return out_x
+
+
+class DrawnPose:
+    """The pose the page draws from a pose [..., 12J]: the rig's skeleton under its rotations,
+    from its root joint (web/core/pose.ts, PoseToBones). A model trained with the skeleton pose
+    (OMGConfig.skeleton) returns it already; for one that is not, its drawn hand is not the hand
+    its positions say. Only the positions change."""
+
+    def __init__(self, rig: Rig):
+        self.j = rig.num_joints
+        par = torch.tensor(rig.parents)
+        self.parents, self.ancestors = par.clamp_min(0), ancestor_matrix(list(rig.parents))
+        self.offsets = torch.tensor(rig.offsets) * (par >= 0)[:, None]
+        self.pos = slice(*input_layout(self.j)["pose"]["pos"])
+
+    def __call__(self, pose):
+        t = torch.as_tensor(pose)
+        rot = sixd_to_matrix(joint_rotations(t, self.j).double())
+        pos = skeleton_positions(rot, joint_positions(t, self.j)[..., 0, :].double(), self.parents, self.offsets,
+                                 self.ancestors)
+        out = t.clone()
+        out[..., self.pos] = pos.flatten(-2).to(t.dtype)
+        return out.numpy() if isinstance(pose, np.ndarray) else out
+
+    def clips(self, x: np.ndarray) -> np.ndarray:
+        """Clips [N, T, F]: their pose blocks drawn."""
+        out = x.copy()
+        sl = groups(self.j)["S"]
+        out[..., sl] = self(x[..., sl])
+        return out
 
 
 def hand_target_columns(rig: Rig) -> np.ndarray:
@@ -89,15 +119,16 @@ def clip_schedule(rig: Rig, x: torch.Tensor, cfg: ReachConfig) -> tuple[TargetSc
 
 
 @torch.no_grad()
-def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule) -> torch.Tensor:
+def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule, drawn: bool = False) -> torch.Tensor:
     """Closed loop whose targets react to the model's hands: x [N, T, F] ground-truth clips ->
     the model's clips [N, T, F] (their X^V holds the targets it saw). The clip gives only its
     first frame and its targets (`sched`, from clip_schedule); spawns, holds, despawns and
     give-ups follow the schedule's rule on the decoded hands, and it records when each target
-    spawned and was touched."""
+    spawned and was touched. drawn: the hands that touch are those of the drawn pose (DrawnPose)."""
     model.eval()
     sl, j = model.sl, rig.num_joints
     hands = [rig.role("left_hand"), rig.role("right_hand")]
+    seen = DrawnPose(rig) if drawn else (lambda p: p)
     cols = hand_target_columns(rig) - sl["V"].start  # within X^V
     phase, pose, targets = x[:, 0, sl["P"]], x[:, 0, sl["S"]], x[:, 0, sl["V"]].clone()
     out_x, state = x.clone(), None
@@ -107,7 +138,7 @@ def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule) 
             out = model.step(phase, pose, control, state)
             state, phase, pose = out["state"], out["phase"], out["pose"]
         sched.begin_frame(t, hand)  # events on the hands of the frame before
-        hand = joint_positions(pose, j)[:, hands]
+        hand = joint_positions(seen(pose), j)[:, hands]
         sched.end_frame(t, hand)
         for h in range(2):
             targets[:, cols[h]] = sched.current[:, h]
@@ -116,11 +147,11 @@ def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule) 
     return out_x
 
 
-def reactive_metrics(rig: Rig, model: OMG, x: np.ndarray, cfg: ReachConfig) -> dict:
+def reactive_metrics(rig: Rig, model: OMG, x: np.ndarray, cfg: ReachConfig, drawn: bool = False) -> dict:
     """Contact accuracy of the reactive closed loop over the targets the data spawned, and how
     many frames after its spawn each target was touched (model and data, where both touched)."""
     sched, order = clip_schedule(rig, torch.from_numpy(x), cfg)
-    reactive_loop(model, rig, torch.from_numpy(x), sched)
+    reactive_loop(model, rig, torch.from_numpy(x), sched, drawn)
     j = rig.num_joints
     hands = [rig.role("left_hand"), rig.role("right_hand")]
     t_pos = joint_positions(x[..., groups(j)["S"]], j)
@@ -326,7 +357,10 @@ def delayed(x: np.ndarray, k: int) -> np.ndarray:
     return np.concatenate([np.repeat(x[:, :1], k, 1), x[:, :-k]], 1)
 
 
-def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_clips: int | None = None) -> dict:
+def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_clips: int | None = None,
+             drawn: bool = False) -> dict:
+    """Metrics of a model's closed loops (or of the data itself) on a split of a dataset file.
+    drawn: score the pose the page draws (DrawnPose) instead of the model's positions."""
     d = load_dataset(data_file)
     rig = parse_rig(d["schema"]["rig"], str(data_file))
     x = d["X"][split_indices(d, split)[:max_clips]]
@@ -338,10 +372,12 @@ def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_
         return {"rig": rig.name, "model": "ground-truth", "split": split, "closed_loop": score(x),
                 "contact_accuracy_when_late": {str(k): score(delayed(x, k))["contact_accuracy"] for k in LATE_FRAMES}}
     xt = torch.from_numpy(x)
+    seen = DrawnPose(rig).clips if drawn else (lambda c: c)
     return {"rig": rig.name, "split": split, "eval_version": EVAL_VERSION,
-            "closed_loop": score(closed_loop(model, xt).numpy()),
-            "reactive": reactive_metrics(rig, model, x, cfg),
-            "one_step": score(one_step(model, xt).numpy()), **complexity(model)}
+            "pose": "drawn" if drawn else "model",
+            "closed_loop": score(seen(closed_loop(model, xt).numpy())),
+            "reactive": reactive_metrics(rig, model, x, cfg, drawn),
+            "one_step": score(seen(one_step(model, xt).numpy())), **complexity(model)}
 
 
 @torch.no_grad()
@@ -413,7 +449,7 @@ def eval_cli(args) -> int:
             raise OneRigError("eval: give a run folder or checkpoint, or --ground-truth RIG")
         model, train_cfg = load_run(args.run)
         data = dataset_path(args.data, train_cfg["rig"])
-        res = evaluate(model, data, args.split, args.max_clips)
+        res = evaluate(model, data, args.split, args.max_clips, drawn=args.drawn)
         src = Path(args.run)
         res["run"] = src.name if src.is_dir() else (src.parent.name if src.name == "checkpoint.pt" else src.stem)
         if args.stability:
