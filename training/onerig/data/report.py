@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from onerig.data.dataset import CONTACTED, MISSED, NOT_SPAWNED, OUTCOMES, event_column, load_dataset
+from onerig.data.dataset import CONTACTED, MISSED, NOT_SPAWNED, OUTCOMES, SPLITS, event_column, load_dataset
 from onerig.rigs import parse_rig
 
 FOOT_SKATE_H = 0.03  # m, height scale of the foot-skating weight (2 - 2^(h/H))
@@ -84,7 +84,7 @@ def quality_metrics(data: dict) -> dict:
         "hand_speed_peak_mean_m_s": float(speed.max(1).mean()),
         "hand_jerk_mean_m_s3": float(jerk.mean()),
         "max_dof_change_per_frame_deg": float(np.degrees(dq.max())),
-        "split_clips": {k: int((data["split"] == i).sum()) for i, k in enumerate(("train", "val", "test"))},
+        "split_clips": {k: int((data["split"] == i).sum()) for i, k in enumerate(SPLITS)},
         "subset16_clips": int(data["subset16"].sum()),
     }
 
