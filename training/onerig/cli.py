@@ -54,7 +54,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
                       lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align, window_fraction=args.window_fraction,
                       lr_step=args.lr_step, ema=args.ema, cost_weight=args.cost_weight, window=args.window,
-                      skeleton=args.skeleton,
+                      skeleton=args.skeleton, precision=args.precision,
                       ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
     print(f"{train(cfg)}: done")
     return 0
@@ -88,6 +88,12 @@ def cmd_export(args: argparse.Namespace) -> int:
     from onerig.export import export_cli
 
     return export_cli(args)
+
+
+def add_precision(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--precision", choices=["bf16", "fp32"],
+                   help="training arithmetic: bf16 (bf16 matmuls on float32 weights, compiled; float32 where the "
+                        "CPU has no bf16 support) or fp32 (default: the profile's; an interrupted run resumes in its own)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -151,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--skeleton", action=argparse.BooleanOptionalAction, default=None,
                    help="feed back and score the rig's skeleton posed by the decoded rotations (default: the profile's)")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
+    add_precision(s)
     s.add_argument("--align", type=float, default=0.0, metavar="WEIGHT",
                    help="E3/E4: weight of the latent alignment with the source rig's paired clips (0: the thesis)")
     s.set_defaults(func=cmd_train)
@@ -167,6 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also train the latent-alignment study (FE-MoE E3 + alignment on R2-R5; evaluated, not shipped)")
     s.add_argument("--transfer-seeds", type=int, nargs="+", metavar="SEED",
                    help="also train stage 2 (R2-R5) with these seeds, on the same R1 models (evaluated, not shipped)")
+    add_precision(s)
     s.set_defaults(func=cmd_train_set)
 
     s = sub.add_parser("eval", help="closed-loop evaluation of a run (or of the ground truth) to a metrics JSON")

@@ -42,8 +42,13 @@ class ExpertLinear(nn.Module):
         nn.init.uniform_(self.w, -bound, bound)
 
     def forward(self, x, a):
-        e, i, o = self.w.shape
-        y = (x @ self.w.permute(1, 0, 2).reshape(i, e * o)).view(-1, e, o) + self.b  # [B, E, out]
+        if self.w.dim() == 3:  # the stored [E, in, out] parameter
+            e, i, o = self.w.shape
+            w = self.w.permute(1, 0, 2).reshape(i, e * o)
+        else:  # already the [in, E*out] matrix: the fast training path (onerig.train.fast) lays
+            # the parameter out once per batch instead of once per frame
+            w, (e, o) = self.w, self.b.shape
+        y = (x @ w).view(-1, e, o) + self.b  # [B, E, out]
         return (a[..., None] * y).sum(1)
 
     def blended(self, x, a):
@@ -107,7 +112,10 @@ class RBFLayer(nn.Module):
         if not self.training:  # a training loss only (and, as C x C x latent, most of the step's FLOPs)
             return psi, {}
         eye = torch.eye(len(self.mu), device=z.device)
-        return psi, {"ortho": 0.1 * (self.mu @ self.mu.T - eye).abs().mean()}
+        # float32 under autocast too (the bf16 training path): entries of mu mu^T - I near 0
+        # would flip sign, and with them the gradient of |.|
+        with torch.autocast(z.device.type, enabled=False):
+            return psi, {"ortho": 0.1 * (self.mu @ self.mu.T - eye).abs().mean()}
 
 
 class VAELayer(nn.Module):
@@ -122,6 +130,7 @@ class VAELayer(nn.Module):
         mu, lv = self.mu(z), self.logvar(z).clamp(-10, 10)
         if not self.training:
             return mu, {}
+        mu, lv = mu.float(), lv.float()  # float32 under autocast too: the sample and the KL
         psi = mu + torch.exp(0.5 * lv) * torch.randn_like(mu)
         return psi, {"kl": (-0.5 * (1 + lv - mu ** 2 - lv.exp()).sum(-1)).mean()}
 

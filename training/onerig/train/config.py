@@ -34,22 +34,27 @@ class Budget:
     window: int = 13  # frames per training window (13: the thesis)
     ema: float = 0.0  # decay of the weights' exponential moving average that is evaluated (0: none, the thesis)
     skeleton: bool = False  # the pose fed back and scored is the rig's skeleton posed by the decoded rotations
+    # training arithmetic (TrainConfig.precision): bf16 where it pays for its compile time
+    # (onerig.train.fast), fp32 for short runs and tests
+    precision: str = "bf16"
 
 
 PROFILES = {
     # experiment group (or "E1:<model>" for one model's reference run) -> budget; the
     # measurements behind each choice are in docs/training.md ("Training")
-    "paper": {"E0": Budget(200, ()), "E1": Budget(51, (20, 40)), "E2": Budget(31, (10, 20))},
+    "paper": {"E0": Budget(200, ()), "E1": Budget(51, (20, 40)), "E2": Budget(31, (10, 20), precision="fp32")},
     # cpu: fits the demo set in 90 minutes on 2 cores. Window fractions below 1 spend the same
     # compute on more optimiser steps; autoregression starts early (epochs 1 and 2)
     "cpu": {"E0": Budget(40, ()), "E1": Budget(40, (1, 2), window_fraction=0.25),
-            "E2": Budget(40, (1, 2), window_fraction=0.5),
+            # E2-E4: 200 steps, too few to pay for compiling the bf16 step (docs/training.md)
+            "E2": Budget(40, (1, 2), window_fraction=0.5, precision="fp32"),
             # the core every demo rig runs on: four times the others' compute, a slower
             # learning-rate decay, and the moving average of its weights is what ships
             "E1:fe-moe": Budget(160, (1, 2), window_fraction=0.25, lr_step=160, ema=0.999),
             # the LSTM keeps every window (fewer cost it contact accuracy)
             "E1:fe-lstm": Budget(20, (1, 2))},
-    "tiny": {"E0": Budget(2, (), 4), "E1": Budget(2, (1,), 4), "E2": Budget(2, (1,), 4)},
+    "tiny": {"E0": Budget(2, (), 4, precision="fp32"), "E1": Budget(2, (1,), 4, precision="fp32"),
+             "E2": Budget(2, (1,), 4, precision="fp32")},
 }
 # learning rate per profile: the thesis's 1e-4, or 1e-3 where the step budget is small
 # (docs/training.md)
@@ -103,6 +108,13 @@ class TrainConfig:
     # the same clip frame, and the new decoder learns to decode those source latents
     align_weight: float = 0.0
     model_overrides: dict = field(default_factory=dict)
+    # arithmetic of the training step: "bf16" (onerig.train.fast: bf16 matmuls on float32
+    # master weights, compiled) or "fp32" (the float32 step). It says how a run computes, not
+    # what it trains: a finished run counts whatever its precision, and an interrupted run
+    # resumes in the precision it started with (loop.run_precision). bf16 falls back to fp32
+    # on a CPU without bf16 support. Validation, evaluation and export are float32 either way.
+    # None: the profile's
+    precision: str | None = None
 
     def resolved(self) -> "TrainConfig":
         """Fill epochs/milestones/max_clips from the profile where not set."""
@@ -119,6 +131,7 @@ class TrainConfig:
                                    lr_step=self.lr_step or b.lr_step, window=self.window or b.window,
                                    ema=self.ema if self.ema is not None else b.ema,
                                    skeleton=self.skeleton if self.skeleton is not None else b.skeleton,
+                                   precision=self.precision or b.precision,
                                    ar_milestones=tuple(self.ar_milestones or b.ar_milestones),
                                    max_clips=self.max_clips if self.max_clips is not None else b.max_clips)
 

@@ -124,7 +124,8 @@ def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
 
 
 def train_set_cli(args) -> int:
-    base = TrainConfig(profile=args.profile, data=args.data, runs=args.runs, seed=args.seed)
+    base = TrainConfig(profile=args.profile, data=args.data, runs=args.runs, seed=args.seed,
+                       precision=args.precision)
     run_stage(stage0(base), args.workers)
     clusters = tuple(args.clusters or CLUSTER_CHOICES)
     run_stage(stage1(base, clusters), args.workers)

@@ -19,6 +19,7 @@ import csv
 import dataclasses
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -35,6 +36,7 @@ from onerig.models.omg import OMG
 from onerig.rigs import parse_rig
 from onerig.train.checkpoint import CHECKPOINT, CONFIG, METRICS, checkpoint_digest, load_checkpoint, load_model, run_config
 from onerig.train.config import TrainConfig
+from onerig.train.fast import FastRollout, autocast, effective_precision
 
 
 class TrainError(OneRigError):
@@ -95,8 +97,21 @@ def config_differences(stored: dict, cfg: TrainConfig) -> str:
     stored = {k: v for k, v in stored.items() if k in known}
     old = json.loads(json.dumps(TrainConfig(**stored).to_dict()))
     new = json.loads(json.dumps(cfg.to_dict()))
-    # `runs` only says where the folder was written; a run folder moved elsewhere is the same run
-    return ", ".join(f"{k} {old[k]!r} -> {new[k]!r}" for k in new if old[k] != new[k] and k != "runs")
+    return ", ".join(f"{k} {old[k]!r} -> {new[k]!r}" for k in new if old[k] != new[k] and k not in NOT_COMPARED)
+
+
+# fields that say where a run was written (a run folder moved elsewhere is the same run) or how
+# its steps were computed, not what it trains
+NOT_COMPARED = ("runs", "precision")
+
+
+def run_precision(cfg: TrainConfig, stored: dict | None) -> str:
+    """The precision a run trains in: an interrupted run's own (stored: its checkpoint's config;
+    a run written before the field existed trained in fp32), so that it continues exactly as it
+    would have without the interruption; else cfg's where this CPU supports it."""
+    if stored is not None:
+        return stored.get("precision") or "fp32"
+    return effective_precision(cfg.precision)
 
 
 def model_for(cfg: TrainConfig, rig, mean, std, fps: float) -> OMG:
@@ -131,6 +146,14 @@ def windows(clips: torch.Tensor, length: int) -> torch.Tensor:
     """[B, T, F] -> [B * (T-1) // length, length, F] (the thesis's 32 x 299 -> 736 x 13)."""
     n = (clips.shape[1] - 1) // length
     return clips[:, :n * length].reshape(-1, length, clips.shape[-1])
+
+
+def batch_windows(clips: torch.Tensor, idx: torch.Tensor, length: int, keep: torch.Tensor | slice) -> torch.Tensor:
+    """windows(clips[idx], length)[keep], gathered without copying the batch's whole clips first."""
+    per = (clips.shape[1] - 1) // length
+    j = torch.arange(len(idx) * per)[keep]
+    start = (j % per) * length
+    return clips[idx[j // per][:, None], start[:, None] + torch.arange(length)]
 
 
 def kept_windows(n: int, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor | slice:
@@ -200,6 +223,7 @@ class Run:
     val_x: torch.Tensor
     src: OMG | None = None  # aligned E3/E4: the source model and its rig's poses of the clips
     src_poses: torch.Tensor | None = None
+    fast: FastRollout | None = None  # the bf16 rollout (cfg.precision "bf16", E1-E4)
     epoch: int = 0
     history: list = dataclasses.field(default_factory=list)
 
@@ -211,10 +235,17 @@ class Run:
 
 def setup(cfg: TrainConfig) -> Run:
     """A resolved config -> its run at epoch 0: data, model (autoencoder and warm start loaded,
-    what does not train frozen), optimisers, random generator, the sources' digests."""
+    what does not train frozen), optimisers, random generator, the sources' digests. The
+    precision is the one the run trains in here (run_precision)."""
     rig, train_x, val_x, mean, std, dataset = load_clips(cfg)
     folder = Path(cfg.runs) / cfg.run_name()
     folder.mkdir(parents=True, exist_ok=True)
+    ck = folder / CHECKPOINT
+    precision = run_precision(cfg, json.loads(load_checkpoint(ck)["config"]) if ck.exists() else None)
+    if precision != cfg.precision:
+        why = "the precision the run started with" if ck.exists() else "no bf16 support on this CPU"
+        print(f"{cfg.run_name()}: training in {precision}, not {cfg.precision} ({why})", file=sys.stderr)
+        cfg = dataclasses.replace(cfg, precision=precision)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model = model_for(cfg, rig, mean, std, dataset["schema"]["fps"])
@@ -238,12 +269,19 @@ def setup(cfg: TrainConfig) -> Run:
     # the average is the weights after the first optimiser step, then follows every later one;
     # use_buffers keeps the frozen normalisation buffers in it
     ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema), use_buffers=True) if cfg.ema else None
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas))
+    bf16 = cfg.precision == "bf16"
+    # bf16: the fused AdamW kernel (one pass over each parameter instead of a dozen ops)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=tuple(cfg.betas),
+                            fused=True if bf16 else None)
     sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step, cfg.lr_gamma)
     use_disc = cfg.discriminator and cfg.experiment != "E0"
     disc = Discriminator(cfg.window - 1, model.sl["S"].stop - model.sl["S"].start) if use_disc else None
+    if disc and bf16:  # channels-last: its 8- and 16-channel convolutions and poolings run about twice as fast
+        disc.to(memory_format=torch.channels_last)
     dopt = torch.optim.AdamW(disc.parameters(), lr=1e-4) if disc else None
-    return Run(cfg, folder, model, params, ema, opt, sched, disc, dopt, gen, sources, train_x, val_x, src, src_poses)
+    fast = FastRollout(model, cfg.ae_weight, cfg.cost_weight) if bf16 and cfg.experiment != "E0" else None
+    return Run(cfg, folder, model, params, ema, opt, sched, disc, dopt, gen, sources, train_x, val_x, src, src_poses,
+               fast)
 
 
 def resume(r: Run) -> None:
@@ -280,15 +318,19 @@ def batch_loss(r: Run, idx: torch.Tensor, p_ar: float, poses: torch.Tensor | Non
     model, cfg = r.model, r.cfg
     if poses is not None:  # E0: reconstruct single poses
         target = model.normalise(poses[idx], "S")
-        recon = F.mse_loss(model.dec(model.encode(poses[idx])), target)
+        with autocast(cfg.precision):  # mse_loss runs in float32 under autocast
+            recon = F.mse_loss(model.dec(model.encode(poses[idx])), target)
         return recon, recon, {}, None, None, len(idx)
-    w = windows(r.train_x[idx], cfg.window)
-    keep = kept_windows(len(w), cfg, r.gen)
-    w = w[keep]
-    recon, reg, fakes = rollout_window(model, w, p_ar, r.gen, cfg.ae_weight, cfg.cost_weight)
+    keep = kept_windows(len(idx) * ((r.train_x.shape[1] - 1) // cfg.window), cfg, r.gen)
+    w = batch_windows(r.train_x, idx, cfg.window, keep)
+    if r.fast is not None:
+        recon, reg, fakes = r.fast(w, p_ar, r.gen)
+    else:
+        recon, reg, fakes = rollout_window(model, w, p_ar, r.gen, cfg.ae_weight, cfg.cost_weight)
     if r.src is not None:
-        reg["align"] = cfg.align_weight * align_loss(model, r.src, w[..., model.sl["S"]],
-                                                     windows(r.src_poses[idx], cfg.window)[keep])
+        with autocast(cfg.precision):
+            reg["align"] = cfg.align_weight * align_loss(model, r.src, w[..., model.sl["S"]],
+                                                         batch_windows(r.src_poses, idx, cfg.window, keep))
     return recon + sum(reg.values(), torch.zeros(())), recon, reg, w, fakes, w.shape[0] * (w.shape[1] - 1)
 
 
@@ -314,7 +356,7 @@ def train_epoch(r: Run, bar) -> dict:
         frames += size
         logs = {"loss": loss.item(), "recon": recon.item(), **{k: float(v.detach()) for k, v in reg.items()}}
         if r.disc:
-            logs.update(_disc_step(model, r.disc, r.dopt, w, fakes.detach(), r.gen))
+            logs.update(_disc_step(model, r.disc, r.dopt, w, fakes.detach(), r.gen, precision=cfg.precision))
         for k, v in logs.items():
             sums[k] = sums.get(k, 0.0) + v
         bar.update(1)
@@ -337,6 +379,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
     cfg = cfg.resolved()
     torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
     r = setup(cfg)
+    cfg = r.cfg  # in the precision it trains in here
     resume(r)
     (r.folder / CONFIG).write_text(json.dumps({"train": cfg.to_dict(), "model": r.model.cfg.to_dict()}, indent=1))
     batches = batches_per_epoch(cfg, r.train_x)
@@ -379,17 +422,22 @@ def source_commit() -> str:
         return ""
 
 
-def _disc_step(model, disc, dopt, w, fakes, gen, n: int = 64):
-    """One LSGAN step on n random windows: real next poses vs the model's."""
+def _disc_step(model, disc, dopt, w, fakes, gen, n: int = 64, precision: str = "fp32"):
+    """One LSGAN step on n random windows: real next poses vs the model's (bf16: the
+    discriminator's layers under autocast, its scores and losses in float32)."""
     idx = torch.randperm(len(w), generator=gen)[:n]
     real = model.normalise(w[idx, 1:, model.sl["S"]], "S")
     fake = model.normalise(fakes[idx], "S")
-    d_loss = 0.5 * ((disc(real) - 1) ** 2).mean() + 0.5 * (disc(fake) ** 2).mean()
+
+    def score(x):
+        with autocast(precision):
+            return disc(x).float()
+    d_loss = 0.5 * ((score(real) - 1) ** 2).mean() + 0.5 * (score(fake) ** 2).mean()
     dopt.zero_grad(set_to_none=True)
     d_loss.backward()
     dopt.step()
     with torch.no_grad():
-        adv = 0.5 * ((disc(fake) - 1) ** 2).mean()
+        adv = 0.5 * ((score(fake) - 1) ** 2).mean()
     return {"disc": d_loss.item(), "adv": adv.item()}
 
 
