@@ -184,6 +184,22 @@ def test_e3_freezes_the_core_and_e4_trains_it(data_dir, tmp_path, model):
     assert e3.dec.l3.weight.shape[0] == 12 * load_rig("R4").num_joints
 
 
+def test_e3_warm_starts_from_a_packed_checkpoint_and_poses_its_own_skeleton(data_dir, tmp_path):
+    """A shipped (packed) core is a warm start's source too, recorded by its file's digest; the
+    new rig's side may pose its own skeleton (skeleton=True) under the frozen core."""
+    from onerig.train.checkpoint import checkpoint_digest
+    from onerig.train.pack import pack_run
+    (tmp_path / "ck").mkdir()
+    packed = pack_run(train(_cfg(data_dir, tmp_path, discriminator=False), progress=False), tmp_path / "ck")
+    run = train(_cfg(data_dir, tmp_path, rig="R4", experiment="E3", warm_from=str(packed), skeleton=True,
+                     discriminator=False), progress=False)
+    assert json.loads((run / "metrics.json").read_text())["sources"]["warm_from"] == checkpoint_digest(packed)
+    e3, core = load_model(run / CHECKPOINT), load_model(packed)
+    assert e3.cfg.skeleton and not core.cfg.skeleton
+    for a, b in zip(core.mogen.state_dict().values(), e3.mogen.state_dict().values()):
+        assert torch.equal(a, b)  # frozen: the packed core's weights, as they ship
+
+
 def test_config_differences_names_fields_and_fills_new_ones():
     from onerig.train.loop import config_differences
     cfg = TrainConfig(epochs=3, window_fraction=1.0)

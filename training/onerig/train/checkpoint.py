@@ -49,8 +49,10 @@ def deployed_state(ck: dict) -> dict:
 
 
 def checkpoint_digest(run: str | Path) -> str:
-    """sha256 of a run folder's checkpoint file."""
-    return hashlib.sha256((Path(run) / CHECKPOINT).read_bytes()).hexdigest()
+    """sha256 of a run folder's checkpoint file (or of a checkpoint file itself: a packed one
+    that ships can be a warm start's source too)."""
+    path = Path(run)
+    return hashlib.sha256((path if path.is_file() else path / CHECKPOINT).read_bytes()).hexdigest()
 
 
 def run_config(run: str | Path) -> dict:

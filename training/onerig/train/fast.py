@@ -30,6 +30,10 @@ from torch.nn import functional as F
 from onerig.models.layers import ExpertLinear
 from onerig.models.omg import OMG
 
+# features.layout is an lru_cache of a pure function of the joint count: tracing through the
+# cache (what dynamo does, and warns about) computes the same slices
+warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`")
+
 PRECISIONS = ("bf16", "fp32")
 NO_BF16_ENV = "ONERIG_NO_BF16"
 
