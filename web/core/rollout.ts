@@ -161,7 +161,10 @@ export class Rollout {
     out[oo] = this.pose[o]; out[oo + 1] = this.pose[o + 1]; out[oo + 2] = this.pose[o + 2];
   }
 
-  /** Distance from hand `hand` of character i to its target (m). */
+  /**
+   * Distance from hand `hand` of character i to its target (m), the hand's position in the pose
+   * row (the model's; the page tests contacts on the drawn hand, DrawnHands in pose.ts).
+   */
   handDistance(i: number, hand: Hand): number {
     const o = i * this.poseWidth + this.layout.pose.pos.start + 3 * this.key[hand];
     const t = i * this.controlWidth + this.layout.control.targetPos.start + 3 * hand;

@@ -55,7 +55,7 @@ export interface Stats {
   /** ms per simulation frame (all groups), over the last few seconds */
   msPerStep: { p50: number; p95: number };
   framesStepped: number;
-  /** reach events that ended in contact / reach events finished or touched so far */
+  /** reach events that ended in contact (of the drawn hand) / reach events finished or touched so far */
   contactAccuracy: number | null;
   groups: number;
   characters: number;
@@ -87,7 +87,7 @@ export type Reply = { type: 'reply'; id: number } & (
 /**
  * One group's state after a frame, rows in the model's Layout: data = pose [B*poseWidth] |
  * control [B*controlWidth] (the targets, and the costs that drove the step) | gating [B*E] |
- * dist [B*2] (hand to target, m).
+ * dist [B*2] (drawn hand to target, m: the hand the page draws, DrawnHands).
  */
 export interface GroupFrame {
   group: string;
@@ -97,6 +97,7 @@ export interface GroupFrame {
   experts: number;
   data: Float32Array;
 }
+/** A drawn hand came within the rig's contact radius of its target. */
 export interface ContactEvent { group: string; index: number; hand: HandName; frame: number }
 export interface FrameMessage {
   type: 'frame';

@@ -4,6 +4,8 @@
  * (simulated time; `speed` scales it), all characters of a group batched into one session run
  * per frame. After each frame it posts every group's poses as transferable Float32Arrays;
  * the page hands the buffers back (recycle) so nothing is allocated per frame in steady state.
+ * Contacts, contact accuracy and the hand distances it posts are those of the hands the page
+ * draws (DrawnHands), not of the joint positions in the model's pose row.
  *
  * Backend: WebGPU when the browser offers an adapter (or when asked), wasm otherwise; a WebGPU
  * failure at load or run falls back to wasm and says so with a notice.
@@ -11,6 +13,7 @@
 import * as ort from 'onnxruntime-web';
 import { Autoplay, inContact } from '../core/autoplay';
 import { parseManifest, type Catalog, type ModelEntry } from '../core/manifest';
+import { DrawnHands } from '../core/pose';
 import { Rollout, type RunStep } from '../core/rollout';
 import {
   checkRequest, frameLayout, HANDS, type Backend, type BackendChoice, type ContactEvent, type GroupFrame,
@@ -22,6 +25,7 @@ interface Group {
   id: string;
   model: ModelEntry;
   rollout: Rollout;
+  drawn: DrawnHands; // the hands the page draws: contacts and distances are theirs
   contact: Uint8Array; // [B*2] hand currently within the contact radius
   reached: Uint8Array; // [B*2] the current target has been touched
   pending: Uint8Array; // [B*2] a reach event is open (a target was placed away from home)
@@ -160,12 +164,15 @@ async function addGroup(id: string, modelId: string, count: number) {
   const model = catalog.models.get(modelId);
   if (!model) throw new Error(`unknown model ${modelId}; the manifest has ${[...catalog.models.keys()].join(', ')}`);
   await session(model);
-  const rig = catalog.rigs.get(model.rig)!.entry;
+  const { entry: rig, rig: skeleton } = catalog.rigs.get(model.rig)!;
+  const layout = catalog.layouts.get(model.id)!;
   const autoplay = Array.from({ length: count }, (_, i) => new Autoplay(rig.reach, model.fps, autoplaySeed + 7919 * i));
-  const rollout = new Rollout(model, catalog.layouts.get(model.id)!, rig, count);
+  const rollout = new Rollout(model, layout, rig, count);
+  const drawn = new DrawnHands(skeleton, layout, rig.key, count);
+  drawn.update(rollout.pose);
   const shape = { count, poseWidth: rollout.poseWidth, controlWidth: rollout.controlWidth, experts: rollout.experts };
   groups.set(id, {
-    id, model, rollout, contact: new Uint8Array(2 * count),
+    id, model, rollout, drawn, contact: new Uint8Array(2 * count),
     reached: new Uint8Array(2 * count), pending: new Uint8Array(2 * count), autoplay, pool: [], held: false, autoplayOn,
     radius: rig.reach.contact_radius, shape, frame: frameLayout(shape),
   });
@@ -223,12 +230,14 @@ async function stepFrame(forcePost = false): Promise<void> {
   if (inFlight < 2 || forcePost) postFrame();
 }
 
+/** Contacts of the drawn hands (DrawnHands, updated here from the poses just stepped). */
 function detectContacts() {
   for (const g of groups.values()) {
     const r = g.rollout, radius = g.radius;
+    g.drawn.update(r.pose);
     for (let i = 0; i < r.batch; i++) {
       for (let h = 0; h < 2; h++) {
-        const k = 2 * i + h, inside = inContact(r.handDistance(i, h as 0 | 1), radius) ? 1 : 0;
+        const k = 2 * i + h, inside = inContact(g.drawn.distance(i, h as 0 | 1, r.control), radius) ? 1 : 0;
         if (inside && !g.contact[k]) {
           contacts.push({ group: g.id, index: i, hand: HANDS[h], frame });
           if (g.pending[k] && !g.reached[k]) {
@@ -253,7 +262,7 @@ function postFrame() {
     buf.set(r.control, lay.control);
     buf.set(r.gating, lay.gating);
     for (let i = 0; i < r.batch; i++) {
-      for (let h = 0; h < 2; h++) buf[lay.dist + 2 * i + h] = r.handDistance(i, h as 0 | 1);
+      for (let h = 0; h < 2; h++) buf[lay.dist + 2 * i + h] = g.drawn.distance(i, h as 0 | 1, r.control);
     }
     frames.push({ group: g.id, ...g.shape, data: buf });
     transfer.push(buf.buffer);
@@ -325,6 +334,7 @@ const handlers: { [T in RequestType]: (r: RequestOf<T>) => Promise<Replies[T]> |
     for (const g of groups.values()) {
       if (r.group && g.id !== r.group) continue;
       for (let i = 0; i < g.rollout.batch; i++) g.rollout.reset(i);
+      g.drawn.update(g.rollout.pose);
       g.contact.fill(0);
       g.pending.fill(0);
       g.reached.fill(0);
