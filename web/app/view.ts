@@ -47,13 +47,13 @@ interface Slot {
   mannequin: Mannequin;
   gizmos: TargetGizmos;
   bones: PoseToBones;
-  pos: Float32Array; // [J*3] rendered joint positions, root space
+  pos: Float32Array; // [J*3] drawn joint positions, root space (bonesOf)
   rot: Float32Array; // [J*9]
   pose: Float32Array; // the model's last pose row, root space
   control: Float32Array; // the last control row: the targets (root space) and costs
   home: Float32Array; // a control row with the rig's home targets
   gating: Float32Array; // [E]
-  dist: Float32Array; // [2] hand to target (m)
+  dist: Float32Array; // [2] drawn hand to target (m), from the worker
   dirty: boolean; // new pose since the last draw
   stale: boolean; // new pose since pos/rot were computed
 }
@@ -276,11 +276,14 @@ export class OneRigView {
     s.gizmos.setTarget(h, s.control.subarray(o, o + 3));
   }
 
-  /** World positions of the hands as the model predicts them: [[x, y, z] left, right]. */
+  /**
+   * World positions of the drawn hands: [[x, y, z] left, right], the hand joints of the skeleton
+   * the page draws (pose().positions at the hands), not the positions in the model's pose row.
+   */
   handPositions(id: string): [Vec3, Vec3] {
-    const s = this.slot(id);
-    const k = s.entry.key, o = s.layout.pose.pos.start;
-    return [this.toWorld(s, s.pose, o + 3 * k[0]), this.toWorld(s, s.pose, o + 3 * k[1])];
+    const s = this.bonesOf(this.slot(id));
+    const k = s.entry.key;
+    return [this.toWorld(s, s.pos, 3 * k[0]), this.toWorld(s, s.pos, 3 * k[1])];
   }
 
   /** Where the character stands (its root on the ground), world. */
@@ -398,7 +401,10 @@ export class OneRigView {
     });
   }
 
-  /** pos/rot from the latest pose (forward kinematics with the rig's own bone lengths). */
+  /**
+   * pos/rot from the latest pose (forward kinematics with the rig's own bone lengths): what is
+   * drawn, and what handPositions and pose report.
+   */
   private bonesOf(s: Slot): Slot {
     if (s.stale) s.bones.run(s.pose, 0, s.pos, s.rot);
     s.stale = false;
@@ -415,10 +421,11 @@ export class OneRigView {
     }
   }
 
-  /** Trails follow every simulation frame (the model's hand positions), not every render. */
+  /** Trails follow the drawn hands at every simulation frame, not every render. */
   private pushTrails(s: Slot): void {
-    const k = s.entry.key, o = s.layout.pose.pos.start;
-    for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) s.gizmos.pushTrail(h, s.pose.subarray(o + 3 * k[h], o + 3 * k[h] + 3));
+    this.bonesOf(s);
+    const k = s.entry.key;
+    for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) s.gizmos.pushTrail(h, s.pos, 3 * k[h]);
   }
 
   // ---- click / tap to place a target ----------------------------------------------------------

@@ -83,12 +83,12 @@ class Trail {
     this.line.renderOrder = 2;
   }
 
-  push(p: ArrayLike<number>): void {
+  push(p: ArrayLike<number>, o = 0): void {
     const N = this.size, w = this.n % N;
     for (let k = 0, s = w; k < 2; k++, s += N) { // slots w and w + N
-      this.pos[3 * s] = p[0];
-      this.pos[3 * s + 1] = p[1];
-      this.pos[3 * s + 2] = p[2];
+      this.pos[3 * s] = p[o];
+      this.pos[3 * s + 1] = p[o + 1];
+      this.pos[3 * s + 2] = p[o + 2];
       this.stamp[s] = this.n;
     }
     this.n++;
@@ -254,9 +254,9 @@ export class TargetGizmos {
     }
   }
 
-  /** Append a hand position (root space) to that hand's trail. */
-  pushTrail(hand: Hand, p: ArrayLike<number>): void {
-    this.gizmos[hand].trail.push(p);
+  /** Append a hand position (root space, p[o..o+3]) to that hand's trail. */
+  pushTrail(hand: Hand, p: ArrayLike<number>, o = 0): void {
+    this.gizmos[hand].trail.push(p, o);
   }
 
   /** The trail's points, oldest first (allocates; for tests and tools). */

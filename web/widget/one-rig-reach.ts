@@ -8,8 +8,9 @@
  * cold | warm-frozen | warm-tuned), models (base URL of manifest.json and the .onnx files;
  * default: models/ next to this module), autoplay, interactive ("false" turns click-to-place
  * off), camera (front | three-quarter | side), background (a CSS colour or "transparent").
- * Methods: setTarget(hand, [x, y, z]), handPositions(), pose(), stats(); property `ready`.
- * Events: ready, contact (detail: {hand, frame}), error (detail: {message}).
+ * Methods: setTarget(hand, [x, y, z]), handPositions(), pose(), stats(); property `ready`. The hands
+ * and pose are the ones drawn (the rig's skeleton under the predicted rotations).
+ * Events: ready, contact (a drawn hand touches its target; detail: {hand, frame}), error (detail: {message}).
  *
  * Every widget on a page shares one worker, and the worker one session per model. A widget
  * off screen holds (no rendering, no stepping); a removed one frees its characters and any
@@ -93,10 +94,12 @@ export class OneRigReach extends HTMLElement {
     return this.view!.setTarget('c0', hand, p);
   }
 
+  /** World positions of the drawn hands, [left, right]; null before the character is placed. */
   handPositions(): [Vec3, Vec3] | null {
     return this.view?.characters().length ? this.view.handPositions('c0') : null;
   }
 
+  /** The drawn pose ({joints, positions, rotations}); null before the character is placed. */
   pose() {
     return this.view?.characters().length ? this.view.pose('c0') : null;
   }
