@@ -198,6 +198,11 @@ def test_e3_warm_starts_from_a_packed_checkpoint_and_poses_its_own_skeleton(data
     assert e3.cfg.skeleton and not core.cfg.skeleton
     for a, b in zip(core.mogen.state_dict().values(), e3.mogen.state_dict().values()):
         assert torch.equal(a, b)  # frozen: the packed core's weights, as they ship
+    # and it packs beside its core, as the set's E3 runs do
+    shipped = load_model(pack_run(run, tmp_path / "ck"))
+    assert shipped.cfg.skeleton
+    for a, b in zip(core.mogen.state_dict().values(), shipped.mogen.state_dict().values()):
+        assert torch.equal(a, b)
 
 
 def test_config_differences_names_fields_and_fills_new_ones():

@@ -41,7 +41,8 @@ def pack_run(run: Path, out: Path) -> Path:
     core_from = ""
     state = deployed_state(ck)
     if train_cfg["experiment"] == "E3":
-        core_from = Path(train_cfg["warm_from"]).name
+        # the source run's name (a run folder, or a packed checkpoint file named after its run)
+        core_from = Path(train_cfg["warm_from"]).name.removesuffix(".pt")
         state = {k: v for k, v in state.items() if not k.startswith(shared_prefixes(model_cfg))}
     packed, scales = {}, {}
     for k, v in state.items():
