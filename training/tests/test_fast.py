@@ -44,7 +44,11 @@ def _loss_and_grads(model, step):
         n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
 
-@pytest.mark.parametrize("name", REGISTRY)
+def _skeleton(rig) -> dict:
+    return {"skeleton": True, "parents": rig.parents.tolist(), "offsets": rig.offsets.tolist()}
+
+
+@pytest.mark.parametrize("name", [*REGISTRY, "fe-moe+skeleton"])
 def test_fast_step_matches_float32_within_bf16_tolerance(data_dir, name):
     """Every registry model: losses and gradients of one training batch (autoregressive, with
     the costs recomputed from the decoded pose) on the fast path against the float32 step. The
@@ -53,7 +57,8 @@ def test_fast_step_matches_float32_within_bf16_tolerance(data_dir, name):
     d = load_dataset(data_dir / "R1.npz")
     rig = load_rig("R1")
     torch.manual_seed(0)
-    m = build(name, rig.num_joints, rig.selected_joints, rig.key_joints)
+    name, _, sk = name.partition("+")
+    m = build(name, rig.num_joints, rig.selected_joints, rig.key_joints, **(_skeleton(rig) if sk else {}))
     m.set_stats(d["mean"], d["std"])
     w = windows(torch.from_numpy(d["X"][:4]), 13)
     quick = fast.FastRollout(m, ae_weight=1.0, cost_weight=0.5, compile=False)
@@ -66,6 +71,24 @@ def test_fast_step_matches_float32_within_bf16_tolerance(data_dir, name):
     for k, g in b[3].items():
         assert a[3][k].dtype == torch.float32
         assert float((a[3][k] - g).norm()) <= GRAD_RTOL * float(g.norm()) + 1e-12, k
+
+
+def test_the_skeleton_pose_stays_float32_under_autocast():
+    """The pose fed back on the bf16 path is the skeleton's in float32: its positions are the
+    forward kinematics of its own rotations to float32 precision, not bf16's (mm at a metre)."""
+    from onerig.data.features import joint_positions, joint_rotations
+    from onerig.kinematics import forward_kinematics, local_from_global, sixd_to_matrix
+    rig = load_rig("R2")
+    torch.manual_seed(0)
+    m = build("fe-moe", rig.num_joints, rig.selected_joints, rig.key_joints, **_skeleton(rig))
+    x = torch.randn(8, m.mean.numel())
+    with torch.no_grad(), fast.autocast("bf16"):
+        pose = m.step(x[:, m.sl["P"]], x[:, m.sl["S"]], x[:, m.sl["V"]])["pose"]
+    assert pose.dtype == torch.float32
+    j, par = rig.num_joints, list(rig.parents)
+    pos, rot = joint_positions(pose.double(), j), sixd_to_matrix(joint_rotations(pose.double(), j))
+    fk, _ = forward_kinematics(par, torch.tensor(rig.offsets), local_from_global(par, rot), pos[:, 0])
+    assert (pos - fk).abs().max() < 1e-5
 
 
 def test_keep_masks_draw_like_the_float32_rollout():

@@ -146,12 +146,16 @@ class OMG(nn.Module):
         frame-to-frame differences (x fps) amplify every position error 60-fold into the next
         input, and autoregressive training diverged with them (docs/training.md)."""
         j = self.cfg.joints
-        rot = sixd_to_matrix(joint_rotations(decoded, j))
-        pos = skeleton_positions(rot, joint_positions(decoded, j)[..., 0, :], self.sk_parents, self.sk_offsets,
-                                 self.sk_ancestors)
-        vel = decoded[..., slice(*input_layout(j)["pose"]["vel"])]
-        blocks = {"pos": pos.flatten(-2), "rot": matrix_to_6d(rot).flatten(-2), "vel": vel}
-        return torch.cat([blocks[b] for b, g, _, _ in BLOCKS if g == "S"], -1)
+        # float32 under autocast too (the bf16 training path): in bf16 the bone chain would put
+        # the hand millimetres off (8 bits of mantissa at a metre), and that is fed back
+        with torch.autocast(decoded.device.type, enabled=False):
+            decoded = decoded.float()
+            rot = sixd_to_matrix(joint_rotations(decoded, j))
+            pos = skeleton_positions(rot, joint_positions(decoded, j)[..., 0, :], self.sk_parents, self.sk_offsets,
+                                     self.sk_ancestors)
+            vel = decoded[..., slice(*input_layout(j)["pose"]["vel"])]
+            blocks = {"pos": pos.flatten(-2), "rot": matrix_to_6d(rot).flatten(-2), "vel": vel}
+            return torch.cat([blocks[b] for b, g, _, _ in BLOCKS if g == "S"], -1)
 
     def step(self, phase, pose, control, state=None):
         """One frame. Returns dict: phase, pose, cost, gating, state, z, z_next, reg (losses)."""
