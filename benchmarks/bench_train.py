@@ -30,8 +30,9 @@ from onerig.train.config import TrainConfig
 MODELS = {"fe-moe": 0.25, "fe-lstm": 1.0, "fc-cat-rbf-moe": 0.25}  # model -> window fraction
 
 
-def batches(data: Path, n: int, fraction: float, feats: int) -> list[torch.Tensor]:
-    """n batches of windows as train() cuts them (32 clips, 13-frame windows, `fraction` kept)."""
+def batches(data: Path, n: int, fraction: float, feats: int):
+    """n batches of windows as train() cuts them (32 clips, 13-frame windows, `fraction` kept)
+    -> (batches, where they came from, R1's (mean, std) or None)."""
     gen = torch.Generator().manual_seed(0)
     path = data / "R1.npz"
     if path.exists():
@@ -96,8 +97,8 @@ def main():
             first[path] = time.perf_counter() - t0
             step(ws[-1])
             steps[path] = step
-        fps = {path: max(timed(steps[path], ws) for _ in range(1)) for path in steps}
-        for _ in range(a.repeats - 1):  # alternating, so both see the machine's load alike
+        fps = dict.fromkeys(steps, 0.0)
+        for _ in range(a.repeats):  # alternating, so both see the machine's load alike
             for path in steps:
                 fps[path] = max(fps[path], timed(steps[path], ws))
         for path in steps:

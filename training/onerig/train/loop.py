@@ -90,6 +90,11 @@ def align_loss(model: OMG, src: OMG, pose: torch.Tensor, src_pose: torch.Tensor)
             + F.mse_loss(model.dec(z_src), model.normalise(pose, "S")))
 
 
+# fields that say where a run was written (a run folder moved elsewhere is the same run) or how
+# its steps were computed, not what it trains
+NOT_COMPARED = ("runs", "precision")
+
+
 def config_differences(stored: dict, cfg: TrainConfig) -> str:
     """'' if a run's stored train config is cfg (fields added since it was written take the
     dataclass's default), else the differing fields as 'name stored -> wanted'."""
@@ -98,11 +103,6 @@ def config_differences(stored: dict, cfg: TrainConfig) -> str:
     old = json.loads(json.dumps(TrainConfig(**stored).to_dict()))
     new = json.loads(json.dumps(cfg.to_dict()))
     return ", ".join(f"{k} {old[k]!r} -> {new[k]!r}" for k in new if old[k] != new[k] and k not in NOT_COMPARED)
-
-
-# fields that say where a run was written (a run folder moved elsewhere is the same run) or how
-# its steps were computed, not what it trains
-NOT_COMPARED = ("runs", "precision")
 
 
 def run_precision(cfg: TrainConfig, stored: dict | None) -> str:
@@ -233,17 +233,17 @@ class Run:
         return self.ema.module if self.ema else self.model
 
 
-def setup(cfg: TrainConfig) -> Run:
+def setup(cfg: TrainConfig, ck: dict | None) -> Run:
     """A resolved config -> its run at epoch 0: data, model (autoencoder and warm start loaded,
     what does not train frozen), optimisers, random generator, the sources' digests. The
-    precision is the one the run trains in here (run_precision)."""
+    precision is the one the run trains in here (run_precision; ck: the run's checkpoint, if
+    it has one)."""
     rig, train_x, val_x, mean, std, dataset = load_clips(cfg)
     folder = Path(cfg.runs) / cfg.run_name()
     folder.mkdir(parents=True, exist_ok=True)
-    ck = folder / CHECKPOINT
-    precision = run_precision(cfg, json.loads(load_checkpoint(ck)["config"]) if ck.exists() else None)
+    precision = run_precision(cfg, json.loads(ck["config"]) if ck is not None else None)
     if precision != cfg.precision:
-        why = "the precision the run started with" if ck.exists() else "no bf16 support on this CPU"
+        why = "the precision the run started with" if ck is not None else "no bf16 support on this CPU"
         print(f"{cfg.run_name()}: training in {precision}, not {cfg.precision} ({why})", file=sys.stderr)
         cfg = dataclasses.replace(cfg, precision=precision)
     torch.manual_seed(cfg.seed)
@@ -284,13 +284,12 @@ def setup(cfg: TrainConfig) -> Run:
                fast)
 
 
-def resume(r: Run) -> None:
-    """Continue r from its folder's checkpoint, if there is one: refused if the run was started
-    with another config or its sources were retrained since."""
-    path = r.folder / CHECKPOINT
-    if not path.exists():
+def resume(r: Run, ck: dict | None) -> None:
+    """Continue r from its folder's checkpoint ck, if there is one: refused if the run was
+    started with another config or its sources were retrained since."""
+    if ck is None:
         return
-    ck = load_checkpoint(path)
+    path = r.folder / CHECKPOINT
     diff = config_differences(json.loads(ck["config"]), r.cfg)
     if diff:
         raise TrainError(f"{path}: existing run has a different config ({diff}); use another --runs folder")
@@ -378,9 +377,12 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
 
     cfg = cfg.resolved()
     torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
-    r = setup(cfg)
+    path = Path(cfg.runs) / cfg.run_name() / CHECKPOINT
+    ck = load_checkpoint(path) if path.exists() else None  # loaded once: its precision, then its state
+    r = setup(cfg, ck)
     cfg = r.cfg  # in the precision it trains in here
-    resume(r)
+    resume(r, ck)
+    del ck
     (r.folder / CONFIG).write_text(json.dumps({"train": cfg.to_dict(), "model": r.model.cfg.to_dict()}, indent=1))
     batches = batches_per_epoch(cfg, r.train_x)
     with tqdm(total=cfg.epochs * batches, initial=r.epoch * batches, disable=not progress, desc=cfg.run_name(),
