@@ -10,7 +10,7 @@ import { fileURLToPath } from 'node:url';
 import { describe, expect, it } from 'vitest';
 import { costsFromPose, controlFor, targetRotation } from '../web/core/features';
 import {
-  forwardKinematics, fromRootSpace, localFromGlobal, matrixTo6d, matrixToQuat, quatToMatrix, rootFrame,
+  forwardKinematics, fromRootSpace, LIMB_ROLES, localFromGlobal, matrixTo6d, matrixToQuat, quatToMatrix, rootFrame,
   rotationBetween, sixdToMatrix, toRootSpace,
 } from '../web/core/kinematics';
 import { dataLayout, parseManifest, type Block } from '../web/core/manifest';
@@ -64,8 +64,41 @@ describe.each([...catalog.rigs.keys()])('features of %s', (rigName) => {
     close(rot, fx.forward_kinematics.rot, 'FK rotations');
     // the renderer's path gives the same bones
     const p2 = new Float64Array(3 * j), r2 = new Float64Array(9 * j);
-    new PoseToBones(rig, data.pose).run(pose, 0, p2, r2);
+    new PoseToBones(rig, data.pose, false).run(pose, 0, p2, r2);
     close(p2, fx.forward_kinematics.pos, 'PoseToBones positions');
+  });
+
+  it('the drawn pose bends the limbs to the pose\'s hands and feet (two-bone IK, Limbs in Python)', () => {
+    const moved = Float64Array.from(fx.limbs.pose);
+    const p = new Float64Array(3 * j), r = new Float64Array(9 * j);
+    const bones = new PoseToBones(rig, data.pose);
+    bones.run(moved, 0, p, r);
+    close(p, fx.limbs.pos, 'drawn positions');
+    close(r, fx.limbs.rot, 'drawn rotations');
+    // each end is met where the limb can reach it; otherwise the limb is straight, pointing at it
+    const dist = (a: ArrayLike<number>, i: number, b: ArrayLike<number>, k: number) =>
+      Math.hypot(a[3 * i] - b[3 * k], a[3 * i + 1] - b[3 * k + 1], a[3 * i + 2] - b[3 * k + 2]);
+    let unreachable = 0;
+    for (const limb of LIMB_ROLES) {
+      const [a, b, c] = limb.map((role) => rig.role(role));
+      const span = dist(p, a, p, b) + dist(p, b, p, c), want = dist(moved, c, p, a);
+      if (want < 0.999 * span) {
+        expect(dist(p, c, moved, c), `${limb[2]} reaches its point`).toBeLessThan(1e-6);
+      } else {
+        unreachable++;
+        expect(dist(p, a, p, c), `${limb[2]}: limb straight`).toBeCloseTo(span, 5);
+        expect(dist(p, c, moved, c), `${limb[2]}: on the line to its point`).toBeCloseTo(want - span, 5);
+      }
+    }
+    expect(unreachable, 'the fixture\'s right hand is out of reach').toBeGreaterThanOrEqual(1);
+    for (let i = 1; i < j; i++) {
+      const l = Math.hypot(rig.offsets[3 * i], rig.offsets[3 * i + 1], rig.offsets[3 * i + 2]);
+      expect(Math.abs(dist(p, i, p, rig.parents[i]) - l), `bone ${i}`).toBeLessThan(1e-6);
+    }
+    // the same pose on a second call, through the same scratch buffers
+    const p3 = new Float64Array(3 * j);
+    bones.run(moved, 0, p3, r);
+    expect(Array.from(p3), 'drawn positions, second call').toEqual(Array.from(p));
   });
 
   it('root frame and world <-> root space', () => {

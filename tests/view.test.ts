@@ -116,9 +116,10 @@ describe('OneRigView frames', () => {
     const left = [0.35, 1.15, 0.45], right = [-0.25, 1.0, 0.5];
     r.setHandTarget(0, 0, left);
     r.setHandTarget(0, 1, right);
+    const rootShift = [0.05, -0.1, 0.05], handShift = [0.05, 0.05, 0.08];
     for (let a = 0; a < 3; a++) {
-      r.pose[layout.pose.pos.start + a] += 0.1; // the root joint moved: the drawn skeleton follows
-      r.pose[layout.pose.pos.start + 3 * entry.key[0] + a] += 0.3; // the left hand's own position is not drawn
+      r.pose[layout.pose.pos.start + a] += rootShift[a]; // the root joint moved: the drawn skeleton follows
+      r.pose[layout.pose.pos.start + 3 * entry.key[0] + a] += handShift[a]; // and the arm bends to the hand's own position
     }
     const shape = { count: 1, poseWidth: r.poseWidth, controlWidth: r.controlWidth, experts: r.experts };
     const lay = frameLayout(shape), data = new Float32Array(lay.size);
@@ -131,9 +132,10 @@ describe('OneRigView frames', () => {
     };
     worker.onmessage?.({ data: frame });
     near(view.targets('c0'), [left, right]);
-    const moved = hands(entry.start.pose).map((p) => p.map((v) => v + 0.1));
-    near(view.handPositions('c0'), moved); // the drawn hands
-    near([view.pose('c0').positions[0]], [entry.start.pose.slice(0, 3).map((v) => v + 0.1)]); // the drawn root
+    const [l0, r0] = hands(entry.start.pose);
+    // the drawn hands: the pose's own, the left one moved, the right one where it was (the arms reach them)
+    near(view.handPositions('c0'), [l0.map((v, a) => v + handShift[a]), r0]);
+    near([view.pose('c0').positions[0]], [entry.start.pose.slice(0, 3).map((v, a) => v + rootShift[a])]); // the drawn root
     // a target set through the view shows at once, at the layout's place
     await view.setTarget('c0', 'right', [0.1, 1, 0.3]);
     await view.setTarget('c0', 'left', null);

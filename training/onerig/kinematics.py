@@ -243,6 +243,87 @@ def skeleton_positions(rot: torch.Tensor, root_pos: torch.Tensor, parents: torch
     return root_pos[..., None, :] + ancestors @ bones
 
 
+def two_bone_ik(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, t: torch.Tensor, pole: torch.Tensor):
+    """Analytic two-bone IK: the rotations that bring a limb's end c to the target t.
+
+    a, b, c [..., 3]: the limb's root (shoulder, hip), middle (elbow, knee) and end (hand,
+    foot) joints; t [..., 3] the target; pole [3]: the bend direction used only where the limb
+    is straight (the current bend plane decides otherwise). The segments a->b and b->c keep
+    their lengths l1, l2; a target beyond l1 + l2 (or nearer than |l1 - l2|) is met as close
+    as the limb allows, along the line from a. Returns (q1, q2) [..., 3, 3], root-space
+    rotations: q1 about a turns the whole limb, q2 about b turns the lower segment after it,
+    so b' = a + q1 (b - a) and c' = b' + q2 q1 (c - b). Minimal rotations (rotation_between):
+    no twist is added about either segment, so a pose that already meets t is left unchanged."""
+    ab, bc = b - a, c - b
+    l1, l2 = ab.norm(dim=-1, keepdim=True), bc.norm(dim=-1, keepdim=True)
+    at = t - a
+    u = torch.nn.functional.normalize(at, dim=-1)
+    span = (l1 + l2) * (1 - 1e-7)
+    d = at.norm(dim=-1, keepdim=True).clamp(min=(l1 - l2).abs() * (1 + 1e-7) + 1e-9).minimum(span)
+    cos_a = ((l1 * l1 + d * d - l2 * l2) / (2 * l1 * d).clamp_min(1e-12)).clamp(-1, 1)
+    sin_a = (1 - cos_a * cos_a).clamp_min(0).sqrt()
+    w = ab - (ab * u).sum(-1, keepdim=True) * u  # the elbow's side of the line a->t
+    wp = pole.to(a.dtype) - (pole.to(a.dtype) * u).sum(-1, keepdim=True) * u
+    w = torch.where(w.norm(dim=-1, keepdim=True) > 1e-6 * l1, w, wp)
+    v = torch.nn.functional.normalize(w, dim=-1)
+    b_new = a + l1 * (cos_a * u + sin_a * v)
+    c_new = a + d * u
+    q1 = rotation_between(ab, b_new - a)
+    q2 = rotation_between((q1 @ bc[..., None])[..., 0], c_new - b_new)
+    return q1, q2
+
+
+LIMB_ROLES = tuple((f"{s}_{a}", f"{s}_{b}", f"{s}_{c}") for s in ("left", "right")
+                   for a, b, c in (("upper_arm", "forearm", "hand"), ("thigh", "shin", "foot")))
+# where a straight limb bends (root space): elbows down and back, knees forward
+LIMB_POLES = {"hand": (0.0, -0.7071067811865476, -0.7071067811865476), "foot": (0.0, 0.0, 1.0)}
+
+
+class Limbs:
+    """The rig's skeleton posed by root-space rotations, its four limbs (upper arm, forearm,
+    hand; thigh, shin, foot, per side) then bent by two_bone_ik so their ends reach given
+    points: what the page draws from a pose whose positions and rotations disagree.
+
+    A limb's upper segment (the joints under its root joint and above its middle one, twist
+    joints included) turns by q1, its lower segment by q2 q1; the end joint and everything
+    under it (hand and fingers, foot and toes) keep their root-space rotations, so the hand
+    keeps its orientation. Bone lengths are the rig's by construction."""
+
+    def __init__(self, rig: Rig):
+        par = torch.tensor(rig.parents)
+        self.parents, self.ancestors = par.clamp_min(0), ancestor_matrix(list(rig.parents))
+        self.offsets = torch.tensor(rig.offsets) * (par >= 0)[:, None]
+        j = rig.num_joints
+        under = torch.tensor([[rig.is_ancestor(a, b) for b in range(j)] for a in range(j)])  # [a, b]: b under a
+        self.ends, self.upper, self.lower, self.poles = [], [], [], []
+        for a, b, c in LIMB_ROLES:
+            ia, ib, ic = rig.role(a), rig.role(b), rig.role(c)
+            self.ends.append(ic)
+            self.upper.append(torch.nonzero(under[ia] & ~under[ib])[:, 0])
+            self.lower.append(torch.nonzero(under[ib] & ~under[ic])[:, 0])
+            self.poles.append(torch.tensor(LIMB_POLES[c.split("_")[-1]]))
+        self.abc = torch.tensor([[rig.role(r) for r in limb] for limb in LIMB_ROLES])  # [4, 3]
+
+    def skeleton(self, rot: torch.Tensor, root_pos: torch.Tensor) -> torch.Tensor:
+        """Joint positions [..., J, 3] of the skeleton under root-space rotations rot [..., J, 3, 3]."""
+        return skeleton_positions(rot, root_pos, self.parents, self.offsets.to(rot.dtype),
+                                  self.ancestors.to(rot.dtype))
+
+    def reach(self, rot: torch.Tensor, root_pos: torch.Tensor, ends: torch.Tensor):
+        """rot [..., J, 3, 3] root-space rotations, root_pos [..., 3], ends [..., 4, 3] the points
+        the limbs' ends should reach (LIMB_ROLES' order) -> (rotations, positions) of the skeleton
+        with its limbs bent to them."""
+        pos = self.skeleton(rot, root_pos)
+        q = torch.eye(3, dtype=rot.dtype).expand(rot.shape).clone()
+        for k, (upper, lower, pole) in enumerate(zip(self.upper, self.lower, self.poles)):
+            ia, ib, ic = self.abc[k].tolist()
+            q1, q2 = two_bone_ik(pos[..., ia, :], pos[..., ib, :], pos[..., ic, :], ends[..., k, :], pole)
+            q[..., upper, :, :] = q1[..., None, :, :]
+            q[..., lower, :, :] = (q2 @ q1)[..., None, :, :]
+        rot = q @ rot
+        return rot, self.skeleton(rot, root_pos)
+
+
 def local_from_global(parents: list[int], rot: torch.Tensor) -> torch.Tensor:
     """Global (or root-space) joint rotations [..., J, 3, 3] -> local rotations (R_parent^T R);
     the root keeps its own. What the renderer feeds to forward kinematics with the rig's

@@ -220,19 +220,27 @@ def test_reactive_loop_waits_for_a_late_hand(data):
 
 
 def test_drawn_pose_is_the_skeleton_under_the_rotations(data):
-    """The data is its own skeleton (drawn == stored); a rotation error moves the drawn hand,
-    not the stored positions."""
+    """The data is its own skeleton (drawn == stored). A rotation error in the upper arm moves
+    the plain skeleton's hand; the drawn pose bends the arm back so the hand is the pose's own,
+    the elbow moves instead and every bone keeps its length. The stored positions are kept."""
     from onerig.data.features import groups, joint_positions
     from onerig.eval import DrawnPose
     d, rig = data
     x = load_dataset_x(d / "R4.npz")[:3]
-    dp = DrawnPose(rig)
+    dp, plain = DrawnPose(rig), DrawnPose(rig, reach=False)
     assert np.abs(dp.clips(x) - x).max() < 1e-5
+    assert np.abs(plain.clips(x) - x).max() < 1e-5
     bad = x.copy()
     sl, j = groups(rig.num_joints)["S"], rig.num_joints
     rot0 = sl.start + 3 * j + 6 * rig.role("left_upper_arm")
     bad[..., rot0:rot0 + 3] = [1.0, 0.0, 0.0]  # the upper arm's forward axis turned sideways
-    hand = rig.role("left_hand")
-    moved = joint_positions(dp.clips(bad)[..., sl], j)[..., hand, :] - joint_positions(x[..., sl], j)[..., hand, :]
-    assert np.linalg.norm(moved, axis=-1).min() > 0.05
+    hand, elbow = rig.role("left_hand"), rig.role("left_forearm")
+    stored = joint_positions(x[..., sl], j)
+    fk, drawn = joint_positions(plain.clips(bad)[..., sl], j), joint_positions(dp.clips(bad)[..., sl], j)
+    assert np.linalg.norm(fk[..., hand, :] - stored[..., hand, :], axis=-1).min() > 0.05
+    assert np.linalg.norm(drawn[..., hand, :] - stored[..., hand, :], axis=-1).max() < 1e-5
+    assert np.linalg.norm(drawn[..., elbow, :] - stored[..., elbow, :], axis=-1).max() > 0.02
+    par = rig.parents
+    child = np.nonzero(par >= 0)[0]
+    assert np.abs(np.linalg.norm(drawn[..., child, :] - drawn[..., par[child], :], axis=-1) - rig.bone_lengths).max() < 1e-5
     assert np.array_equal(joint_positions(bad[..., sl], j), joint_positions(x[..., sl], j))

@@ -6,7 +6,8 @@ from scipy.spatial.transform import Rotation
 
 from onerig.data.ik import IKConfig, ReachIK
 from onerig.kinematics import (Kinematics, from_root_space, matrix_to_6d, matrix_to_axis_angle, matrix_to_quat,
-                               quat_to_matrix, root_frame, rotation_between, sixd_to_matrix, to_root_space)
+                               quat_to_matrix, root_frame, rotation_between, rotvec_to_matrix, sixd_to_matrix,
+                               to_root_space)
 from onerig.rigs import BUILTIN, load_rig
 
 torch.manual_seed(0)
@@ -128,3 +129,74 @@ def test_hip_hinge_keeps_legs_and_root_fixed(name):
     np.testing.assert_allclose(rot[:, legs].numpy(), np.tile(np.eye(3), (3, len(legs), 1, 1)), atol=1e-12)
     # and the torso did bow forward: the head moved to +Z
     assert (pos[:, rig.role("head"), 2] > rest[rig.role("head"), 2] + 0.1).all()
+
+
+def test_two_bone_ik_reaches_what_the_limb_can_and_keeps_its_lengths():
+    """Random limbs and targets (a batch, float64): a reachable target is met exactly, an
+    unreachable one along the straight limb; segment lengths are kept; a limb already at its
+    target does not move; the bend stays on the elbow's side of the line to the target."""
+    from onerig.kinematics import two_bone_ik
+    g = torch.Generator().manual_seed(0)
+    n = 20_000
+    a = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    b = a + torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.3
+    c = b + torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.3
+    t = a + torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.4
+    pole = torch.tensor([0.0, -1.0, 0.0])
+    q1, q2 = two_bone_ik(a, b, c, t, pole)
+    b2 = a + (q1 @ (b - a)[..., None])[..., 0]
+    c2 = b2 + (q2 @ q1 @ (c - b)[..., None])[..., 0]
+    l1, l2 = (b - a).norm(dim=-1), (c - b).norm(dim=-1)
+    torch.testing.assert_close((b2 - a).norm(dim=-1), l1)
+    torch.testing.assert_close((c2 - b2).norm(dim=-1), l2)
+    d = (t - a).norm(dim=-1)
+    ok = (d < 0.999 * (l1 + l2)) & (d > 1.001 * (l1 - l2).abs())
+    assert ok.float().mean() > 0.5 and (~ok).any()
+    assert (c2 - t)[ok].norm(dim=-1).max() < 1e-9
+    far = d >= l1 + l2
+    u = torch.nn.functional.normalize(t - a, dim=-1)
+    torch.testing.assert_close(c2[far], a[far] + u[far] * (l1 + l2)[far, None], atol=1e-6, rtol=0)
+    side = ((b - a) - ((b - a) * u).sum(-1, keepdim=True) * u) * ((b2 - a) - ((b2 - a) * u).sum(-1, keepdim=True) * u)
+    assert (side.sum(-1)[ok] >= -1e-12).all()  # the elbow does not flip across the line
+    q1, q2 = two_bone_ik(a, b, c, c, pole)
+    eye = torch.eye(3, dtype=torch.float64).expand(n, 3, 3)
+    torch.testing.assert_close(q1, eye, atol=1e-6, rtol=0)
+    torch.testing.assert_close(q2, eye, atol=1e-6, rtol=0)
+    # a straight limb aimed along its own line bends toward the pole
+    a0, b0, c0 = torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0, 0.3]), torch.tensor([0.0, 0, 0.6])
+    q1, _ = two_bone_ik(a0, b0.double(), c0.double(), torch.tensor([0.0, 0, 0.4], dtype=torch.float64), pole)
+    assert (q1 @ b0.double())[1] < -0.1
+
+
+@pytest.mark.parametrize("name", BUILTIN)
+def test_limbs_bend_each_limb_alone(name):
+    """Limbs.reach moves only the limbs' segments, keeps the hands' and feet's rotations and
+    every bone length, and leaves a consistent pose (ends already reached) as it is."""
+    from onerig.kinematics import LIMB_ROLES, Limbs
+    rig = load_rig(name)
+    limbs = Limbs(rig)
+    g = torch.Generator().manual_seed(1)
+    j = rig.num_joints
+    rot = rotvec_to_matrix(torch.randn(8, j, 3, generator=g, dtype=torch.float64) * 0.3)
+    root = torch.randn(8, 3, generator=g, dtype=torch.float64)
+    pos = limbs.skeleton(rot, root)
+    same_rot, same_pos = limbs.reach(rot, root, pos[:, limbs.ends])
+    torch.testing.assert_close(same_pos, pos)
+    torch.testing.assert_close(same_rot, rot)
+    ends = pos[:, limbs.ends] + torch.randn(8, 4, 3, generator=g, dtype=torch.float64) * 0.05
+    new_rot, new_pos = limbs.reach(rot, root, ends)
+    moved = {rig.index(n) for n in rig.joint_names if any(
+        rig.is_ancestor(rig.role(a), rig.index(n)) and not rig.is_ancestor(rig.role(c), rig.index(n))
+        for a, _, c in LIMB_ROLES)}
+    fixed = [i for i in range(j) if i not in moved]
+    torch.testing.assert_close(new_rot[:, fixed], rot[:, fixed])  # spine, head, hands, feet, fingers, toes
+    par = torch.tensor(rig.parents)
+    child = torch.nonzero(par >= 0)[:, 0]
+    lengths = (new_pos[:, child] - new_pos[:, par[child]]).norm(dim=-1)
+    torch.testing.assert_close(lengths, torch.tensor(rig.bone_lengths)[None].expand_as(lengths))
+    miss = (new_pos[:, limbs.ends] - ends).norm(dim=-1)
+    abc = limbs.abc.T  # root, middle, end joint of each limb
+    span = (pos[:, abc[1]] - pos[:, abc[0]]).norm(dim=-1) + (pos[:, abc[2]] - pos[:, abc[1]]).norm(dim=-1)
+    reachable = (ends - new_pos[:, abc[0]]).norm(dim=-1) < 0.999 * span
+    assert reachable.float().mean() > 0.25
+    assert miss[reachable].max() < 1e-6

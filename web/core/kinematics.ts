@@ -177,3 +177,49 @@ export function fromRootSpace(pos: ArrayLike<number>, rot: ArrayLike<number> | n
     if (rot && outRot) matMul(rootRot, 0, rot, 9 * i, outRot, 9 * i);
   }
 }
+
+/** The four limbs [root, middle, end] by role, as LIMB_ROLES in Python: per side, the arm then the leg. */
+export const LIMB_ROLES = (['left', 'right'] as const).flatMap((s) => [
+  [`${s}_upper_arm`, `${s}_forearm`, `${s}_hand`], [`${s}_thigh`, `${s}_shin`, `${s}_foot`],
+] as const);
+/** Where a straight limb bends (root space), per limb end: elbows down and back, knees forward. */
+export const LIMB_POLES = { hand: [0, -Math.SQRT1_2, -Math.SQRT1_2], foot: [0, 0, 1] } as const;
+
+// scratch for twoBoneIk (module-level: no allocation per call; the runtime is single-threaded)
+const ikV = new Float64Array(12);
+
+/**
+ * Analytic two-bone IK, as two_bone_ik in Python: the limb's root a, middle b and end c
+ * (3-vectors at offsets) and the target t -> root-space rotations q1 (about a, the whole limb)
+ * and q2 (about b, the lower segment after q1), so b' = a + q1 (b - a), c' = b' + q2 q1 (c - b).
+ * Segment lengths are kept; an unreachable target is met as close as the limb allows along the
+ * line from a; pole (3 at po) is the bend direction used only where the limb is straight.
+ */
+export function twoBoneIk(p: ArrayLike<number>, ao: number, bo: number, co: number, t: ArrayLike<number>,
+  to: number, pole: ArrayLike<number>, po: number, q1: Arr, q1o: number, q2: Arr, q2o: number): void {
+  const abx = p[bo] - p[ao], aby = p[bo + 1] - p[ao + 1], abz = p[bo + 2] - p[ao + 2];
+  const bcx = p[co] - p[bo], bcy = p[co + 1] - p[bo + 1], bcz = p[co + 2] - p[bo + 2];
+  const l1 = Math.hypot(abx, aby, abz), l2 = Math.hypot(bcx, bcy, bcz);
+  const atx = t[to] - p[ao], aty = t[to + 1] - p[ao + 1], atz = t[to + 2] - p[ao + 2];
+  const dRaw = Math.hypot(atx, aty, atz), un = Math.max(dRaw, 1e-12);
+  const ux = atx / un, uy = aty / un, uz = atz / un;
+  const d = Math.min(Math.max(dRaw, Math.abs(l1 - l2) * (1 + 1e-7) + 1e-9), (l1 + l2) * (1 - 1e-7));
+  const cosA = Math.min(Math.max((l1 * l1 + d * d - l2 * l2) / Math.max(2 * l1 * d, 1e-12), -1), 1);
+  const sinA = Math.sqrt(Math.max(1 - cosA * cosA, 0));
+  let k = abx * ux + aby * uy + abz * uz;
+  let wx = abx - k * ux, wy = aby - k * uy, wz = abz - k * uz; // the elbow's side of the line a->t
+  if (!(Math.hypot(wx, wy, wz) > 1e-6 * l1)) {
+    k = pole[po] * ux + pole[po + 1] * uy + pole[po + 2] * uz;
+    wx = pole[po] - k * ux; wy = pole[po + 1] - k * uy; wz = pole[po + 2] - k * uz;
+  }
+  const wn = Math.max(Math.hypot(wx, wy, wz), 1e-12);
+  const v = ikV; // [0..3) b' - a, [3..6) q1 (c - b), [6..9) c' - b', [9..12) ab
+  v[0] = l1 * (cosA * ux + sinA * wx / wn); v[1] = l1 * (cosA * uy + sinA * wy / wn); v[2] = l1 * (cosA * uz + sinA * wz / wn);
+  v[9] = abx; v[10] = aby; v[11] = abz;
+  rotationBetween(v, 9, v, 0, q1, q1o);
+  v[3] = q1[q1o] * bcx + q1[q1o + 1] * bcy + q1[q1o + 2] * bcz;
+  v[4] = q1[q1o + 3] * bcx + q1[q1o + 4] * bcy + q1[q1o + 5] * bcz;
+  v[5] = q1[q1o + 6] * bcx + q1[q1o + 7] * bcy + q1[q1o + 8] * bcz;
+  v[6] = d * ux - v[0]; v[7] = d * uy - v[1]; v[8] = d * uz - v[2];
+  rotationBetween(v, 3, v, 6, q2, q2o);
+}

@@ -1,41 +1,94 @@
 /**
  * The model's pose -> what the renderer draws: per-bone local rotations, then forward
  * kinematics with the rig's own offsets, so bones keep their lengths whatever the network
- * predicts for positions. Root position: the predicted position of joint 0.
+ * predicts for positions; then each limb bent by two-bone IK so its hand or foot is where the
+ * pose's positions put it (the model's positions and rotations disagree by centimetres, and
+ * plain FK would draw a hand the model never placed). Root position: the predicted position of
+ * joint 0. The mirror of DrawnPose / kinematics.Limbs in Python.
  *
  * This is the one place the drawn pose is computed: the renderer draws it, the page's API
- * reports it (handPositions, pose), and contacts are tested on its hands (DrawnHands). For a
- * model whose step does not return its own skeleton, the drawn hand is not the hand the pose
- * row's positions say.
+ * reports it (handPositions, pose), and contacts are tested on its hands (DrawnHands).
  */
 import type { Rig } from '../rig';
-import { forwardKinematics, localFromGlobal, sixdToMatrix } from './kinematics';
+import {
+  forwardKinematics, LIMB_POLES, LIMB_ROLES, localFromGlobal, matMul, sixdToMatrix, twoBoneIk,
+} from './kinematics';
 import type { Layout } from './manifest';
 
 export class PoseToBones {
   readonly joints: number;
   private readonly parents: Int32Array;
   private readonly offsets: Float64Array;
-  /** [J*9] root-space rotations decoded from the pose's 6D block */
+  /** [J*9] root-space rotations drawn: decoded from the pose's 6D block, the limbs then bent */
   readonly global: Float64Array;
   /** [J*9] local rotations (R_parent^T R), what a skinned rig would take */
   readonly local: Float64Array;
+  /** per limb (LIMB_ROLES' order): its root, middle and end joints */
+  private readonly abc: Int32Array;
+  /** per limb: the joints of its upper segment (turned by q1) and of its lower one (q2 q1) */
+  private readonly upper: Int32Array[];
+  private readonly lower: Int32Array[];
+  private readonly poles: Float64Array;
+  private readonly fkPos: Float64Array;
+  private readonly fkRot: Float64Array;
+  /** [4 limbs * 18]: q1 then q2 q1 of each limb */
+  private readonly q: Float64Array;
+  private readonly tmp = new Float64Array(9);
 
-  /** pose: where pos and rot sit in a pose row (the model's Layout) */
-  constructor(rig: Rig, private readonly pose: Layout['pose']) {
-    this.joints = rig.numJoints;
+  /**
+   * pose: where pos and rot sit in a pose row (the model's Layout). reach: bend the limbs so
+   * the hands and feet are the pose's own (two-bone IK, Limbs in Python); false draws plain
+   * forward kinematics of the decoded rotations.
+   */
+  constructor(rig: Rig, private readonly pose: Layout['pose'], readonly reach = true) {
+    const j = rig.numJoints;
+    this.joints = j;
     this.parents = rig.parents;
     this.offsets = rig.offsets;
-    this.global = new Float64Array(9 * this.joints);
-    this.local = new Float64Array(9 * this.joints);
+    this.global = new Float64Array(9 * j);
+    this.local = new Float64Array(9 * j);
+    this.abc = Int32Array.from(LIMB_ROLES.flatMap((limb) => limb.map((r) => rig.role(r))));
+    const under = (a: number, b: number) => rig.isAncestor(a, b);
+    const all = [...Array(j).keys()];
+    this.upper = LIMB_ROLES.map((_, k) => Int32Array.from(all.filter(
+      (i) => under(this.abc[3 * k], i) && !under(this.abc[3 * k + 1], i))));
+    this.lower = LIMB_ROLES.map((_, k) => Int32Array.from(all.filter(
+      (i) => under(this.abc[3 * k + 1], i) && !under(this.abc[3 * k + 2], i))));
+    this.poles = Float64Array.from(LIMB_ROLES.flatMap((limb) => LIMB_POLES[limb[2].endsWith('hand') ? 'hand' : 'foot']));
+    this.fkPos = new Float64Array(3 * j);
+    this.fkRot = new Float64Array(9 * j);
+    this.q = new Float64Array(18 * LIMB_ROLES.length);
   }
 
   /** A pose row at po -> joint positions outPos [J*3] and rotations outRot [J*9], root space. */
   run(pose: ArrayLike<number>, po: number, outPos: Float32Array | Float64Array, outRot: Float32Array | Float64Array): void {
-    const rot = po + this.pose.rot.start;
+    const rot = po + this.pose.rot.start, pos = po + this.pose.pos.start;
     for (let i = 0; i < this.joints; i++) sixdToMatrix(pose, rot + 6 * i, this.global, 9 * i);
     localFromGlobal(this.parents, this.global, this.local);
-    forwardKinematics(this.parents, this.offsets, this.local, pose, po + this.pose.pos.start, outPos, outRot);
+    if (this.reach) {
+      forwardKinematics(this.parents, this.offsets, this.local, pose, pos, this.fkPos, this.fkRot);
+      const q = this.q, tmp = this.tmp;
+      for (let k = 0; k < this.upper.length; k++) {
+        const a = this.abc[3 * k], b = this.abc[3 * k + 1], c = this.abc[3 * k + 2], o = 18 * k;
+        twoBoneIk(this.fkPos, 3 * a, 3 * b, 3 * c, pose, pos + 3 * c, this.poles, 3 * k, q, o, q, o + 9);
+        matMul(q, o + 9, q, o, tmp); // q2 q1
+        for (let i = 0; i < 9; i++) q[o + 9 + i] = tmp[i];
+        this.turn(this.upper[k], o);
+        this.turn(this.lower[k], o + 9);
+      }
+      localFromGlobal(this.parents, this.global, this.local);
+    }
+    forwardKinematics(this.parents, this.offsets, this.local, pose, pos, outPos, outRot);
+  }
+
+  /** global[j] = q[qo..qo+9] global[j] for the joints of one segment. */
+  private turn(joints: Int32Array, qo: number): void {
+    const g = this.global, tmp = this.tmp;
+    for (let n = 0; n < joints.length; n++) {
+      const o = 9 * joints[n];
+      matMul(this.q, qo, g, o, tmp);
+      for (let i = 0; i < 9; i++) g[o + i] = tmp[i];
+    }
   }
 }
 

@@ -26,11 +26,11 @@ from onerig.data.features import (K, N_COST, N_TARGETS, groups, input_layout, jo
                                   layout)
 from onerig.data.reaching import ReachConfig, TargetSchedule, rig_scale
 from onerig.data.report import FOOT_SKATE_H
-from onerig.kinematics import ancestor_matrix, sixd_to_matrix, skeleton_positions
+from onerig.kinematics import Limbs, matrix_to_6d, sixd_to_matrix
 from onerig.models.omg import OMG
 from onerig.rigs import Rig, parse_rig
 
-EVAL_VERSION = 2  # bumped when a metric is added or changes: cached evaluations are redone
+EVAL_VERSION = 3  # bumped when a metric is added or changes: cached evaluations are redone
 LEFT_AFTER = (10, 20, 30)  # frames after a spawn at which the distance still to go is reported
 
 
@@ -55,25 +55,32 @@ def closed_loop(model: OMG, x: torch.Tensor) -> torch.Tensor:
 
 
 class DrawnPose:
-    """The pose the page draws from a pose [..., 12J]: the rig's skeleton under its rotations,
-    from its root joint (web/core/pose.ts, PoseToBones). A model trained with the skeleton pose
-    (OMGConfig.skeleton) returns it already; for one that is not, its drawn hand is not the hand
-    its positions say. Only the positions change."""
+    """The pose the page draws from a pose [..., 12J] (web/core/pose.ts, PoseToBones): the
+    rig's skeleton under its rotations from its root joint, its limbs then bent by two-bone IK
+    so the hands and feet are where the pose's positions put them (kinematics.Limbs). A model's
+    decoded positions and rotations disagree (unless it was trained with the skeleton pose,
+    OMGConfig.skeleton); plain forward kinematics (reach=False) then draws a hand up to tens of
+    centimetres from the one the model placed. The drawn pose's bone lengths are the rig's, and
+    its ends are the model's wherever the limb can reach them. Positions and the rotations of
+    the limbs' segments change; velocities stay the model's."""
 
-    def __init__(self, rig: Rig):
-        self.j = rig.num_joints
-        par = torch.tensor(rig.parents)
-        self.parents, self.ancestors = par.clamp_min(0), ancestor_matrix(list(rig.parents))
-        self.offsets = torch.tensor(rig.offsets) * (par >= 0)[:, None]
-        self.pos = slice(*input_layout(self.j)["pose"]["pos"])
+    def __init__(self, rig: Rig, reach: bool = True):
+        self.j, self.reach = rig.num_joints, reach
+        self.limbs = Limbs(rig)
+        lay = input_layout(self.j)["pose"]
+        self.pos, self.rot = slice(*lay["pos"]), slice(*lay["rot"])
 
     def __call__(self, pose):
         t = torch.as_tensor(pose)
         rot = sixd_to_matrix(joint_rotations(t, self.j).double())
-        pos = skeleton_positions(rot, joint_positions(t, self.j)[..., 0, :].double(), self.parents, self.offsets,
-                                 self.ancestors)
+        model_pos = joint_positions(t, self.j).double()
+        if self.reach:
+            rot, pos = self.limbs.reach(rot, model_pos[..., 0, :], model_pos[..., self.limbs.ends, :])
+        else:
+            pos = self.limbs.skeleton(rot, model_pos[..., 0, :])
         out = t.clone()
         out[..., self.pos] = pos.flatten(-2).to(t.dtype)
+        out[..., self.rot] = matrix_to_6d(rot).flatten(-2).to(t.dtype)
         return out.numpy() if isinstance(pose, np.ndarray) else out
 
     def clips(self, x: np.ndarray) -> np.ndarray:

@@ -16,11 +16,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from onerig.data.features import N_TARGETS, costs_from_pose, groups, joint_positions, joint_rotations
+from onerig.data.features import N_TARGETS, costs_from_pose, groups, input_layout, joint_positions, joint_rotations
 from onerig.data.reaching import target_rotation
 from onerig.eval import closed_loop
 from onerig.export.step_graph import example_inputs, io_names
-from onerig.kinematics import (forward_kinematics, local_from_global, matrix_to_6d, matrix_to_quat,
+from onerig.kinematics import (Limbs, forward_kinematics, local_from_global, matrix_to_6d, matrix_to_quat,
                                quat_to_matrix, root_frame, sixd_to_matrix, to_root_space)
 from onerig.models.omg import OMG
 from onerig.rigs import Rig
@@ -63,6 +63,15 @@ def feature_fixture(rig: Rig, x_test: np.ndarray, home: dict) -> dict:
     f64 = dict(dtype=torch.float64)
     trot = target_rotation(targets, torch.tensor(home["shoulder"], **f64), torch.tensor(home["hand_pos"], **f64),
                            torch.tensor(home["hand_rot"], **f64).view(2, 3, 3))
+    # the drawn pose of a pose whose positions disagree with its rotations: its ends moved (the
+    # right hand out of reach), the limbs bent to them (what PoseToBones draws)
+    limbs = Limbs(rig)
+    moved = pos.clone()
+    moved[limbs.ends] += torch.tensor([[0.06, -0.05, 0.04], [0.03, 0.02, -0.04], [-0.5, 0.3, 0.9],
+                                       [-0.02, 0.03, 0.05]], dtype=torch.float64)
+    moved_pose = pose.clone()
+    moved_pose[slice(*input_layout(j)["pose"]["pos"])] = moved.flatten()
+    drawn_rot, drawn_pos = limbs.reach(mat, moved[0], moved[limbs.ends])
     return {
         "rig": rig.name, "joints": j, "key": rig.key_joints, "hips": hips,
         "pose": r(pose), "control": r(control),
@@ -70,6 +79,7 @@ def feature_fixture(rig: Rig, x_test: np.ndarray, home: dict) -> dict:
         "quat_to_matrix": r(quat_to_matrix(quat).reshape(j, 9)), "matrix_to_6d": r(matrix_to_6d(mat)),
         "local_from_global": r(local.reshape(j, 9)),
         "forward_kinematics": {"pos": r(fk_pos), "rot": r(fk_rot.reshape(j, 9))},
+        "limbs": {"pose": r(moved_pose), "ends": limbs.ends, "pos": r(drawn_pos), "rot": r(drawn_rot.reshape(j, 9))},
         "costs_from_pose": r(costs_from_pose(pose, control, j, rig.key_joints)),
         "root_space": {"world_pos": r(world_pos), "world_rot": r(world_rot.reshape(j, 9)),
                        "root_pos": r(rp), "root_rot": r(rr.reshape(9)),
