@@ -137,7 +137,8 @@ def metrics_key(checkpoint: Path, schema: dict) -> dict:
     core = torch.load(checkpoint, map_location="cpu", weights_only=True)["core_from"]
     if core:
         h.update(checkpoint.with_name(f"{core}.pt").read_bytes())
-    return {"checkpoint_sha256": h.hexdigest(), "dataset": schema["config_hash"], "eval_version": EVAL_VERSION}
+    return {"checkpoint_sha256": h.hexdigest(), "dataset": schema["config_hash"], "eval_version": EVAL_VERSION,
+            "pose": "drawn"}
 
 
 def validate_manifest(manifest: dict, where: str) -> None:
@@ -169,10 +170,12 @@ def previous_entries(manifest: Path) -> dict:
 
 
 def _evaluate_packed(job) -> dict:
-    """Worker: the headline test metrics of one packed checkpoint. job = (checkpoint, dataset file)."""
+    """Worker: the headline test metrics of one packed checkpoint, scored on the pose the page
+    draws (eval.DrawnPose: the contacts, jerk, skating and bone lengths of the skeleton on
+    screen). job = (checkpoint, dataset file)."""
     from onerig.train.checkpoint import load_model
     checkpoint, data_file = job
-    return headline(evaluate(load_model(checkpoint), data_file, "test"))
+    return headline(evaluate(load_model(checkpoint), data_file, "test", drawn=True))
 
 
 def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix) -> dict:
