@@ -186,7 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-clips", type=int)
     s.add_argument("--out", help="metrics JSON (default: in the run folder)")
     s.add_argument("--drawn", action="store_true",
-                   help="score the pose the page draws (the skeleton under the predicted rotations), not the model's positions")
+                   help="score the pose the page draws (the skeleton under the predicted rotations, its limbs bent to the "
+                        "model's hands and feet), not the model's positions")
+    s.add_argument("--onto", metavar="RIG",
+                   help="the kinematic baseline: the model drives RIG by retargeting (eval.retarget), scored on RIG's clips")
     s.add_argument("--stability", type=int, metavar="FRAMES",
                    help="also run a closed loop of FRAMES frames with fresh random targets (e.g. 10000)")
     s.set_defaults(func=cmd_eval)

@@ -454,15 +454,22 @@ def eval_cli(args) -> int:
     else:
         if not args.run:
             raise OneRigError("eval: give a run folder or checkpoint, or --ground-truth RIG")
+        if args.onto and (args.stability or args.drawn):
+            raise OneRigError("eval: --onto scores the carried pose (drawn by construction); it takes no --stability or --drawn")
         model, train_cfg = load_run(args.run)
         data = dataset_path(args.data, train_cfg["rig"])
-        res = evaluate(model, data, args.split, args.max_clips, drawn=args.drawn)
+        if args.onto:
+            from onerig.eval.retarget import evaluate_retarget
+            res = evaluate_retarget(model, data, dataset_path(args.data, args.onto), args.split, args.max_clips)
+        else:
+            res = evaluate(model, data, args.split, args.max_clips, drawn=args.drawn)
         src = Path(args.run)
         res["run"] = src.name if src.is_dir() else (src.parent.name if src.name == "checkpoint.pt" else src.stem)
         if args.stability:
             res["stability"] = stability(model, data, args.stability)
             print(f"stability: {res['stability']}")
-        out = Path(args.out or (src if src.is_dir() else src.parent) / f"eval-{args.split}.json")
+        onto = f"-onto-{args.onto}" if args.onto else ""
+        out = Path(args.out or (src if src.is_dir() else src.parent) / f"eval-{args.split}{onto}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1) + "\n")
     print(summary_line(out, res))
