@@ -206,6 +206,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("pack", help="write compact checkpoints (int8/fp16) of the shipped demo models")
     s.add_argument("--runs", default="runs")
     s.add_argument("--out", default="training/checkpoints")
+    s.add_argument("--position-blend", type=float, metavar="A",
+                   help="velocity-integrated position blend of the packed models' step (OMGConfig.position_blend, 0 off)")
+    s.add_argument("--packed", nargs="+", metavar="FILE",
+                   help="set --position-blend on these packed checkpoints instead of packing runs")
     s.set_defaults(func=cmd_pack)
 
     s = sub.add_parser("results", help="evaluate the demo set and write the transfer table (results/)")

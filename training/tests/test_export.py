@@ -31,6 +31,8 @@ def packed_model(name="fe-moe", rig="R4", seed=0):
     r = load_rig(rig)
     name, _, opt = name.partition("+")
     sk = {"skeleton": True, "parents": r.parents.tolist(), "offsets": r.offsets.tolist()} if opt == "skeleton" else {}
+    if opt == "blend":  # the velocity-integrated position blend, inside the step graph
+        sk = {"position_blend": 0.7}
     m = build(name, r.num_joints, r.selected_joints, r.key_joints, **sk).eval()
     state, scales = {}, {}
     for k, v in m.state_dict().items():
@@ -53,7 +55,7 @@ def test_int8_packing_is_close_and_exactly_what_the_model_uses():
     assert 0 < rel < 1 / 200  # int8 rounding: at most half a step of 1/127 of the row maximum
 
 
-@pytest.mark.parametrize("name", ["fe-moe", "fe-lstm", "fc-cat-dec-moe", "fs-moe", "fe-moe+skeleton"])
+@pytest.mark.parametrize("name", ["fe-moe", "fe-lstm", "fc-cat-dec-moe", "fs-moe", "fe-moe+skeleton", "fe-moe+blend"])
 def test_step_fixture_matches_an_independent_onnxruntime_run(data_dir, name):
     x = np.load(data_dir / "R4.npz")
     test = x["X"][x["split"] == 2]
@@ -147,15 +149,17 @@ def test_headline_metrics_carry_both_closed_loops():
 
 def test_manifest_headline_metrics_are_the_packed_models_and_are_kept_while_nothing_changed(data_dir, tmp_path,
                                                                                            monkeypatch):
-    """The manifest reports what the page runs: the packed model evaluated on the test clips."""
+    """The manifest reports what the page runs and draws: the packed model evaluated on the test
+    clips, scored on the drawn pose (exact bone lengths)."""
     import onerig.export as ex
     from onerig.eval import evaluate
     from onerig.train.checkpoint import load_model
     path = packed_checkpoint(tmp_path / "ck")
     out, fix = tmp_path / "models", tmp_path / "fixtures"
     m = export_all(path.parent, data_dir, out, fix, workers=1)["models"][0]
-    want = ex.headline(evaluate(load_model(path), data_dir / "R4.npz", "test"))
+    want = ex.headline(evaluate(load_model(path), data_dir / "R4.npz", "test", drawn=True))
     assert m["metrics"] == want and "reactive_contact_accuracy" in want
+    assert m["metrics"]["bone_length_error_m"] < 1e-6 and m["metrics_of"]["pose"] == "drawn"
     # a second export of the same checkpoint and data keeps them without evaluating again ...
     monkeypatch.setattr(ex, "_evaluate_packed", lambda job: pytest.fail("evaluated again"))
     assert export_all(path.parent, data_dir, out, fix, workers=1)["models"][0]["metrics"] == want

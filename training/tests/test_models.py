@@ -77,6 +77,43 @@ def test_phase_update_uses_the_configured_blend():
     torch.testing.assert_close(out["phase"], phase)  # blend 1: the previous phase only
 
 
+def test_position_blend_moves_the_input_positions_by_the_decoded_velocities():
+    """blend a: positions = a (input positions + decoded velocities / fps) + (1 - a) decoded
+    positions; rotations and velocities are the decoded ones; a = 0 is the plain step."""
+    from onerig.data.features import input_layout
+    rig = load_rig("R1")
+    j = rig.num_joints
+    torch.manual_seed(0)
+    m = build("fe-moe", j, rig.selected_joints, rig.key_joints).eval()
+    torch.manual_seed(0)
+    mb = build("fe-moe", j, rig.selected_joints, rig.key_joints, position_blend=0.7).eval()
+    phase, pose, control = torch.randn(3, 8), torch.randn(3, 12 * j), torch.randn(3, 60)
+    plain, blended = m.step(phase, pose, control)["pose"], mb.step(phase, pose, control)["pose"]
+    lay = input_layout(j)["pose"]
+    p, v = slice(*lay["pos"]), slice(*lay["vel"])
+    want = 0.7 * (pose[:, p] + plain[:, v] / 60.0) + 0.3 * plain[:, p]
+    torch.testing.assert_close(blended[:, p], want)
+    torch.testing.assert_close(blended[:, p.stop:], plain[:, p.stop:])
+    assert (blended[:, p] - plain[:, p]).abs().max() > 0.1
+
+
+def test_packed_files_take_a_position_blend_and_load_with_it(data_dir, tmp_path):
+    import argparse
+    from onerig.train.pack import pack_cli
+    run = train(_cfg(data_dir, tmp_path, epochs=1, max_clips=8), progress=False)
+    out = tmp_path / "ck"
+    out.mkdir()
+    from onerig.train.pack import pack_run
+    f = pack_run(run, out)
+    assert load_model(f).cfg.position_blend == 0.0
+    weights = load_checkpoint(f)["state"]
+    pack_cli(argparse.Namespace(packed=[str(f)], position_blend=0.7, runs="", out=""))
+    assert load_model(f).cfg.position_blend == 0.7
+    assert all(torch.equal(a, b) for a, b in zip(weights.values(), load_checkpoint(f)["state"].values()))
+    with pytest.raises(Exception, match="must be in"):
+        pack_cli(argparse.Namespace(packed=[str(f)], position_blend=1.0, runs="", out=""))
+
+
 def _cfg(data_dir, tmp_path, **kw):
     base = dict(rig="R1", profile="tiny", data=str(data_dir), runs=str(tmp_path / "runs"), discriminator=True)
     base.update(kw)

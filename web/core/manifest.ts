@@ -83,6 +83,8 @@ export interface ModelEntry {
   state: { layers: number; hidden: number } | null;
   experts: number;
   phase_blend: number;
+  /** velocity-integrated position blend inside the step graph (0 off); informational */
+  position_blend?: number;
   fps: number;
   training: { run: string; commit: string; profile: string; epochs: number; seed: number; core_from: string | null };
   metrics: Record<string, number | null> | null;

@@ -230,7 +230,7 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
             "inputs": ins, "outputs": outs, "layout": input_layout(rig.num_joints),
             "state": {"layers": cfg["lstm_layers"], "hidden": cfg["hidden"]} if cfg["mogen"] == "lstm" else None,
             "experts": cfg["experts"] if cfg["mogen"] == "moe" else 0,
-            "phase_blend": cfg["phase_blend"], "fps": schema["fps"],
+            "phase_blend": cfg["phase_blend"], "position_blend": cfg.get("position_blend", 0.0), "fps": schema["fps"],
             "training": {"run": f.stem, "commit": tcfg.get("commit") or p.get("commit", ""),
                          "profile": tcfg["profile"], "epochs": tcfg["epochs"], "seed": tcfg["seed"],
                          "core_from": p["core_from"] or None},

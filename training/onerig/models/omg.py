@@ -50,6 +50,11 @@ class OMGConfig:
     parents: list = field(default_factory=list)
     offsets: list = field(default_factory=list)
     fps: float = 60.0
+    # velocity-integrated position blend (phase networks): the positions a step returns are
+    # blend * (input positions + decoded velocities / fps) + (1 - blend) * decoded positions, so
+    # joints follow their own predicted velocity and the decoded positions pull them back; 0 off.
+    # The data's velocities are exactly the frame differences of the root-space positions.
+    position_blend: float = 0.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -138,6 +143,15 @@ class OMG(nn.Module):
         the model's own pose back through this, which is how a moved target takes effect."""
         return torch.cat([control[..., :-N_COST], costs_from_pose(pose, control, self.cfg.joints, self.cfg.key)], -1)
 
+    def blend_positions(self, pose: torch.Tensor, decoded: torch.Tensor) -> torch.Tensor:
+        """The decoded pose [B, 12J] with its positions blended toward the input pose's moved on by
+        the decoded velocities (OMGConfig.position_blend)."""
+        lay = input_layout(self.cfg.joints)["pose"]
+        p, v = slice(*lay["pos"]), slice(*lay["vel"])
+        a = self.cfg.position_blend
+        moved = pose[..., p] + decoded[..., v] / self.cfg.fps
+        return torch.cat([a * moved + (1 - a) * decoded[..., p], decoded[..., p.stop:]], -1)
+
     def skeleton_pose(self, decoded: torch.Tensor) -> torch.Tensor:
         """The rig's skeleton posed by a decoded pose [B, 12J]: rotations orthonormalised (as the
         page decodes them), positions by forward kinematics with the rig's offsets from the
@@ -174,6 +188,8 @@ class OMG(nn.Module):
         b = self.cfg.phase_blend
         next_phase = b * phase + (1 - b) * self.denormalise(d_phase, "P")
         next_pose = self.decode(z_next)
+        if self.cfg.position_blend:
+            next_pose = self.blend_positions(pose, next_pose)
         if self.cfg.skeleton:
             next_pose = self.skeleton_pose(next_pose)
         return {"phase": next_phase, "pose": next_pose, "cost": self.denormalise(cost, "cost"),

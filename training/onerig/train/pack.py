@@ -19,7 +19,8 @@ from pathlib import Path
 
 import torch
 
-from onerig.train.checkpoint import CHECKPOINT, deployed_state, load_checkpoint, run_summary, shared_prefixes
+from onerig.train.checkpoint import (CHECKPOINT, CheckpointError, deployed_state, is_packed, load_checkpoint,
+                                     run_summary, shared_prefixes)
 
 INT8_MIN_SIZE = 4096  # smaller tensors (biases, gate layers) stay fp16: int8 would save little
 
@@ -34,10 +35,12 @@ def pack_tensor(key: str, v: torch.Tensor):
     return v.half(), None
 
 
-def pack_run(run: Path, out: Path) -> Path:
+def pack_run(run: Path, out: Path, position_blend: float | None = None) -> Path:
     ck = load_checkpoint(run / CHECKPOINT)
     train_cfg = json.loads(ck["config"])
     model_cfg = json.loads(ck["model_config"])
+    if position_blend is not None:
+        model_cfg["position_blend"] = position_blend
     core_from = ""
     state = deployed_state(ck)
     if train_cfg["experiment"] == "E3":
@@ -58,14 +61,37 @@ def pack_run(run: Path, out: Path) -> Path:
     return dst
 
 
+def set_position_blend(packed: Path, blend: float) -> None:
+    """Rewrite a packed checkpoint's model config with OMGConfig.position_blend = blend (an
+    inference setting: the weights are untouched). Atomic: the file is whole, old or new."""
+    p = load_checkpoint(packed)
+    if not is_packed(p):
+        raise CheckpointError(f"{packed}: not a packed checkpoint (no state/scales)")
+    cfg = json.loads(p["model_config"])
+    cfg["position_blend"] = blend
+    p["model_config"] = json.dumps(cfg)
+    tmp = packed.with_name(packed.name + ".tmp")
+    torch.save(p, tmp)
+    os.replace(tmp, packed)
+
+
 def pack_cli(args) -> int:
+    if args.position_blend is not None and not 0 <= args.position_blend < 1:
+        raise CheckpointError(f"pack: --position-blend must be in [0, 1), got {args.position_blend}")
+    if args.packed:  # only the setting, on files already packed
+        if args.position_blend is None:
+            raise CheckpointError("pack: --packed rewrites the --position-blend of packed files; give it")
+        for f in args.packed:
+            set_position_blend(Path(f), args.position_blend)
+            print(f"{f}: position blend {args.position_blend}")
+        return 0
     runs, out = Path(args.runs), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = json.loads((runs / "demo-set.json").read_text())
     keep = [r for r in summary["runs"] if "fc-cat" not in r or f"fc-cat-{summary['fc_cat_cluster']}-" in r]
     total = 0
     for name in keep:
-        dst = pack_run(runs / name, out)
+        dst = pack_run(runs / name, out, args.position_blend)
         total += dst.stat().st_size
         print(f"{dst}: {dst.stat().st_size / 1e6:.2f} MB")
     print(f"{len(keep)} models, {total / 1e6:.1f} MB in {out}")
