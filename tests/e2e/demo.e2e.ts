@@ -24,7 +24,7 @@ async function frontPoint(page: Page, id: string): Promise<Vec3> {
 }
 
 describe('demo page', () => {
-  it('loads with no console errors, places a target by click, and the drawn hand closes in on it', async () => {
+  it('loads with no console errors, places a target by click, and the drawn hand reaches it', async () => {
     const page = await site.browser.newPage({ viewport: { width: 1280, height: 720 } });
     const problems = watch(page);
     await openDemo(page, `${site.url}?view=single&rig=R1&start=reference&compare=none&backend=wasm&paused=1`);
@@ -49,11 +49,8 @@ describe('demo page', () => {
     // the click ray hits the reach cylinder around the projected point, on the same side
     expect(Math.abs(target[0] - want[0]) < 0.5 && Math.abs(target[1] - want[1]) < 0.3, `target ${target} for click at ${want}`).toBe(true);
 
-    // 3 s of simulated time: the drawn hand (what handPositions reports) closes in on the target.
-    // R1's shipped model draws its hand 0.102 m from this one at best (measured over 6 s), just
-    // outside the 0.1 m contact radius: the bound here is 0.15 m and two thirds of the way, and
-    // reaching within the contact radius is the quality gate of the reaching work, not yet met
-    // (the hand the model predicts, which this test used to read, came within 0.1 m in 2 s)
+    // 3 s of simulated time: the drawn hand (what handPositions reports: the skeleton on screen,
+    // its arm bent to the hand the model placed) reaches the target, within the contact radius
     const hand = () => page.evaluate(async () => {
       await (window as any).oneRig.step(5);
       return (window as any).oneRig.handPositions('c0');
@@ -61,8 +58,7 @@ describe('demo page', () => {
     const start = dist((await hand())[moved === 'left' ? 0 : 1], target);
     let best = start;
     for (let k = 0; k < 36; k++) best = Math.min(best, dist((await hand())[moved === 'left' ? 0 : 1], target));
-    expect(best, `closest drawn ${moved} hand distance to the clicked target in 3 s (from ${start})`).toBeLessThan(0.15);
-    expect(best, `the drawn ${moved} hand closes two thirds of its ${start} m to the target`).toBeLessThan(start / 3);
+    expect(best, `closest drawn ${moved} hand distance to the clicked target in 3 s (from ${start})`).toBeLessThan(0.1);
 
     await page.evaluate(() => (window as any).oneRig.resume());
     await page.waitForTimeout(1500);
