@@ -152,8 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ema", type=float, metavar="DECAY",
                    help="evaluate and ship an exponential moving average of the weights with this decay per "
                         "optimiser step (default: the profile's; 0: none, the thesis)")
-    s.add_argument("--cost-weight", type=float, default=0.0, metavar="WEIGHT",
-                   help="weight of the costs recomputed from the decoded pose against the data's (0: the thesis)")
+    s.add_argument("--cost-weight", type=float, metavar="WEIGHT",
+                   help="weight of the costs recomputed from the decoded pose against the data's (0: the thesis; "
+                        "default: the profile's)")
     s.add_argument("--skeleton", action=argparse.BooleanOptionalAction, default=None,
                    help="feed back and score the rig's skeleton posed by the decoded rotations (default: the profile's)")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
@@ -217,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", default="data")
     s.add_argument("--out", default="results")
     s.add_argument("--workers", type=int, default=2, help="runs evaluated at a time (default 2)")
+    s.add_argument("--packed", metavar="DIR",
+                   help="tabulate the packed checkpoints in DIR (e.g. training/checkpoints) instead of the runs: "
+                        "writes OUT/transfer-shipped.md")
     s.set_defaults(func=cmd_results)
 
     s = sub.add_parser("figures", help="render the doc pictures (rigs at rest, a reaching strip) from the data")

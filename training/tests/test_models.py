@@ -183,8 +183,13 @@ def test_profile_budgets_resolve_and_options_override():
     core = TrainConfig(model="fe-moe").resolved()  # its own "E1:fe-moe" entry
     assert (core.epochs, core.window_fraction, core.lr_step, core.ema) == (160, 0.25, 160, 0.999)
     assert e1.ema == 0.0 and TrainConfig(model="fe-moe", ema=0.0).resolved().ema == 0.0
-    e3 = TrainConfig(experiment="E3", lr_step=7, window_fraction=1.0).resolved()
-    assert (e3.epochs, e3.window_fraction, e3.lr_step, e3.window) == (40, 1.0, 7, 13)
+    e3 = TrainConfig(model="fs-moe", experiment="E3", lr_step=7, window_fraction=1.0).resolved()
+    assert (e3.epochs, e3.window_fraction, e3.lr_step, e3.window, e3.cost_weight) == (40, 1.0, 7, 13, 0.0)
+    # the default view's transfer has its own "E3:fe-moe" entry; E2 and E4 of FE-MoE keep the group's
+    fe3 = TrainConfig(experiment="E3").resolved()
+    assert (fe3.epochs, fe3.window_fraction, fe3.cost_weight, fe3.precision) == (200, 0.5, 1.0, "bf16")
+    assert TrainConfig(experiment="E4").resolved().epochs == 40
+    assert TrainConfig(experiment="E3", cost_weight=0.0).resolved().cost_weight == 0.0
     assert TrainConfig(experiment="E3", window=31).resolved().window == 31
     assert TrainConfig(profile="paper").resolved().lr == 1e-4
 
@@ -392,6 +397,18 @@ def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
     a = full.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])["pose"]
     b = small.step(x[:, sl["P"]], x[:, sl["S"]], x[:, sl["V"]])["pose"]
     assert (a - b).abs().max() < 2e-2 * (a.abs().max() + 1)
+    # the transfer table of the packed files themselves (what ships), cached by their content
+    args = [sys.executable, "-m", "onerig", "results", "--packed", str(tmp_path / "ck"), "--data", str(d2),
+            "--out", str(tmp_path / "shipped")]
+    r = subprocess.run(args, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    md = (tmp_path / "shipped" / "transfer-shipped.md").read_text()
+    assert md.count("| R3 | 2021 |") == 3 and "the packed checkpoints in" in md and "page draws" in md
+    rows = json.loads((tmp_path / "shipped" / "transfer-shipped.json").read_text())
+    assert {(x["rig"], x["model"], x["experiment"]) for x in rows} >= {("R2", "fe-moe", "E3"), ("R5", "fe-moe", "E4")}
+    assert len(list((tmp_path / "shipped" / "packed").glob("*.json"))) == 20  # R2-R5 x 5
+    r = subprocess.run(args + ["--workers", "1"], capture_output=True, text=True)  # cached: no evaluation
+    assert r.returncode == 0 and (tmp_path / "shipped" / "transfer-shipped.md").read_text() == md
 
 
 def test_e0_trains_only_the_autoencoder_and_e1_starts_from_it(data_dir, tmp_path):

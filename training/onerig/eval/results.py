@@ -39,7 +39,7 @@ def run_metrics(run: Path, data: str) -> dict:
         if res.get("checkpoint_sha256") == digest and res.get("eval_version") == EVAL_VERSION:
             return res
     cfg = run_config(run)
-    res = evaluate(load_model(run), dataset_path(data, cfg["rig"]), "test")
+    res = evaluate(load_model(run), dataset_path(data, cfg["rig"]), "test", drawn=True)
     res.update(run=run.name, train=cfg, final=run_summary(run)["final"],
                checkpoint_sha256=digest)
     cached.write_text(json.dumps(res, indent=1) + "\n")
@@ -74,12 +74,42 @@ def wins(rows: list[dict], seeds: list[int], alpha: float = 0.01) -> list[str]:
     return lines
 
 
+def packed_metrics(checkpoint: Path, data: str, cache: Path) -> dict:
+    """A packed checkpoint's test metrics (the drawn pose), cached in `cache` for its content
+    (and its core's) and the evaluation's version; with its train config as "train"."""
+    from onerig.export import metrics_key
+    from onerig.data.dataset import load_dataset
+    tcfg = json.loads(torch.load(checkpoint, map_location="cpu", weights_only=True)["train_config"])
+    data_file = dataset_path(data, tcfg["rig"])
+    key = metrics_key(checkpoint, load_dataset(data_file)["schema"])
+    cached = cache / f"{checkpoint.stem}.json"
+    if cached.exists():
+        res = json.loads(cached.read_text())
+        if res.get("metrics_of") == key:
+            return res
+    res = evaluate(load_model(checkpoint), data_file, "test", drawn=True)
+    res.update(run=checkpoint.stem, train=tcfg, metrics_of=key)
+    cached.write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
 def results_cli(args) -> int:
+    out = Path(args.out)
+    if args.packed:  # the shipped files themselves: one seed, no runs folder needed
+        files = [f for f in sorted(Path(args.packed).glob("*.pt"))  # the transfer runs (R2-R5)
+                 if json.loads(torch.load(f, map_location="cpu", weights_only=True)["train_config"])["experiment"]
+                 in ("E2", "E3", "E4")]
+        (out / "packed").mkdir(parents=True, exist_ok=True)
+        with mp.get_context("spawn").Pool(max(1, args.workers), initializer=torch.set_num_threads, initargs=(1,)) as pool:
+            metrics = pool.map(functools.partial(packed_metrics, data=args.data, cache=out / "packed"), files)
+        t = metrics[0]["train"]
+        clusters = {m["train"]["model"].split("-")[2] for m in metrics if m["train"]["model"].startswith("fc-cat")}
+        summary = {"profile": t["profile"], "fc_cat_cluster": "/".join(sorted(clusters)) or "-", "seed": t["seed"],
+                   "source": f"the packed checkpoints in {args.packed}"}
+        return write_tables(metrics, summary, out, "transfer-shipped")
     runs = Path(args.runs)
     summary = json.loads((runs / "demo-set.json").read_text())
-    out = Path(args.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    by = {}
     names = summary["runs"] + summary.get("studies", [])
     # each evaluation is a closed-loop rollout of every test clip on one core: spread the runs
     with mp.get_context("spawn").Pool(max(1, args.workers), initializer=torch.set_num_threads, initargs=(1,)) as pool:
@@ -89,6 +119,13 @@ def results_cli(args) -> int:
             stale.unlink()
     for name in summary["runs"]:
         shutil.copy(runs / name / "eval-test.json", out / "runs" / f"{name}.json")
+    return write_tables(metrics, summary, out, "transfer")
+
+
+def write_tables(metrics: list[dict], summary: dict, out: Path, stem: str) -> int:
+    """The transfer tables of evaluated runs (each with its train config as "train") ->
+    out/<stem>.md and out/<stem>.json."""
+    by = {}
     for m in metrics:
         t = m["train"]
         fam = "fc-cat" if t["model"].startswith("fc-cat") else t["model"]
@@ -99,7 +136,9 @@ def results_cli(args) -> int:
     table += [f"Contact accuracy on test clips (closed loop; ground truth in brackets) and reconstruction "
               f"error; p: one-sided Mann-Whitney U over test clips against FE-MoE E2 (cold start) of the "
               f"same seed; profile {summary['profile']}, FC-CAT layer {summary['fc_cat_cluster']}; seed "
-              f"{seeds[0]} is the shipped set, other seeds retrain R2-R5 on the same R1 models.",
+              f"{seeds[0]} is the shipped set, other seeds retrain R2-R5 on the same R1 models; scored on "
+              f"the pose the page draws"
+              + (f"; from {summary['source']}" if summary.get("source") else "") + ".",
               "", *head]
     reactive = ["", "Contact accuracy on the same test clips in the reactive closed loop (the same targets in the "
                 "same order, spawned and despawned by the thesis's rule on the model's own hand, so a target "
@@ -147,7 +186,7 @@ def results_cli(args) -> int:
             reactive.append(f"| {rig} | {seed} | " + " | ".join(cells_r) + " |")
             one_step.append(f"| {rig} | {seed} | " + " | ".join(cells_1) + " |")
     table += reactive + one_step + ["", *wins(rows, seeds)]
-    (out / "transfer.md").write_text("\n".join(table) + "\n")
-    (out / "transfer.json").write_text(json.dumps(rows, indent=1) + "\n")
+    (out / f"{stem}.md").write_text("\n".join(table) + "\n")
+    (out / f"{stem}.json").write_text(json.dumps(rows, indent=1) + "\n")
     print("\n".join(table))
     return 0

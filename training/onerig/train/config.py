@@ -37,11 +37,13 @@ class Budget:
     # training arithmetic (TrainConfig.precision): bf16 where it pays for its compile time
     # (onerig.train.fast), fp32 for short runs and tests
     precision: str = "bf16"
+    # weight of the loss on the costs recomputed from the decoded pose (TrainConfig.cost_weight)
+    cost_weight: float = 0.0
 
 
 PROFILES = {
-    # experiment group (or "E1:<model>" for one model's reference run) -> budget; the
-    # measurements behind each choice are in docs/training.md ("Training")
+    # experiment group (or "<group>:<model>" / "<experiment>:<model>" for one model's runs) ->
+    # budget; the measurements behind each choice are in docs/training.md ("Training")
     "paper": {"E0": Budget(200, ()), "E1": Budget(51, (20, 40)), "E2": Budget(31, (10, 20), precision="fp32")},
     # cpu: fits the demo set in 90 minutes on 2 cores. Window fractions below 1 spend the same
     # compute on more optimiser steps; autoregression starts early (epochs 1 and 2)
@@ -51,6 +53,9 @@ PROFILES = {
             # the core every demo rig runs on: four times the others' compute, a slower
             # learning-rate decay, and the moving average of its weights is what ships
             "E1:fe-moe": Budget(160, (1, 2), window_fraction=0.25, lr_step=160, ema=0.999),
+            # the default view's transfer: five times the E3 steps on the bf16 path, and the
+            # loss on the fed-back costs (docs/training.md, "Reaching with the hand you see")
+            "E3:fe-moe": Budget(200, (1, 2), window_fraction=0.5, cost_weight=1.0),
             # the LSTM keeps every window (fewer cost it contact accuracy)
             "E1:fe-lstm": Budget(20, (1, 2))},
     "tiny": {"E0": Budget(2, (), 4, precision="fp32"), "E1": Budget(2, (1,), 4, precision="fp32"),
@@ -101,7 +106,7 @@ class TrainConfig:
     ae_weight: float = 1.0  # autoencoder reconstruction of each input pose (the thesis's E0, folded in)
     # weight of the costs recomputed from the decoded pose against the data's (0 = the thesis's
     # loss); see loop.rollout_window
-    cost_weight: float = 0.0
+    cost_weight: float | None = None  # None: the profile's
     # E3/E4: latent alignment with the source rig (0 = the thesis's protocol). The IK data is
     # paired: clip c of every rig reaches for the same (scaled) targets on the same schedule, so
     # the new rig's encoder is pulled to where the source encoder puts the source rig's pose of
@@ -124,7 +129,7 @@ class TrainConfig:
             raise OneRigError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
         group = self.experiment if self.experiment in ("E0", "E1") else "E2"
         prof = PROFILES[self.profile]
-        b = prof.get(f"{group}:{self.model}", prof[group])
+        b = prof.get(f"{self.experiment}:{self.model}") or prof.get(f"{group}:{self.model}", prof[group])
         lr = self.lr if self.lr is not None else PROFILE_LR[self.profile]
         wf = self.window_fraction if self.window_fraction is not None else b.window_fraction
         return dataclasses.replace(self, epochs=self.epochs or b.epochs, lr=lr, window_fraction=wf,
@@ -132,6 +137,7 @@ class TrainConfig:
                                    ema=self.ema if self.ema is not None else b.ema,
                                    skeleton=self.skeleton if self.skeleton is not None else b.skeleton,
                                    precision=self.precision or b.precision,
+                                   cost_weight=self.cost_weight if self.cost_weight is not None else b.cost_weight,
                                    ar_milestones=tuple(self.ar_milestones or b.ar_milestones),
                                    max_clips=self.max_clips if self.max_clips is not None else b.max_clips)
 
