@@ -1,6 +1,6 @@
 /** The worker protocol's request checks and frame layout, and the seeded autoplay. */
 import { describe, expect, expectTypeOf, it } from 'vitest';
-import { Autoplay, rng, spawnPoint } from '../web/core/autoplay';
+import { Autoplay, offgridPoint, rng, spawnPoint } from '../web/core/autoplay';
 import { SimClient } from '../web/runtime/client';
 import { checkRequest, frameLayout, type Backend, type Replies, type Stats } from '../web/runtime/protocol';
 
@@ -69,6 +69,23 @@ describe('autoplay', () => {
     expect(p[0]).toBeCloseTo(0.35, 12);
     expect(p[1]).toBeCloseTo(1.35, 12);
     expect(p[2]).toBeCloseTo(0, 12);
+  });
+
+  it('draws off-grid points anywhere in the reach volume, in front, and only there', () => {
+    const rand = rng(7), p = [0, 0, 0];
+    let minR = Infinity, maxR = 0, minY = Infinity, maxY = -Infinity, left = 0;
+    for (let i = 0; i < 4000; i++) {
+      offgridPoint(reach, rand, p);
+      const r = Math.hypot(p[0], p[2]);
+      expect(p[2], 'in front (+-90 degrees)').toBeGreaterThanOrEqual(-1e-12);
+      minR = Math.min(minR, r); maxR = Math.max(maxR, r); minY = Math.min(minY, p[1]); maxY = Math.max(maxY, p[1]);
+      left += Number(p[0] > 0);
+    }
+    expect(minR).toBeGreaterThanOrEqual(0.35); expect(minR).toBeLessThan(0.36);
+    expect(maxR).toBeLessThanOrEqual(0.7); expect(maxR).toBeGreaterThan(0.69);
+    expect(minY).toBeGreaterThanOrEqual(0.65); expect(minY).toBeLessThan(0.67);
+    expect(maxY).toBeLessThanOrEqual(1.35); expect(maxY).toBeGreaterThan(1.33);
+    expect(left / 4000).toBeGreaterThan(0.45); expect(left / 4000).toBeLessThan(0.55);
   });
 
   it('is reproducible from its seed, frontal, and gives the left hand the point further left', () => {

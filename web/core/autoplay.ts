@@ -24,6 +24,20 @@ export function rng(seed: number): () => number {
   };
 }
 
+/**
+ * A held-out target off the thesis's grid, root space (the volume part of
+ * onerig.data.reaching's "offgrid" targets): front +-90 degrees, a radius between and on both of
+ * the rig's radii, any height of its cylinder. rand: uniform in [0, 1) (rng).
+ */
+export function offgridPoint(reach: RigEntry['reach'], rand: () => number, out: number[] | Float64Array): void {
+  const phi = (rand() - 0.5) * Math.PI; // from +Z (forward) toward +X (left)
+  const lo = Math.min(reach.radii[0], reach.radii[1]), hi = Math.max(reach.radii[0], reach.radii[1]);
+  const r = lo + rand() * (hi - lo);
+  out[0] = reach.centre[0] + r * Math.sin(phi);
+  out[1] = reach.height[0] + rand() * (reach.height[1] - reach.height[0]);
+  out[2] = reach.centre[2] + r * Math.cos(phi);
+}
+
 /** The spawn point `index` (level * points_per_level + k) at `radius` (m), root space. */
 export function spawnPoint(reach: RigEntry['reach'], index: number, radius: number, out: number[] | Float64Array): void {
   const level = Math.floor(index / reach.points_per_level), k = index % reach.points_per_level;
