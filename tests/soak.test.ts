@@ -76,6 +76,9 @@ describe.each(models.map((m) => [m.id, m] as const))('%s', (id, model) => {
         next = f + 60 + Math.floor(rand() * 91);
       }
       await roll.step(run);
+      // onnxruntime's wasm run resolves on microtasks: let the event loop poll now and then, or
+      // the test runner's own messages to this worker wait past their 60 s timeout
+      if (f % 200 === 0) await new Promise((resolve) => setImmediate(resolve));
       let sum = 0;
       for (let i = 0; i < roll.pose.length; i++) sum += roll.pose[i];
       expect(Number.isFinite(sum), `frame ${f}: the pose is not finite`).toBe(true);
