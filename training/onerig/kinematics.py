@@ -315,8 +315,8 @@ class Limbs:
         with its limbs bent to them."""
         pos = self.skeleton(rot, root_pos)
         q = torch.eye(3, dtype=rot.dtype).expand(rot.shape).clone()
-        for k, (upper, lower, pole) in enumerate(zip(self.upper, self.lower, self.poles)):
-            ia, ib, ic = self.abc[k].tolist()
+        for k, ((ia, ib, ic), upper, lower, pole) in enumerate(zip(self.abc.tolist(), self.upper, self.lower,
+                                                                   self.poles)):
             q1, q2 = two_bone_ik(pos[..., ia, :], pos[..., ib, :], pos[..., ic, :], ends[..., k, :], pole)
             q[..., upper, :, :] = q1[..., None, :, :]
             q[..., lower, :, :] = (q2 @ q1)[..., None, :, :]

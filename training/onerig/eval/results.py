@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 from scipy.stats import mannwhitneyu
 
-from onerig.data.dataset import dataset_path
+from onerig.data.dataset import dataset_path, existing_hash, load_dataset
 from onerig.eval import EVAL_VERSION, evaluate
 from onerig.train.checkpoint import checkpoint_digest, load_model, run_config, run_summary
 
@@ -74,14 +74,16 @@ def wins(rows: list[dict], seeds: list[int], alpha: float = 0.01) -> list[str]:
     return lines
 
 
-def packed_metrics(checkpoint: Path, data: str, cache: Path) -> dict:
-    """A packed checkpoint's test metrics (the drawn pose), cached in `cache` for its content
-    (and its core's) and the evaluation's version; with its train config as "train"."""
+def packed_metrics(job: tuple[Path, dict], data: str, cache: Path) -> dict:
+    """A packed checkpoint's test metrics (the drawn pose), cached in `cache` under the
+    manifest's key (export.metrics_key: its content and its core's, the dataset, the
+    evaluation's version); with its train config as "train". job = (checkpoint, train config)."""
     from onerig.export import metrics_key
-    from onerig.data.dataset import load_dataset
-    tcfg = json.loads(torch.load(checkpoint, map_location="cpu", weights_only=True)["train_config"])
+    checkpoint, tcfg = job
     data_file = dataset_path(data, tcfg["rig"])
-    key = metrics_key(checkpoint, load_dataset(data_file)["schema"])
+    # the dataset's config hash from its schema alone (a missing or broken file fails with its one-line error)
+    config_hash = existing_hash(data_file) or load_dataset(data_file)["schema"]["config_hash"]
+    key = metrics_key(checkpoint, {"config_hash": config_hash})
     cached = cache / f"{checkpoint.stem}.json"
     if cached.exists():
         res = json.loads(cached.read_text())
@@ -96,12 +98,12 @@ def packed_metrics(checkpoint: Path, data: str, cache: Path) -> dict:
 def results_cli(args) -> int:
     out = Path(args.out)
     if args.packed:  # the shipped files themselves: one seed, no runs folder needed
-        files = [f for f in sorted(Path(args.packed).glob("*.pt"))  # the transfer runs (R2-R5)
-                 if json.loads(torch.load(f, map_location="cpu", weights_only=True)["train_config"])["experiment"]
-                 in ("E2", "E3", "E4")]
+        jobs = [(f, json.loads(torch.load(f, map_location="cpu", weights_only=True)["train_config"]))
+                for f in sorted(Path(args.packed).glob("*.pt"))]
+        jobs = [j for j in jobs if j[1]["experiment"] in ("E2", "E3", "E4")]  # the transfer runs (R2-R5)
         (out / "packed").mkdir(parents=True, exist_ok=True)
         with mp.get_context("spawn").Pool(max(1, args.workers), initializer=torch.set_num_threads, initargs=(1,)) as pool:
-            metrics = pool.map(functools.partial(packed_metrics, data=args.data, cache=out / "packed"), files)
+            metrics = pool.map(functools.partial(packed_metrics, data=args.data, cache=out / "packed"), jobs)
         t = metrics[0]["train"]
         clusters = {m["train"]["model"].split("-")[2] for m in metrics if m["train"]["model"].startswith("fc-cat")}
         summary = {"profile": t["profile"], "fc_cat_cluster": "/".join(sorted(clusters)) or "-", "seed": t["seed"],

@@ -32,7 +32,7 @@ from onerig.data.dataset import generator_config, load_dataset, split_indices
 from onerig.data.features import K, N_COST, costs_from_pose, groups, input_layout, joint_positions, joint_rotations
 from onerig.kinematics import Limbs, local_from_global, matrix_to_6d, root_frame, sixd_to_matrix, to_root_space
 from onerig.models.omg import OMG
-from onerig.rigs import KEY_ROLES, SIDE_ROLES, SIDES, Rig, parse_rig
+from onerig.rigs import KEY_ROLES, ROLE_NAMES, Rig, parse_rig
 
 # the limb whose chain length scales each key joint (KEY_ROLES' order) and the joint it hangs from
 KEY_CHAINS = (("left_upper_arm", "left_hand"), ("right_upper_arm", "right_hand"),
@@ -59,8 +59,7 @@ def joint_map(source: Rig, target: Rig) -> np.ndarray:
     """[J_target]: the source joint whose root-space rotation each target joint takes, or -1
     (keeps its own local rotation)."""
     out = np.full(target.num_joints, -1)
-    roles = ["hips", "chest", "neck", "head"] + [f"{s}_{r}" for s in SIDES for r in SIDE_ROLES]
-    for r in roles:
+    for r in ROLE_NAMES:
         if target.has_role(r) and source.has_role(r):
             out[target.role(r)] = source.role(r)
     ss, ts = source.spine, target.spine
@@ -76,10 +75,12 @@ class Retarget:
     source's own pose and state carried in `state`. Only closed loops are meaningful: the step
     ignores the pose it is given (the target's) and advances the source's."""
 
-    def __init__(self, model: OMG, source: Rig, target: Rig, source_start: torch.Tensor, target_start: torch.Tensor):
+    def __init__(self, model: OMG, source: Rig, target: Rig, source_start: torch.Tensor, target_start: torch.Tensor,
+                 fps: float = 60.0):
         """source_start: a source frame [F_source] the source model starts from (phase and
         pose); target_start: a target frame [F_target] whose pose gives the target's local
-        rotations of joints without a source counterpart and its root's starting point."""
+        rotations of joints without a source counterpart and its root's starting point; fps:
+        the target data's (for the carried pose's velocities)."""
         self.model, self.source, self.target = model, source, target
         self.sl = groups(target.num_joints)
         self.js, self.jt = source.num_joints, target.num_joints
@@ -98,9 +99,8 @@ class Retarget:
                                   dtype=torch.float64)[:, None]  # [K, 1]
         self.leg = float(self.scale[2:].mean())
         self.limb_of_key = [self.limbs.ends.index(target.role(r)) for r in KEY_ROLES]  # Limbs' order
-        self.fps = 60.0
+        self.fps = fps
         self.key_s, self.key_t = source.key_joints, target.key_joints
-        self.cfg = model.cfg
 
     def eval(self):
         self.model.eval()
@@ -177,8 +177,7 @@ def evaluate_retarget(model: OMG, source_data: str | Path, target_data: str | Pa
     x = dt_["X"][split_indices(dt_, split)[:max_clips]]
     xs = ds["X"][split_indices(ds, split)[:1]]
     fps, cfg = dt_["schema"]["fps"], generator_config(dt_)
-    rt = Retarget(model, source, target, torch.from_numpy(xs[0, 0]), torch.from_numpy(x[0, 0]))
-    rt.fps = fps
+    rt = Retarget(model, source, target, torch.from_numpy(xs[0, 0]), torch.from_numpy(x[0, 0]), fps)
     xt = torch.from_numpy(x)
     pred = closed_loop(rt, xt).numpy()
     return {"rig": target.name, "split": split, "model": "kinematic-retarget", "source_rig": source.name,
