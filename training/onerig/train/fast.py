@@ -80,39 +80,34 @@ def prepared_weights(model: nn.Module) -> dict[str, torch.Tensor]:
 
 
 class _Frame(nn.Module):
-    """One frame of loop.rollout_window (same losses, same feedback), as a module over the
-    model so that torch.func.functional_call can run it with prepared_weights."""
+    """What one frame of loop.rollout_window feeds the next: the step and the fed-back inputs,
+    as a module over the model so that torch.func.functional_call can run it with
+    prepared_weights. The losses are not here: nothing of them feeds back, so FastRollout
+    computes them once over the whole window (the same means), and the autoencoder's decode of
+    every frame's latent is one [L*W, latent] batch instead of L small ones (a bf16 matmul of
+    184 rows pays a fixed cost of some 25 us per call, and its weight gradient is a K = 184
+    product; with all frames' rows it is one K = 2,208 product)."""
 
-    def __init__(self, model: OMG, ae_weight: float, cost_weight: float):
+    def __init__(self, model: OMG):
         super().__init__()
-        self.model, self.ae_weight, self.cost_weight = model, ae_weight, cost_weight
+        self.model = model
 
     def forward(self, phase, pose, control, state, tgt, keep):
         m, sl = self.model, self.model.sl
         with torch.autocast("cpu", dtype=torch.bfloat16):
             out = m.step(phase, pose, control, state)
-            ae = m.dec(out["z"]) if self.ae_weight else None
         # float32 from here on (the pose, phase and cost come out of denormalise in float32)
         p_out, pose_out, cost_out = out["phase"].float(), out["pose"].float(), out["cost"].float()
-        recon = (F.mse_loss(m.normalise(p_out, "P"), m.normalise(tgt[:, sl["P"]], "P"))
-                 + F.mse_loss(m.normalise(pose_out, "S"), m.normalise(tgt[:, sl["S"]], "S"))
-                 + F.mse_loss(m.normalise(cost_out, "cost"), m.normalise(tgt[:, sl["cost"]], "cost"))) / 3
         reg = {k: v.float() for k, v in out["reg"].items()}
-        if ae is not None:
-            reg["ae"] = self.ae_weight * F.mse_loss(ae.float(), m.normalise(pose, "S"))
         ctrl = tgt[:, sl["V"]]
         fed = m.control_for(pose_out, ctrl)
-        if self.cost_weight:
-            c = sl["cost"].start - sl["V"].start  # the costs' offset inside X^V
-            reg["cost"] = self.cost_weight * F.mse_loss(m.normalise(fed[:, c:], "cost"),
-                                                        m.normalise(tgt[:, sl["cost"]], "cost"))
         # the next frame's input: the model's own output where keep is 1, the data's where 0
         nxt = (keep * p_out + (1 - keep) * tgt[:, sl["P"]], keep * pose_out + (1 - keep) * tgt[:, sl["S"]],
                keep * fed + (1 - keep) * ctrl)
         state = out["state"]
         if state is not None:  # the LSTM's state goes on in float32
             state = tuple(s.float() for s in state)
-        return recon, reg, pose_out, nxt, state
+        return (p_out, pose_out, cost_out, fed, out["z"]), reg, nxt, state
 
 
 class FastRollout:
@@ -123,8 +118,8 @@ class FastRollout:
         # drop what earlier runs in this process compiled: the graphs hold their models, and
         # torch.compile stops compiling a function after a few (recompile_limit) versions
         torch._dynamo.reset()
-        self.model = model
-        self.frame = _Frame(model, ae_weight, cost_weight)
+        self.model, self.ae_weight, self.cost_weight = model, ae_weight, cost_weight
+        self.frame = _Frame(model)
         self.compiled = compile
         # fallback_random: random numbers (the VAE layer's sample) from torch's own generator, as
         # the float32 path draws them, instead of inductor's
@@ -146,15 +141,32 @@ class FastRollout:
         if m.cfg.mogen == "lstm":
             state = m.mogen.initial_state(len(w), w)
         steps = w.shape[1] - 1
-        recon, reg, fakes = 0.0, {}, []
+        reg, outs, poses_in = {}, [], []
         for t in range(steps):
-            r, g, pose_out, (phase, pose, control), state = self._frame_fn(
-                weights, phase, pose, control, state, w[:, t + 1].clone(), keep[t])
-            recon = recon + r
+            poses_in.append(pose)
+            o, g, (phase, pose, control), state = self._frame_fn(weights, phase, pose, control, state,
+                                                                 w[:, t + 1].clone(), keep[t])
+            outs.append(o)
             for k, v in g.items():
                 reg[k] = reg.get(k, 0.0) + v
-            fakes.append(pose_out)
-        return recon / steps, {k: v / steps for k, v in reg.items()}, torch.stack(fakes, 1)
+        reg = {k: v / steps for k, v in reg.items()}
+        # the losses over all frames at once: [W, L-1, ...], the means of rollout_window's
+        # per-frame means (every frame has W rows)
+        p_out, pose_out, cost_out, fed, z = (torch.stack(x, 1) for x in zip(*outs))
+        tgt = w[:, 1:]
+        recon = (F.mse_loss(m.normalise(p_out, "P"), m.normalise(tgt[..., sl["P"]], "P"))
+                 + F.mse_loss(m.normalise(pose_out, "S"), m.normalise(tgt[..., sl["S"]], "S"))
+                 + F.mse_loss(m.normalise(cost_out, "cost"), m.normalise(tgt[..., sl["cost"]], "cost"))) / 3
+        if self.ae_weight:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                ae = m.dec(z.flatten(0, 1))
+            target = m.normalise(torch.stack(poses_in, 1), "S").flatten(0, 1)
+            reg["ae"] = self.ae_weight * F.mse_loss(ae.float(), target)
+        if self.cost_weight:
+            c = sl["cost"].start - sl["V"].start  # the costs' offset inside X^V
+            reg["cost"] = self.cost_weight * F.mse_loss(m.normalise(fed[..., c:], "cost"),
+                                                        m.normalise(tgt[..., sl["cost"]], "cost"))
+        return recon, reg, pose_out
 
     @staticmethod
     def keep_masks(w: torch.Tensor, p_ar: float, gen: torch.Generator | None) -> torch.Tensor:
