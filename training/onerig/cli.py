@@ -33,6 +33,12 @@ def cmd_import_rig(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_adapt(args: argparse.Namespace) -> int:
+    from onerig.adapt import adapt_cli
+
+    return adapt_cli(args)
+
+
 def cmd_data(args: argparse.Namespace) -> int:
     from onerig.data.generate import generate_cli
 
@@ -110,6 +116,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--roles", help="JSON file mapping role names to joint names (overrides detection)")
     s.add_argument("--name", help="rig name (default: the file's stem)")
     s.set_defaults(func=cmd_import_rig)
+
+    s = sub.add_parser("adapt", help="your own BVH/glTF rig onto R1's shipped core: data, training, "
+                                     "evaluation and a model the page loads, in minutes (resumable)")
+    s.add_argument("file", help="a BVH, .gltf or .glb file with a humanoid skeleton")
+    s.add_argument("--roles", help="JSON file mapping role names to joint names (when detection fails)")
+    s.add_argument("--name", help="rig name (default: the file's stem)")
+    s.add_argument("--minutes", type=float, default=5.0, help="time budget of the whole command (default 5)")
+    s.add_argument("--clips", type=int, default=480, help="reaching clips to generate (default 480)")
+    s.add_argument("--out", default="public/models/user", help="models folder the page reads (default: public/models/user)")
+    s.add_argument("--work", default="adapt", help="work folder, one subfolder per rig (default: adapt/)")
+    from onerig.adapt import CORE
+    s.add_argument("--core", default=str(CORE), help="packed checkpoint whose core drives the rig (default: R1's FE-MoE E1)")
+    s.add_argument("--profile", default="cpu", choices=["cpu", "tiny"], help="training budgets (tiny: tests)")
+    s.set_defaults(func=cmd_adapt)
 
     s = sub.add_parser("data", help="generate the IK reaching dataset and its quality report")
     g = s.add_mutually_exclusive_group(required=True)

@@ -151,9 +151,11 @@ def validate_manifest(manifest: dict, where: str) -> None:
         raise ExportError(f"{where}: manifest does not validate at {path}: {e.message}") from None
 
 
-def export_all(checkpoints: Path, data: Path, out: Path, fixtures: Path, only: list[str] | None = None,
+def export_all(checkpoints: Path, data: Path, out: Path, fixtures: Path | None, only: list[str] | None = None,
                workers: int = 2) -> dict:
-    stage_models, stage_fix = out.with_name(out.name + ".tmp"), fixtures.with_name(fixtures.name + ".tmp")
+    """fixtures None: no parity fixtures (an adapted user rig: `adapt`)."""
+    stage_models = out.with_name(out.name + ".tmp")
+    stage_fix = fixtures.with_name(fixtures.name + ".tmp") if fixtures is not None else stage_models / "fixtures"
     try:
         return _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix)
     finally:  # nothing half-written: the staging folders go, whatever happened
@@ -215,9 +217,12 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
         ins, outs = io_spec(model)
         if rig_name not in rigs:
             rigs[rig_name] = rig_entry(rig, x_test, schema)
-            (stage_fix / f"features-{rig_name}.json").write_text(json.dumps(feature_fixture(rig, x_test, rigs[rig_name]["home"])))
-        (stage_fix / "steps" / f"{mid}.json").write_text(json.dumps(step_fixture(model, x_test, STEP_BATCH)))
-        (stage_fix / "rollouts" / f"{mid}.json").write_text(json.dumps(rollout_fixture(model, x_test, ROLLOUT_FRAMES)))
+            if fixtures is not None:
+                (stage_fix / f"features-{rig_name}.json").write_text(
+                    json.dumps(feature_fixture(rig, x_test, rigs[rig_name]["home"])))
+        if fixtures is not None:
+            (stage_fix / "steps" / f"{mid}.json").write_text(json.dumps(step_fixture(model, x_test, STEP_BATCH)))
+            (stage_fix / "rollouts" / f"{mid}.json").write_text(json.dumps(rollout_fixture(model, x_test, ROLLOUT_FRAMES)))
         key = metrics_key(f, schema)
         was = previous.get(mid, {})
         metrics = was["metrics"] if was.get("metrics_of") == key and was.get("metrics") else None
@@ -258,8 +263,10 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
                 "tolerances": {"export_onnxruntime": TOLERANCE},
                 "rigs": rigs, "models": models}
     validate_manifest(manifest, str(out / "manifest.json"))
+    if fixtures is None:
+        shutil.rmtree(stage_fix)
     (stage_models / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
-    for stage, final in ((stage_models, out), (stage_fix, fixtures)):
+    for stage, final in ((stage_models, out), (stage_fix, fixtures))[:2 if fixtures is not None else 1]:
         keep = final / ".gitkeep"
         if final.exists():
             shutil.rmtree(final)

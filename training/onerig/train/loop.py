@@ -371,8 +371,11 @@ def batches_per_epoch(cfg: TrainConfig, train_x: torch.Tensor) -> int:
     return (n + per - 1) // per
 
 
-def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None = None) -> Path:
-    """Train (or resume) one run; returns its folder. stop_after_epoch simulates an interruption."""
+def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None = None,
+          deadline: float | None = None) -> Path:
+    """Train (or resume) one run; returns its folder. stop_after_epoch simulates an interruption;
+    deadline (a time.monotonic() value) stops after the epoch in which it passes, checkpointed
+    like an interruption (a time-budgeted run: `adapt`)."""
     from tqdm import tqdm
 
     cfg = cfg.resolved()
@@ -394,6 +397,8 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
                   r.history, r.sources)
             _write_curves(r.folder, r.history)
             if stop_after_epoch is not None and r.epoch >= stop_after_epoch:
+                return r.folder
+            if deadline is not None and time.monotonic() >= deadline and r.epoch < cfg.epochs:
                 return r.folder
     (r.folder / METRICS).write_text(json.dumps({
         "run": cfg.run_name(), "commit": source_commit(), "sources": r.sources,

@@ -1,0 +1,242 @@
+"""`python -m onerig adapt FILE`: bring your own character onto R1's shipped motion core.
+
+    python -m onerig adapt FILE.(bvh|gltf|glb) [--roles ROLES.json] [--name NAME] [--minutes 5]
+                           [--clips 480] [--out public/models/user] [--work adapt] [--core CHECKPOINT]
+
+The thesis's claim as one command: a core trained once on R1 drives a rig it has never seen
+after a short, cheap training of that rig's own autoencoder (E3: the core frozen). Six stages,
+each writing into the work folder WORK/NAME and skipped on a rerun when its output is there,
+so an interrupted adapt resumes where it stopped (a training stage mid-way resumes its run):
+
+  1 import    the rig file (rigs.importers; its one-line errors, exit 2)     -> rig.json
+  2 data      its IK reaching data (the bundled rigs' generator, --clips)   -> data/NAME.npz + report
+  3 ae        its autoencoder on the 16 % subset (E0, the cpu profile)      -> runs/NAME-fe-moe-E0-sub16-...
+  4 transfer  E3 against the frozen core, the default view's budget, stopped at the time budget
+  5 evaluate  its ONNX step graph (checked against PyTorch as `export` does) and the drawn pose
+              on held-out test clips against the data's own contact: one table
+  6 export    the graph and its manifest entries (rig and model) merged into OUT/manifest.json
+              (the bundled manifest is never touched)
+
+--minutes is the budget of the whole command: the transfer stops (after the epoch in which its
+deadline passes) early enough to leave the evaluation and export their measured share.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from onerig.errors import OneRigError
+
+CORE = Path(__file__).resolve().parents[1] / "checkpoints" / "R1-fe-moe-E1-cpu-s2021.pt"
+STAGES = ("import", "data", "ae", "transfer", "evaluate", "export")
+STATE = "adapt.json"
+# seconds kept for the evaluation and export after the transfer's deadline (measured here: an
+# evaluation of 48 test clips and an export of one model take about a minute on a busy core)
+RESERVE_S = 75.0
+
+
+class AdaptError(OneRigError):
+    """A bad argument or input of `adapt`, as one line."""
+
+
+@dataclasses.dataclass
+class Adapt:
+    file: Path
+    roles: Path | None = None
+    name: str | None = None
+    minutes: float = 5.0
+    clips: int = 480
+    out: Path = Path("public/models/user")
+    work: Path = Path("adapt")
+    core: Path = CORE
+    profile: str = "cpu"
+    frames: int = 300  # frames per generated clip (the bundled rigs'; tests use fewer)
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+class _Stages:
+    """The work folder's record of finished stages (adapt.json), written after each stage."""
+
+    def __init__(self, folder: Path, source: str):
+        self.path = folder / STATE
+        try:
+            state = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            state = {}
+        # a different input file under the same name starts again
+        self.done = state.get("done", {}) if state.get("source") == source else {}
+        self.source = source
+
+    def finish(self, stage: str, info: dict) -> None:
+        self.done[stage] = info
+        _write_json(self.path, {"source": self.source, "done": self.done})
+
+
+def _say(k: int, stage: str, text: str) -> None:
+    print(f"[{k}/{len(STAGES)}] {stage}: {text}", file=sys.stderr, flush=True)
+
+
+def adapt(a: Adapt) -> dict:
+    """Run (or resume) every stage; returns the evaluation's headline and where things went."""
+    import torch
+
+    from onerig.data.dataset import config_hash, dataset_path, existing_hash, generate_rig, save_dataset
+    from onerig.data.reaching import ReachConfig
+    from onerig.data.report import write_report
+    from onerig.export import export_all, model_id
+    from onerig.rigs.importers import import_rig
+    from onerig.train.checkpoint import CheckpointError
+    from onerig.train.config import TrainConfig
+    from onerig.train.loop import train
+    from onerig.train.pack import pack_run
+
+    t0 = time.monotonic()
+    deadline = t0 + 60.0 * a.minutes
+    if not a.file.is_file():
+        raise AdaptError(f"{a.file}: no such file")
+    if a.minutes <= 0 or a.clips < 10:
+        raise AdaptError(f"--minutes must be positive and --clips at least 10 (got {a.minutes}, {a.clips})")
+    if not a.core.is_file():
+        raise AdaptError(f"{a.core}: the core to adapt to is missing")
+
+    # 1 import: the one-line importer errors (RigError) propagate to the CLI's exit 2
+    rig = import_rig(a.file, roles_file=a.roles, name=a.name)
+    work = a.work / rig.name
+    work.mkdir(parents=True, exist_ok=True)
+    stages = _Stages(work, _digest(a.file) + (_digest(a.roles) if a.roles else ""))
+    rig.save(work / "rig.json")
+    stages.finish("import", {"joints": rig.num_joints})
+    _say(1, "import", f"{a.file} -> {rig.name}, {rig.num_joints} joints, {rig.num_dof} DOF, "
+                      f"height {rig.height:.2f} m")
+
+    # 2 data: kept when a file of the same rig and settings is there
+    data = work / "data"
+    data.mkdir(exist_ok=True)
+    path = dataset_path(data, rig.name)
+    cfg = ReachConfig(clips=a.clips, frames=a.frames)
+    if existing_hash(path) != config_hash(rig, cfg):
+        from tqdm import tqdm
+        with tqdm(total=cfg.frames, unit="frame", desc=f"[2/{len(STAGES)}] data", file=sys.stderr) as bar:
+            arrays = generate_rig(rig, cfg, lambda done, total: bar.update(done - bar.n))
+        save_dataset(path, arrays)
+        report = write_report(path, arrays)
+        stages.finish("data", {"clips": a.clips})
+    else:
+        report = json.loads(path.with_name(f"{rig.name}.report.json").read_text())
+    tg = report.get("targets", report)
+    rate = tg.get("contact_rate_of_reachable")
+    _say(2, "data", f"{path}: {a.clips} clips; the IK hand contacts "
+                    f"{'n/a' if rate is None else f'{rate:.1%}'} of the reachable targets "
+                    f"({tg.get('unreachable', 0)} of {tg.get('spawned', 0)} unreachable)")
+
+    # 3-4 training: the autoencoder on the subset, then E3 on the frozen core
+    runs = work / "runs"
+    ae = TrainConfig(model="fe-moe", rig=rig.name, experiment="E0", subset=True, profile=a.profile,
+                     data=str(data), runs=str(runs))
+    ae_run = train(ae)
+    stages.finish("ae", {"run": ae_run.name})
+    _say(3, "ae", f"{ae_run.name} ({time.monotonic() - t0:.0f} s so far)")
+    e3 = TrainConfig(model="fe-moe", rig=rig.name, experiment="E3", profile=a.profile, data=str(data),
+                     runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run))
+    if "transfer" not in stages.done:
+        try:
+            e3_run = train(e3, deadline=max(time.monotonic() + 1.0, deadline - RESERVE_S))
+        except CheckpointError as e:
+            raise AdaptError(f"{a.core}: {e}") from None
+        ck = torch.load(e3_run / "checkpoint.pt", map_location="cpu", weights_only=True)
+        stages.finish("transfer", {"run": e3_run.name, "epochs": int(ck["epoch"]),
+                                   "of": e3.resolved().epochs})
+    info = stages.done["transfer"]
+    e3_run = runs / info["run"]
+    _say(4, "transfer", f"{e3_run.name}: {info['epochs']} of {info['of']} epochs in the budget")
+
+    # 5 evaluate: export the packed model (as the page runs it) into a staging folder, which
+    # checks its ONNX graph against PyTorch and scores its drawn pose on the test clips
+    mid = model_id(dataclasses.asdict(e3))
+    done = stages.done.get("export")
+    if done and (a.out / f"{mid}.onnx").is_file() and mid in _user_models(a.out):
+        _table(rig.name, done["metrics"])
+        _say(6, "export", f"{a.out / 'manifest.json'} has {mid} already")
+        return {"rig": rig.name, "model": mid, "metrics": done["metrics"], "seconds": time.monotonic() - t0}
+    packed = work / "checkpoints"
+    packed.mkdir(exist_ok=True)
+    shutil.copy2(a.core, packed / a.core.name)  # the frozen core the packed E3 file refers to
+    pack_run(e3_run, packed)
+    stage = work / "export"
+    exported = export_all(packed, data, stage, None, only=[mid], workers=1)
+    res = exported["models"][0]["metrics"]
+    _say(5, "evaluate", f"{mid}: test clips, the drawn pose")
+    _table(rig.name, res)
+
+    # 6 export: the rig and the model into the user manifest
+    merge_user_manifest(a.out, stage, exported)
+    shutil.rmtree(stage, ignore_errors=True)
+    stages.finish("export", {"model": mid, "out": str(a.out), "metrics": res})
+    _say(6, "export", f"{a.out / (mid + '.onnx')} and {a.out / 'manifest.json'} "
+                      f"(open the page with ?rig={rig.name}); {time.monotonic() - t0:.0f} s in all")
+    return {"rig": rig.name, "model": mid, "metrics": res, "seconds": time.monotonic() - t0}
+
+
+def _table(rig: str, res: dict) -> None:
+    """The evaluation's one table: reactive contact against the data's own, and smoothness."""
+    truth = res.get("contact_accuracy_ground_truth") or 0.0
+    reactive = res.get("reactive_contact_accuracy", 0.0)
+    print(f"{'rig':<16}{'reactive contact':>18}{'ground truth':>14}{'share':>8}{'clip schedule':>15}"
+          f"{'hand jerk':>11}{'foot skating':>14}")
+    print(f"{rig:<16}{reactive:>18.3f}{truth:>14.3f}{reactive / truth if truth else 0:>8.0%}"
+          f"{res.get('contact_accuracy', 0):>15.3f}{res.get('hand_jerk_m_s3', 0):>9.0f}"
+          f"{1000 * res.get('foot_skating', 0):>12.1f} mm", flush=True)
+
+
+def _user_models(out: Path) -> set:
+    try:
+        return {m["id"] for m in json.loads((out / "manifest.json").read_text())["models"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return set()
+
+
+def merge_user_manifest(out: Path, stage: Path, exported: dict) -> None:
+    """Add (or replace) the exported rigs and models in out/manifest.json, moving their ONNX
+    files in first and the manifest last, so a reader never sees an entry without its file."""
+    from onerig.export import validate_manifest
+
+    out.mkdir(parents=True, exist_ok=True)
+    target = out / "manifest.json"
+    try:
+        manifest = json.loads(target.read_text())
+        validate_manifest(manifest, str(target))
+    except FileNotFoundError:
+        manifest = dict(exported, rigs={}, models=[], default_view=[])
+    except ValueError as e:  # an unreadable user manifest is replaced, not half-merged
+        print(f"{target}: replaced ({str(e).splitlines()[0]})", file=sys.stderr)
+        manifest = dict(exported, rigs={}, models=[], default_view=[])
+    for m in exported["models"]:
+        os.replace(stage / m["file"], out / m["file"])
+    manifest["rigs"].update(exported["rigs"])
+    ids = {m["id"] for m in exported["models"]}
+    manifest["models"] = [m for m in manifest["models"] if m["id"] not in ids] + exported["models"]
+    manifest["default_view"] = list(dict.fromkeys(manifest["default_view"] + [m["id"] for m in exported["models"]]))
+    validate_manifest(manifest, str(target))
+    _write_json(target, manifest)
+
+
+def adapt_cli(args) -> int:
+    adapt(Adapt(file=Path(args.file), roles=Path(args.roles) if args.roles else None, name=args.name,
+                minutes=args.minutes, clips=args.clips, out=Path(args.out), work=Path(args.work),
+                core=Path(args.core), profile=args.profile))
+    return 0

@@ -1,0 +1,97 @@
+"""`python -m onerig adapt`: a rig file in, a model the page loads out; resume, bad input, roles."""
+import hashlib
+import json
+import subprocess
+import sys
+
+import pytest
+
+from onerig import adapt as ad
+from onerig.export import validate_manifest
+from onerig.rigs import load_rig
+from onerig.rigs.exporters import export_bvh
+
+FAST = dict(clips=30, frames=60, profile="tiny", minutes=10)
+
+
+@pytest.fixture(scope="module")
+def adapted(tmp_path_factory):
+    """R4 exported as a BVH file and adapted with a roles file that moves its chest role."""
+    d = tmp_path_factory.mktemp("adapt")
+    export_bvh(load_rig("R4"), d / "r4.bvh")
+    (d / "roles.json").write_text(json.dumps({"chest": "Spine"}))
+    a = ad.Adapt(file=d / "r4.bvh", roles=d / "roles.json", out=d / "user", work=d / "work", **FAST)
+    return a, ad.adapt(a)
+
+
+def test_adapt_writes_a_model_the_page_loads(adapted):
+    a, res = adapted
+    manifest = json.loads((a.out / "manifest.json").read_text())
+    validate_manifest(manifest, "user manifest")
+    (m,) = manifest["models"]
+    assert m["id"] == res["model"] == "r4-fe-moe-E3" and m["rig"] == "r4" and manifest["default_view"] == ["r4-fe-moe-E3"]
+    onnx = (a.out / m["file"]).read_bytes()
+    assert hashlib.sha256(onnx).hexdigest() == m["sha256"] and len(onnx) == m["bytes"]
+    assert m["training"]["core_from"] == ad.CORE.stem  # R1's shipped core drives it
+    assert manifest["rigs"]["r4"]["rig"]["roles"]["chest"] == "Spine"  # the roles file was applied
+    assert 0 <= m["metrics"]["reactive_contact_accuracy"] <= 1 and m["metrics"]["contact_accuracy_ground_truth"] > 0
+    assert m["metrics_of"]["pose"] == "drawn"
+    assert not (a.work / "r4" / "export").exists()  # the staging folder is gone
+
+
+def test_adapt_resumes_without_redoing_finished_stages(adapted, monkeypatch):
+    a, _ = adapted
+    run = a.work / "r4" / "runs"
+    before = {p: p.stat().st_mtime_ns for p in run.rglob("checkpoint.pt")}
+    onnx = a.out / "r4-fe-moe-E3.onnx"
+    t = onnx.stat().st_mtime_ns
+    res = ad.adapt(a)  # everything is there: nothing trains or exports again
+    assert res["model"] == "r4-fe-moe-E3" and onnx.stat().st_mtime_ns == t
+    assert {p: p.stat().st_mtime_ns for p in run.rglob("checkpoint.pt")} == before
+
+    # interrupted during the export: the rerun exports without training again
+    state = json.loads((a.work / "r4" / ad.STATE).read_text())
+    del state["done"]["export"]
+    (a.work / "r4" / ad.STATE).write_text(json.dumps(state))
+    import onerig.export as export
+
+    def killed(*args, **kw):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(export, "export_all", killed)
+    with pytest.raises(KeyboardInterrupt):
+        ad.adapt(a)
+    monkeypatch.undo()
+    ad.adapt(a)
+    assert {p: p.stat().st_mtime_ns for p in run.rglob("checkpoint.pt")} == before
+    assert onnx.stat().st_mtime_ns > t
+    assert [m["id"] for m in json.loads((a.out / "manifest.json").read_text())["models"]] == ["r4-fe-moe-E3"]
+
+
+def test_a_second_rig_joins_the_user_manifest(adapted, tmp_path):
+    a, _ = adapted
+    export_bvh(load_rig("R2"), tmp_path / "mine.bvh")
+    b = ad.Adapt(file=tmp_path / "mine.bvh", out=a.out, work=tmp_path / "work", **FAST)
+    ad.adapt(b)
+    manifest = json.loads((a.out / "manifest.json").read_text())
+    assert sorted(m["id"] for m in manifest["models"]) == ["mine-fe-moe-E3", "r4-fe-moe-E3"]
+    assert sorted(manifest["rigs"]) == ["mine", "r4"]
+    assert all((a.out / m["file"]).is_file() for m in manifest["models"])
+
+
+@pytest.mark.parametrize("bad", ["truncated", "roles"])
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, bad):
+    export_bvh(load_rig("R4"), tmp_path / "r4.bvh")
+    args = [str(tmp_path / "r4.bvh")]
+    if bad == "truncated":
+        text = (tmp_path / "r4.bvh").read_text()
+        (tmp_path / "r4.bvh").write_text(text[:len(text) // 3])
+    else:
+        (tmp_path / "roles.json").write_text('{"left_hand": "NoSuchJoint"}')
+        args += ["--roles", str(tmp_path / "roles.json")]
+    p = subprocess.run([sys.executable, "-m", "onerig", "adapt", *args, "--out", str(tmp_path / "user"),
+                        "--work", str(tmp_path / "work"), "--profile", "tiny"], capture_output=True, text=True)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "r4.bvh" in lines[0] + str(tmp_path / "roles.json")
+    assert ("NoSuchJoint" in lines[0]) if bad == "roles" else True
+    assert not (tmp_path / "user").exists() and not (tmp_path / "work").exists()
