@@ -1,4 +1,5 @@
 import { readdirSync, readFileSync } from 'node:fs';
+import type { IncomingMessage, ServerResponse } from 'node:http';
 import { join } from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { defaultClientConditions, type Plugin } from 'vite';
@@ -97,11 +98,43 @@ function ortPlugin(): Plugin {
   };
 }
 
+/** Where `python -m onerig adapt` writes adapted rigs (gitignored; absent on a fresh clone);
+ * ONERIG_USER_MODELS points elsewhere (the browser tests: a folder of their own). */
+const USER_MODELS = process.env.ONERIG_USER_MODELS ?? join(ROOT, 'public', 'models', 'user');
+
+/**
+ * Serves public/models/user/ live in dev and in preview, so a rig adapted after the build shows
+ * up without rebuilding; a missing file is a 404 (the page treats that as "no adapted rigs"),
+ * never the SPA fallback. A static build copies the folder as it was (public/), and a static
+ * host serves whatever is copied there later.
+ */
+function userModelsPlugin(): Plugin {
+  const serve = (server: { middlewares: { use: (f: (req: IncomingMessage, res: ServerResponse, next: () => void) => void) => void } }) => {
+    server.middlewares.use((req, res, next) => {
+      const m = /\/models\/user\/([\w.-]+)$/.exec((req.url ?? '').split('?')[0]);
+      if (!m) return next();
+      let body: Buffer;
+      try {
+        body = readFileSync(join(USER_MODELS, m[1]));
+      } catch {
+        res.statusCode = 404;
+        res.end(`models/user/${m[1]}: not there`);
+        return;
+      }
+      res.setHeader('Content-Type', m[1].endsWith('.json') ? 'application/json' : 'application/octet-stream');
+      res.setHeader('Cache-Control', 'no-cache');
+      for (const [k, v] of Object.entries(CROSS_ORIGIN_ISOLATION)) res.setHeader(k, v);
+      res.end(body);
+    });
+  };
+  return { name: 'onerig-user-models', configureServer: serve, configurePreviewServer: serve };
+}
+
 export default defineConfig({
   root: ROOT,
   base: './',
   publicDir: 'public',
-  plugins: [rigsPlugin(), ortPlugin()],
+  plugins: [rigsPlugin(), ortPlugin(), userModelsPlugin()],
   // the unbundled onnxruntime-web: it loads its .mjs/.wasm from ort/ (ortPlugin), which wasm
   // threads need (their workers start from the .mjs) and which keeps one copy in dist/
   resolve: { conditions: ['onnxruntime-web-use-extern-wasm', ...defaultClientConditions] },

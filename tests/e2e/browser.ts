@@ -29,8 +29,10 @@ export async function launch(extra: string[] = []): Promise<Browser> {
   return chromium.launch({ executablePath: chromiumPath(), args: [...BASE_ARGS, ...extra] });
 }
 
-/** Serve dist/ (built by the test script) at http://127.0.0.1:PORT/<basePath>. */
-export async function serve(basePath = '/'): Promise<{ server: PreviewServer; url: string }> {
+/** Serve dist/ (built by the test script) at http://127.0.0.1:PORT/<basePath>, with the adapted
+ * rigs of `userModels` (default: none, whatever this checkout's public/models/user/ holds). */
+export async function serve(basePath = '/', userModels = join(ARTIFACTS, 'no-user-models')): Promise<{ server: PreviewServer; url: string }> {
+  process.env.ONERIG_USER_MODELS = userModels; // read by vite.config.ts's user-models middleware
   const server = await preview({
     root: ROOT, base: basePath, logLevel: 'error',
     preview: { host: '127.0.0.1', port: 0, strictPort: false, open: false },

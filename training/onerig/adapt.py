@@ -109,8 +109,9 @@ def adapt(a: Adapt) -> dict:
     deadline = t0 + 60.0 * a.minutes
     if not a.file.is_file():
         raise AdaptError(f"{a.file}: no such file")
-    if a.minutes <= 0 or a.clips < 10:
-        raise AdaptError(f"--minutes must be positive and --clips at least 10 (got {a.minutes}, {a.clips})")
+    if a.minutes <= 0 or a.clips < 10 or a.frames < 40:
+        raise AdaptError(f"--minutes must be positive, --clips at least 10 and --frames at least 40 "
+                         f"(got {a.minutes}, {a.clips}, {a.frames})")
     if not a.core.is_file():
         raise AdaptError(f"{a.core}: the core to adapt to is missing")
 
@@ -238,5 +239,5 @@ def merge_user_manifest(out: Path, stage: Path, exported: dict) -> None:
 def adapt_cli(args) -> int:
     adapt(Adapt(file=Path(args.file), roles=Path(args.roles) if args.roles else None, name=args.name,
                 minutes=args.minutes, clips=args.clips, out=Path(args.out), work=Path(args.work),
-                core=Path(args.core), profile=args.profile))
+                core=Path(args.core), profile=args.profile, frames=args.frames))
     return 0

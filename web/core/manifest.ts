@@ -234,3 +234,34 @@ export function parseManifest(data: unknown, where = 'manifest.json'): Catalog {
   for (const id of m.default_view ?? []) need(models.has(id), where, `default_view names unknown model ${id}`);
   return { manifest: m, rigs, models, layouts };
 }
+
+/** Where `python -m onerig adapt` writes adapted rigs, relative to the models folder. */
+export const USER_DIR = 'user/';
+
+/**
+ * The bundled manifest with a user manifest's rigs and models added (public/models/user/,
+ * written by `python -m onerig adapt`): the user's files resolve under USER_DIR and its default
+ * view follows the bundled one, so the page lists adapted rigs next to the bundled ones. A user
+ * rig or model whose name the bundled manifest already has is left out and named in `skipped`.
+ * Throws ManifestError (naming user/manifest.json) when the user manifest itself is malformed.
+ */
+export function withUserManifest(bundled: Manifest, user: unknown): { manifest: Manifest; skipped: string[] } {
+  const where = `${USER_DIR}manifest.json`;
+  const u = parseManifest(user, where).manifest;
+  const skipped: string[] = [];
+  const rigs = { ...bundled.rigs };
+  for (const [name, entry] of Object.entries(u.rigs)) {
+    if (name in bundled.rigs) skipped.push(`rig ${name}`);
+    else rigs[name] = entry;
+  }
+  const ids = new Set(bundled.models.map((m) => m.id));
+  const models = [...bundled.models];
+  for (const m of u.models) {
+    if (ids.has(m.id) || !(m.rig in rigs) || m.rig in bundled.rigs) skipped.push(`model ${m.id}`);
+    else models.push({ ...m, file: USER_DIR + m.file });
+  }
+  const added = new Set(models.slice(bundled.models.length).map((m) => m.id));
+  const manifest = { ...bundled, rigs, models, default_view: [...bundled.default_view, ...u.default_view.filter((id) => added.has(id))] };
+  parseManifest(manifest, `manifest.json + ${where}`); // the merged catalogue must hold together too
+  return { manifest, skipped };
+}

@@ -12,7 +12,7 @@
  */
 import * as ort from 'onnxruntime-web';
 import { Autoplay, inContact } from '../core/autoplay';
-import { parseManifest, type Catalog, type ModelEntry } from '../core/manifest';
+import { parseManifest, USER_DIR, withUserManifest, type Catalog, type ModelEntry } from '../core/manifest';
 import { DrawnHands } from '../core/pose';
 import { Rollout, type RunStep } from '../core/rollout';
 import {
@@ -120,6 +120,29 @@ async function releaseSessions(): Promise<void> {
   for (const s of all) await s.then((x) => x.session.release()).catch(() => undefined);
 }
 
+/** The catalogue with the adapted rigs of models/user/ added when that folder has a manifest
+ * (absent: unchanged, silently; malformed: unchanged, with a notice naming the problem). */
+async function withUserRigs(bundled: Catalog, modelsUrl: string): Promise<Catalog> {
+  const url = new URL(`${USER_DIR}manifest.json`, modelsUrl).href;
+  let user: unknown;
+  try {
+    const res = await fetch(url);
+    if (!res.ok || !(res.headers.get('content-type') ?? '').includes('json')) return bundled;
+    user = await res.json();
+  } catch {
+    post({ type: 'notice', message: `${USER_DIR}manifest.json: not readable JSON; adapted rigs not loaded` });
+    return bundled;
+  }
+  try {
+    const { manifest, skipped } = withUserManifest(bundled.manifest, user);
+    if (skipped.length) post({ type: 'notice', message: `${USER_DIR}manifest.json: ${skipped.join(', ')} left out (the bundled manifest has that name)` });
+    return parseManifest(manifest, `manifest.json + ${USER_DIR}manifest.json`);
+  } catch (e) {
+    post({ type: 'notice', message: `${(e as Error).message}; adapted rigs not loaded` });
+    return bundled;
+  }
+}
+
 async function doInit(r: InitRequest): Promise<Replies['init']> {
   init = r;
   // onnxruntime-web finds its .wasm next to its bundle (an asset Vite emits with the app);
@@ -136,6 +159,7 @@ async function doInit(r: InitRequest): Promise<Replies['init']> {
     throw new Error('manifest.json: not valid JSON');
   }
   catalog = parseManifest(json, 'manifest.json');
+  catalog = await withUserRigs(catalog, r.modelsUrl);
   backend = await chooseBackend(r.backend);
   return { backend, manifest: catalog.manifest };
 }
