@@ -39,6 +39,7 @@ STATE = "adapt.json"
 # seconds kept for the evaluation and export after the transfer's deadline (measured here: an
 # evaluation of 48 test clips and an export of one model take about a minute on a busy core)
 RESERVE_S = 75.0
+BF16_MIN_S = 240.0  # the transfer trains on the bf16 path only with at least this long left
 
 
 class AdaptError(OneRigError):
@@ -152,9 +153,14 @@ def adapt(a: Adapt) -> dict:
     ae_run = train(ae)
     stages.finish("ae", {"run": ae_run.name})
     _say(3, "ae", f"{ae_run.name} ({time.monotonic() - t0:.0f} s so far)")
+    left = deadline - RESERVE_S - time.monotonic()
+    # the bf16 step pays for its compile (seconds with a warm cache, minutes cold) only with
+    # minutes to spend; a short budget trains in float32, which starts at once
+    precision = None if left >= BF16_MIN_S else "fp32"
     e3 = TrainConfig(model="fe-moe", rig=rig.name, experiment="E3", profile=a.profile, data=str(data),
-                     runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run))
+                     runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run), precision=precision)
     if "transfer" not in stages.done:
+        _say(4, "transfer", f"{max(0, left):.0f} s left for it ({precision or e3.resolved().precision})")
         try:
             e3_run = train(e3, deadline=max(time.monotonic() + 1.0, deadline - RESERVE_S))
         except CheckpointError as e:
