@@ -9,8 +9,9 @@
  * axes (Y up, character facing +Z, character's left is +X) and rest offsets simply add up.
  *
  * Differences from the Python parser, all on inputs no valid rig contains: JSON cannot tell
- * 1 from 1.0, so a parent written 1.0 passes here, and the "limits inverted" message prints
- * limits as floats ("min 30.0"), as Python does for the files it writes.
+ * 1 from 1.0, so a parent written 1.0 passes here; the "limits inverted" message prints
+ * limits as floats ("min 30.0"), as Python does for the files it writes; an offset over
+ * MAX_METRES is refused; and values quoted in messages are cut short (pyRepr).
  */
 
 export const FORMAT = 'onerig.rig';
@@ -49,6 +50,13 @@ export type RotAxis = (typeof ROT_AXES)[number];
 export type TransAxis = (typeof TRANS_AXES)[number];
 export type Axis = RotAxis | TransAxis;
 const AXES: readonly string[] = [...ROT_AXES, ...TRANS_AXES];
+
+/**
+ * The largest coordinate or length (m) a rig offset, a manifest vector or a target may have:
+ * far beyond any character (in metres or even millimetres), and small enough that sums and
+ * products of a few of them stay finite, so no rig, pose or target can overflow to Infinity.
+ */
+export const MAX_METRES = 1e4;
 
 /** A rig file is malformed; the message is one line naming the file and the problem. */
 export class RigError extends Error {
@@ -195,8 +203,21 @@ function isFiniteNumber(v: unknown): v is number {
   return typeof v === 'number' && Number.isFinite(v);
 }
 
-/** Python's repr() for JSON values, so messages read exactly like the Python parser's. */
+/** Longest value quoted in a message; nesting deeper than REPR_DEPTH prints as Python prints a cycle. */
+const REPR_LENGTH = 120, REPR_DEPTH = 8;
+
+/**
+ * Python's repr() for JSON values, so messages read exactly like the Python parser's. A value
+ * whose repr is longer than REPR_LENGTH is cut there ("..."), and lists or objects nested
+ * deeper than REPR_DEPTH, or holding themselves, print as "[...]" / "{...}": a message stays
+ * one short line whatever the file holds.
+ */
 export function pyRepr(v: unknown): string {
+  const s = repr(v, 0, new Set());
+  return s.length > REPR_LENGTH ? `${s.slice(0, REPR_LENGTH - 3)}...` : s;
+}
+
+function repr(v: unknown, depth: number, open: Set<unknown>): string {
   if (v === null || v === undefined) return 'None';
   if (v === true) return 'True';
   if (v === false) return 'False';
@@ -204,16 +225,30 @@ export function pyRepr(v: unknown): string {
   if (typeof v === 'string') {
     const q = v.includes("'") && !v.includes('"') ? '"' : "'";
     const body = v
+      .slice(0, 4 * REPR_LENGTH)
       .replace(/\\/g, '\\\\')
       .replace(/\n/g, '\\n')
       .replace(/\r/g, '\\r')
       .replace(/\t/g, '\\t')
+      .replace(/[\x00-\x1f\x7f-\x9f]/g, (c) => `\\x${c.charCodeAt(0).toString(16).padStart(2, '0')}`)
+      .replace(/[\u2028\u2029]/g, (c) => `\\u${c.charCodeAt(0).toString(16)}`)
       .replaceAll(q, `\\${q}`);
-    return q + body + q;
+    return q + body + (v.length > 4 * REPR_LENGTH ? '...' : q);
   }
-  if (Array.isArray(v)) return `[${Array.from(v, pyRepr).join(', ')}]`;
-  if (isObject(v)) {
-    return `{${Object.entries(v).map(([k, x]) => `${pyRepr(k)}: ${pyRepr(x)}`).join(', ')}}`;
+  if (Array.isArray(v) || isObject(v)) {
+    const [a, b] = Array.isArray(v) ? ['[', ']'] : ['{', '}'];
+    if (depth >= REPR_DEPTH || open.has(v)) return `${a}...${b}`;
+    open.add(v);
+    const items: string[] = [];
+    let length = 0; // stop once the line is long enough to be cut anyway
+    for (const [k, x] of Array.isArray(v) ? v.entries() : Object.entries(v)) {
+      if (length > REPR_LENGTH) break;
+      const item = Array.isArray(v) ? repr(x, depth + 1, open) : `${repr(k, depth + 1, open)}: ${repr(x, depth + 1, open)}`;
+      items.push(item);
+      length += item.length + 2;
+    }
+    open.delete(v);
+    return `${a}${items.join(', ')}${length > REPR_LENGTH ? ', ...' : ''}${b}`;
   }
   return String(v);
 }
@@ -274,6 +309,9 @@ export function parseRig(data: unknown, where = '<rig>'): Rig {
     const off = jd.offset;
     if (!Array.isArray(off) || off.length !== 3 || !off.every(isFiniteNumber)) {
       throw fail(where, `joint ${pyRepr(jn)} offset must be 3 finite numbers`);
+    }
+    if (!(off as number[]).every((v) => Math.abs(v) <= MAX_METRES)) {
+      throw fail(where, `joint ${pyRepr(jn)} offset is more than ${MAX_METRES} m`);
     }
     offsets.push(...(off as number[]));
     const dofList = jd.dof === undefined ? [] : jd.dof;

@@ -6,7 +6,7 @@
  * relies on and turns each rig's file into a Rig (web/rig.ts), so the app never reads a
  * field the manifest does not carry. Errors are one line: "WHERE: problem".
  */
-import { parseRig, type Rig } from '../rig';
+import { MAX_METRES, parseRig, type Rig } from '../rig';
 import { BLOCKS, blockWidth, COST_BLOCKS, INPUTS, inputLayout, K, TARGET_BLOCKS } from './features';
 
 export const MANIFEST_FORMAT = 'onerig.manifest';
@@ -113,7 +113,17 @@ function need(cond: unknown, where: string, problem: string): asserts cond {
   if (!cond) throw new ManifestError(`${where}: ${problem}`);
 }
 
-const fmt = (s: unknown) => JSON.stringify(s);
+/** A value quoted in a message: JSON, cut at 80 characters (NaN and Infinity as such; cycles and deep nesting named). */
+function fmt(v: unknown): string {
+  let s: string | undefined;
+  try {
+    s = typeof v === 'number' ? String(v) : JSON.stringify(v);
+  } catch {
+    s = 'a cyclic or too deeply nested value';
+  }
+  s ??= String(v);
+  return s.length > 80 ? `${s.slice(0, 77)}...` : s;
+}
 
 /**
  * Check a layout against the rig's joint count, K key joints and the inputs' widths (every
@@ -194,43 +204,124 @@ function modelLayout(model: ModelEntry, joints: number, where: string): Layout {
 
 export const STEP_INPUTS = ['phase', 'pose', 'control'] as const;
 export const STEP_OUTPUTS = ['next_phase', 'next_pose', 'next_cost', 'gating'] as const;
+const TECHNIQUES = ['fe', 'fc-in', 'fc-cat', 'fs'], MOGENS = ['moe', 'lstm'];
+const STARTS = ['reference', 'cold', 'warm-frozen', 'warm-tuned'], EXPERIMENTS = ['E1', 'E2', 'E3', 'E4'];
+/** Upper bounds on counts a manifest sets and the runtime allocates or loops by. */
+const MAX_LEVELS = 1000, MAX_FPS = 1000, MAX_STATE = 1 << 20; // state: LSTM values per character
+
+type Obj = Record<string, unknown>;
+const isObj = (v: unknown): v is Obj => typeof v === 'object' && v !== null && !Array.isArray(v);
+/** A number the runtime can compute with: finite and within MAX_METRES (positions, rotations, phases). */
+const isValue = (v: unknown): v is number => typeof v === 'number' && Math.abs(v) <= MAX_METRES;
+const values = (v: unknown, n?: number): v is number[] =>
+  Array.isArray(v) && (n === undefined || v.length === n) && v.every(isValue);
+const isCount = (v: unknown, max: number): v is number => Number.isInteger(v) && (v as number) >= 1 && (v as number) <= max;
+const sameList = (a: unknown, b: readonly number[]) => Array.isArray(a) && a.length === b.length && a.every((x, i) => x === b[i]);
+
+/**
+ * The parts of a manifest's rig entry the runtime reads, checked against the parsed rig: the
+ * index lists are the rig's own, the vectors have their widths and values within MAX_METRES,
+ * the reach and timing settings are positive.
+ */
+function checkRigEntry(e: Obj, rig: Rig, w: string): void {
+  need(e.joints === rig.numJoints, w, `joints ${fmt(e.joints)} but the rig file has ${rig.numJoints}`);
+  const hips = [rig.role('left_thigh'), rig.role('right_thigh')];
+  for (const [at, want] of [['key', rig.keyJoints], ['selected', rig.selectedJoints], ['hips', hips]] as const) {
+    need(sameList(e[at], want), w, `${at} must be the rig's ${at === 'hips' ? 'thigh' : at} joints ${fmt(want)}`);
+  }
+  const home = e.home as Obj | undefined, reach = e.reach as Obj | undefined, start = e.start as Obj | undefined;
+  need(isObj(home) && isObj(reach) && isObj(start), w, 'needs "home", "reach" and "start" objects');
+  const data = dataLayout(rig.numJoints);
+  for (const [at, got, n] of [['start.phase', start.phase, data.phase.width], ['start.pose', start.pose, data.pose.width],
+    ['home.targets', home.targets, span(data.order.targets)]] as const) {
+    need(values(got, n), w, `${at} must have ${n} values of at most ${MAX_METRES}`);
+  }
+  for (const [at, n] of [['hand_pos', 3], ['hand_rot', 9], ['shoulder', 3]] as const) {
+    const v = home[at];
+    need(Array.isArray(v) && v.length === 2 && v.every((x) => values(x, n)), w, `home.${at} must be 2 lists of ${n} values of at most ${MAX_METRES}`);
+  }
+  const { centre, radii, height, levels, points_per_level: ppl, contact_radius: cr, reach_time: rt } = reach;
+  need(values(centre, 3), w, 'reach.centre must be 3 values');
+  need(values(radii) && radii.length > 0 && radii.every((r) => r > 0), w, 'reach.radii must be positive values');
+  need(values(height, 2) && height[0] <= height[1], w, 'reach.height must be [low, high]');
+  need(isCount(levels, MAX_LEVELS) && isCount(ppl, MAX_LEVELS), w, `reach.levels and reach.points_per_level must be integers in 1..${MAX_LEVELS}`);
+  need(isValue(cr) && cr > 0, w, 'reach.contact_radius must be a positive value');
+  need(values(rt, 2) && rt[0] >= 0 && rt[1] >= 0, w, 'reach.reach_time must be 2 values >= 0 (s)');
+  need(isValue(e.fps) && e.fps > 0 && e.fps <= MAX_FPS, w, `fps must be in (0, ${MAX_FPS}]`);
+}
+
+/** A tensor list: each {name: string, shape: list}. */
+const tensors = (v: unknown): v is TensorSpec[] =>
+  Array.isArray(v) && v.every((t) => isObj(t) && typeof t.name === 'string' && Array.isArray(t.shape));
+
+/** The fields of a model entry the runtime and the page read (its layout is parseLayout's). */
+function checkModel(model: Obj, w: string): void {
+  need(typeof model.file === 'string' && /^[A-Za-z0-9_.-]+\.onnx$/.test(model.file), w, 'file must be a plain .onnx file name');
+  need(typeof model.sha256 === 'string' && /^[0-9a-f]{64}$/.test(model.sha256), w, 'sha256 must be 64 lowercase hex digits');
+  need(Number.isInteger(model.bytes) && (model.bytes as number) > 0, w, 'bytes must be a positive integer');
+  for (const [at, known] of [['technique', TECHNIQUES], ['mogen', MOGENS], ['start', STARTS], ['experiment', EXPERIMENTS]] as const) {
+    need(known.includes(model[at] as string), w, `${at} must be one of ${known.join(', ')}, not ${fmt(model[at])}`);
+  }
+  need(tensors(model.inputs) && tensors(model.outputs), w, '"inputs" and "outputs" must be lists of {name, shape}');
+  const ins = model.inputs.map((t) => t.name), outs = model.outputs.map((t) => t.name);
+  for (const n of STEP_INPUTS) need(ins.includes(n), w, `no input "${n}"`);
+  for (const n of STEP_OUTPUTS) need(outs.includes(n), w, `no output "${n}"`);
+  need(Number.isInteger(model.experts) && (model.experts as number) >= 0, w, 'experts must be an integer >= 0');
+  const gating = tensorWidth(model.outputs, 'gating'), want = Math.max(1, model.experts as number);
+  need(gating === want, w, `output "gating" is ${gating} wide, expected ${want} (experts ${model.experts})`);
+  need(isValue(model.fps) && model.fps > 0 && model.fps <= MAX_FPS, w, `fps must be in (0, ${MAX_FPS}]`);
+  const state = model.state;
+  if (state === null) return;
+  need(isObj(state) && isCount(state.layers, MAX_STATE) && isCount(state.hidden, MAX_STATE)
+    && (state.layers as number) * (state.hidden as number) <= MAX_STATE, w,
+  `state must be null or {layers, hidden} with at most ${MAX_STATE} values`);
+  for (const n of ['h', 'c']) {
+    const shape = model.inputs.find((t) => t.name === n)?.shape;
+    need(shape && fmt(shape) === fmt([state.layers, 'batch', state.hidden]), w,
+      `a stateful model needs input "${n}" of shape ${fmt([state.layers, 'batch', state.hidden])}`);
+  }
+}
 
 /** Parse and check a manifest (already JSON-decoded); `where` names it in errors. */
 export function parseManifest(data: unknown, where = 'manifest.json'): Catalog {
-  need(data && typeof data === 'object' && !Array.isArray(data), where, 'not a JSON object');
-  const m = data as Manifest;
-  need(m.format === MANIFEST_FORMAT, where, `format is ${JSON.stringify(m.format)}, expected "${MANIFEST_FORMAT}"`);
-  need(m.version === MANIFEST_VERSION, where, `version ${m.version} is not supported (expected ${MANIFEST_VERSION})`);
-  need(m.rigs && typeof m.rigs === 'object', where, 'no "rigs" object');
+  need(isObj(data), where, 'not a JSON object');
+  const m = data as unknown as Manifest;
+  need(m.format === MANIFEST_FORMAT, where, `format is ${fmt(m.format)}, expected "${MANIFEST_FORMAT}"`);
+  need(m.version === MANIFEST_VERSION, where, `version ${fmt(m.version)} is not supported (expected ${MANIFEST_VERSION})`);
+  need(isObj(m.rigs), where, 'no "rigs" object');
   need(Array.isArray(m.models) && m.models.length > 0, where, 'no "models"');
   const rigs = new Map<string, { entry: RigEntry; rig: Rig }>();
   for (const [name, entry] of Object.entries(m.rigs)) {
     const w = `${where}: rigs.${name}`;
+    need(isObj(entry), w, 'not an object');
     const rig = parseRig(entry.rig, w);
-    need(entry.joints === rig.numJoints, w, `joints ${entry.joints} but the rig file has ${rig.numJoints}`);
-    need(Array.isArray(entry.key) && entry.key.length === K, w, `key must list ${K} joints`);
-    const data = dataLayout(rig.numJoints);
-    for (const [at, got, want] of [['start.phase', entry.start?.phase, data.phase.width], ['start.pose', entry.start?.pose, data.pose.width],
-      ['home.targets', entry.home?.targets, span(data.order.targets)]] as const) {
-      need(got?.length === want, w, `${at} must have ${want} values`);
-    }
+    checkRigEntry(entry, rig, w);
     rigs.set(name, { entry, rig });
   }
   const models = new Map<string, ModelEntry>();
   const layouts = new Map<string, Layout>();
   for (const [i, model] of m.models.entries()) {
-    const w = `${where}: models[${i}]${model?.id ? ` (${model.id})` : ''}`;
-    need(typeof model.id === 'string' && !models.has(model.id), w, 'missing or duplicate id');
-    need(rigs.has(model.rig), w, `rig ${JSON.stringify(model.rig)} is not in "rigs"`);
-    need(typeof model.file === 'string' && model.file.endsWith('.onnx'), w, 'file must be an .onnx name');
-    const ins = model.inputs?.map((t) => t.name) ?? [];
-    const outs = model.outputs?.map((t) => t.name) ?? [];
-    for (const n of STEP_INPUTS) need(ins.includes(n), w, `no input "${n}"`);
-    for (const n of STEP_OUTPUTS) need(outs.includes(n), w, `no output "${n}"`);
-    if (model.state) need(ins.includes('h') && ins.includes('c'), w, 'a stateful model needs inputs "h" and "c"');
-    layouts.set(model.id, modelLayout(model, rigs.get(model.rig)!.rig.numJoints, w));
-    models.set(model.id, model);
+    const id = isObj(model) && typeof model.id === 'string' ? model.id : '';
+    const w = `${where}: models[${i}]${id ? ` (${id.slice(0, 80)})` : ''}`;
+    need(isObj(model), w, 'not an object');
+    need(id && !models.has(id), w, 'missing or duplicate id');
+    need(typeof model.rig === 'string' && rigs.has(model.rig), w, `rig ${fmt(model.rig)} is not in "rigs"`);
+    checkModel(model as unknown as Obj, w);
+    layouts.set(id, modelLayout(model, rigs.get(model.rig)!.rig.numJoints, w));
+    models.set(id, model);
   }
-  for (const id of m.default_view ?? []) need(models.has(id), where, `default_view names unknown model ${id}`);
+  need(Array.isArray(m.default_view) && m.default_view.every((id) => typeof id === 'string'), where, '"default_view" must be a list of model ids');
+  for (const id of m.default_view) need(models.has(id), where, `default_view names unknown model ${fmt(id)}`);
   return { manifest: m, rigs, models, layouts };
+}
+
+/** Parse manifest JSON text (a fetched file's body); unreadable JSON is a ManifestError too. */
+export function parseManifestText(text: string, where = 'manifest.json'): Catalog {
+  let data: unknown;
+  try {
+    data = JSON.parse(text);
+  } catch (e) {
+    throw new ManifestError(`${where}: not readable JSON (${e instanceof Error ? e.message.split('\n')[0] : String(e)})`);
+  }
+  return parseManifest(data, where);
 }
