@@ -109,7 +109,7 @@ function classify(run: () => void, where: string): Outcome {
     if (!(e instanceof RigError || e instanceof ManifestError)) {
       throw new Error(`not the project's error: ${e instanceof Error ? `${e.name}: ${e.message}` : String(e)}`.slice(0, 500));
     }
-    if (/[\n\r]/.test(e.message)) throw new Error(`a message of several lines: ${e.message.slice(0, 300)}`);
+    if (/[\n\r\u2028\u2029]/.test(e.message)) throw new Error(`a message of several lines: ${e.message.slice(0, 300)}`);
     if (!e.message.startsWith(`${where}: `)) throw new Error(`a message that does not name ${where}: ${e.message.slice(0, 300)}`);
     if (e.message.length > 1000) throw new Error(`a message of ${e.message.length} characters: ${e.message.slice(0, 300)}`);
     outcome = 'rejected';

@@ -268,6 +268,13 @@ export function pyFloat(x: number): string {
   return s.includes('.') ? s : `${s}.0`;
 }
 
+/** A name as Python's str() prints it, kept to one short line: line breaks escaped, cut at REPR_LENGTH. */
+export function brief(name: string, length = REPR_LENGTH): string {
+  const s = name.replace(/[\n\r\u2028\u2029]/g, (c) => LINE_BREAKS[c]);
+  return s.length > length ? `${s.slice(0, length - 3)}...` : s;
+}
+const LINE_BREAKS: Record<string, string> = { '\n': '\\n', '\r': '\\r', '\u2028': '\\u2028', '\u2029': '\\u2029' };
+
 /** Python's str(): strings as they are, everything else as repr(). */
 function pyStr(v: unknown): string {
   return typeof v === 'string' ? v : pyRepr(v);
@@ -366,7 +373,7 @@ export function parseRig(data: unknown, where = '<rig>'): Rig {
   for (const [a, b] of CHAINS) {
     const ia = rig.role(a), ib = rig.role(b);
     if (!rig.isAncestor(ia, ib)) {
-      throw fail(where, `role ${b} (${names[ib]}) does not descend from ${a} (${names[ia]})`);
+      throw fail(where, `role ${b} (${brief(names[ib])}) does not descend from ${a} (${brief(names[ia])})`);
     }
     let length = 0, k = ib;
     while (k !== ia) {

@@ -6,7 +6,7 @@
  * relies on and turns each rig's file into a Rig (web/rig.ts), so the app never reads a
  * field the manifest does not carry. Errors are one line: "WHERE: problem".
  */
-import { MAX_METRES, parseRig, type Rig } from '../rig';
+import { brief, MAX_METRES, parseRig, type Rig } from '../rig';
 import { BLOCKS, blockWidth, COST_BLOCKS, INPUTS, inputLayout, K, TARGET_BLOCKS } from './features';
 
 export const MANIFEST_FORMAT = 'onerig.manifest';
@@ -113,6 +113,9 @@ function need(cond: unknown, where: string, problem: string): asserts cond {
   if (!cond) throw new ManifestError(`${where}: ${problem}`);
 }
 
+/** A name from the file (an object key) in a message: one line, cut at 40 characters. */
+const cut = (s: string) => brief(s, 40);
+
 /** A value quoted in a message: JSON, cut at 80 characters (NaN and Infinity as such; cycles and deep nesting named). */
 function fmt(v: unknown): string {
   let s: string | undefined;
@@ -121,8 +124,7 @@ function fmt(v: unknown): string {
   } catch {
     s = 'a cyclic or too deeply nested value';
   }
-  s ??= String(v);
-  return s.length > 80 ? `${s.slice(0, 77)}...` : s;
+  return brief(s ?? String(v), 80);
 }
 
 /**
@@ -139,7 +141,7 @@ export function parseLayout(slices: unknown, joints: number, widths: { readonly 
     const g = given[input];
     need(g && typeof g === 'object', where, `layout has no "${input}" object`);
     const names = BLOCKS.filter((b) => INPUTS[b[1]] === input).map((b) => b[0] as string);
-    for (const n of Object.keys(g)) need(names.includes(n), where, `layout.${input}.${n} is not a block of ${input} (${names.join(', ')})`);
+    for (const n of Object.keys(g)) need(names.includes(n), where, `layout.${input}.${cut(n)} is not a block of ${input} (${names.join(', ')})`);
   }
   for (const b of BLOCKS) {
     const [name] = b, input = INPUTS[b[1]], at = `layout.${input}.${name}`, s = given[input]![name];
@@ -292,7 +294,7 @@ export function parseManifest(data: unknown, where = 'manifest.json'): Catalog {
   need(Array.isArray(m.models) && m.models.length > 0, where, 'no "models"');
   const rigs = new Map<string, { entry: RigEntry; rig: Rig }>();
   for (const [name, entry] of Object.entries(m.rigs)) {
-    const w = `${where}: rigs.${name}`;
+    const w = `${where}: rigs.${cut(name)}`;
     need(isObj(entry), w, 'not an object');
     const rig = parseRig(entry.rig, w);
     checkRigEntry(entry, rig, w);
@@ -302,7 +304,7 @@ export function parseManifest(data: unknown, where = 'manifest.json'): Catalog {
   const layouts = new Map<string, Layout>();
   for (const [i, model] of m.models.entries()) {
     const id = isObj(model) && typeof model.id === 'string' ? model.id : '';
-    const w = `${where}: models[${i}]${id ? ` (${id.slice(0, 80)})` : ''}`;
+    const w = `${where}: models[${i}]${id ? ` (${cut(id)})` : ''}`;
     need(isObj(model), w, 'not an object');
     need(id && !models.has(id), w, 'missing or duplicate id');
     need(typeof model.rig === 'string' && rigs.has(model.rig), w, `rig ${fmt(model.rig)} is not in "rigs"`);
