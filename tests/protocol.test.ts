@@ -2,7 +2,7 @@
 import { describe, expect, expectTypeOf, it } from 'vitest';
 import { Autoplay, offgridPoint, rng, spawnPoint } from '../web/core/autoplay';
 import { SimClient } from '../web/runtime/client';
-import { checkRequest, frameLayout, type Backend, type Replies, type Stats } from '../web/runtime/protocol';
+import { checkRequest, frameLayout, MAX_STEP, MAX_TARGET_M, type Backend, type Replies, type Stats } from '../web/runtime/protocol';
 
 describe('checkRequest', () => {
   it('accepts well-formed requests', () => {
@@ -22,6 +22,21 @@ describe('checkRequest', () => {
     expect(checkRequest({ id: 1, type: 'setTarget', group: 'g', index: 0, hand: 'left', position: [0, NaN, 0] })).toMatch(/position/);
     expect(checkRequest({ id: 1, type: 'speed', speed: 0 })).toMatch(/speed/);
     expect(checkRequest({ id: 1, type: 'backend', backend: 'webgl' })).toMatch(/backend/);
+  });
+
+  it('bounds what would freeze the worker or blow up a pose: steps, targets, seeds', () => {
+    expect(checkRequest({ id: 1, type: 'step', frames: MAX_STEP })).toBeNull();
+    for (const frames of [-1, MAX_STEP + 1, 1e9, 1.5, NaN, '3']) {
+      expect(checkRequest({ id: 1, type: 'step', frames }), String(frames)).toMatch(/step needs an integer number of frames in 0\.\.600/);
+    }
+    const target = (position: unknown) => checkRequest({ id: 1, type: 'setTarget', group: 'g', index: 0, hand: 'left', position });
+    expect(target([MAX_TARGET_M, -MAX_TARGET_M, 0])).toBeNull();
+    for (const p of [[MAX_TARGET_M + 0.01, 0, 0], [0, 1e308, 0], [0, -Infinity, 0], [0, '1', 0], [0, 0, 0, 0]]) {
+      expect(target(p), JSON.stringify(p)).toMatch(/within 10 m/);
+    }
+    expect(checkRequest({ id: 1, type: 'autoplay', on: true, seed: 'x' })).toMatch(/integer seed/);
+    expect(checkRequest({ id: 1, type: 'fault', model: 'm', after: 3 })).toBeNull();
+    expect(checkRequest({ id: 1, type: 'fault', model: 'm', after: -3 })).toMatch(/fault needs/);
   });
 
   it('lays out a group frame without overlap', () => {
@@ -52,6 +67,18 @@ describe('SimClient.request', () => {
     // @ts-expect-error a stats reply has no frame
     expect((await stats).frame).toBeUndefined();
     await expect(client.request({ type: 'reset' })).rejects.toThrow('no reset');
+  });
+
+  it('settles every waiting request when the worker dies, so nothing waits forever', async () => {
+    const worker = { onmessage: null, onerror: null as ((e: { message: string }) => void) | null, postMessage() {} };
+    const client = new SimClient(worker as unknown as Worker);
+    const pushed: string[] = [];
+    client.on('error', (m) => pushed.push(m.message));
+    const a = client.request({ type: 'stats' }), b = client.request({ type: 'step', frames: 1 });
+    worker.onerror?.({ message: 'Uncaught SyntaxError' });
+    await expect(a).rejects.toThrow('worker: Uncaught SyntaxError');
+    await expect(b).rejects.toThrow('worker: Uncaught SyntaxError');
+    expect(pushed).toEqual(['worker: Uncaught SyntaxError']);
   });
 });
 

@@ -1,11 +1,13 @@
 /**
  * The page's side of the worker protocol: request() returns a promise settled by the reply
  * with the same id; pushed messages (frame, progress, notice, error) go to listeners. Frame
- * buffers are handed back to the worker after the listeners ran (see RecycleMessage).
+ * buffers are handed back to the worker after the listeners ran (see RecycleMessage). A worker
+ * that fails to start or dies (its `error` event) settles every request still waiting with that
+ * error, so no caller waits for a reply that will never come.
  */
-import type { FrameMessage, NoticeMessage, ProgressMessage, Replies, RequestBody, WorkerMessage } from './protocol';
+import type { ErrorMessage, FrameMessage, NoticeMessage, ProgressMessage, Replies, RequestBody, WorkerMessage } from './protocol';
 
-type Pushed = FrameMessage | ProgressMessage | NoticeMessage | { type: 'error'; message: string };
+type Pushed = FrameMessage | ProgressMessage | NoticeMessage | ErrorMessage;
 type Listener<T extends Pushed['type']> = (m: Extract<Pushed, { type: T }>) => void;
 
 export class SimClient {
@@ -15,7 +17,11 @@ export class SimClient {
 
   constructor(readonly worker: Worker) {
     worker.onmessage = (e: MessageEvent<WorkerMessage>) => this.receive(e.data);
-    worker.onerror = (e) => this.emit({ type: 'error', message: `worker: ${e.message || 'failed to start'}` });
+    worker.onerror = (e) => {
+      const message = `worker: ${e.message || 'failed to start'}`;
+      this.emit({ type: 'error', message });
+      this.settleAll(new Error(message));
+    };
   }
 
   /** Send a request; the promise is typed by its reply (Replies). */
@@ -36,7 +42,11 @@ export class SimClient {
 
   terminate(): void {
     this.worker.terminate();
-    for (const w of this.waiting.values()) w.reject(new Error('worker terminated'));
+    this.settleAll(new Error('worker terminated'));
+  }
+
+  private settleAll(e: Error): void {
+    for (const w of this.waiting.values()) w.reject(e);
     this.waiting.clear();
   }
 

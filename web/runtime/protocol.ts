@@ -22,6 +22,8 @@ export interface InitRequest {
   backend: BackendChoice;
   /** wasm threads (1 unless the page is cross-origin isolated) */
   threads: number;
+  /** test hook: honour FaultRequest (the demo page's ?faults=1); off otherwise */
+  faults?: boolean;
 }
 export interface AddGroupRequest { type: 'addGroup'; group: string; model: string; count: number }
 export interface RemoveGroupRequest { type: 'removeGroup'; group: string }
@@ -32,7 +34,9 @@ export interface SetTargetRequest {
 }
 export interface ResetRequest { type: 'reset'; group?: string }
 export interface PlayRequest { type: 'play'; playing: boolean }
+/** At most MAX_STEP frames (10 s simulated): a bigger step would hold every request behind it. */
 export interface StepRequest { type: 'step'; frames: number }
+export const MAX_STEP = 600;
 export interface SpeedRequest { type: 'speed'; speed: number }
 /** Autoplay for one group, or (no group) for all groups and the ones added later. */
 export interface AutoplayRequest { type: 'autoplay'; on: boolean; seed?: number; group?: string }
@@ -40,11 +44,16 @@ export interface BackendRequest { type: 'backend'; backend: BackendChoice }
 export interface StatsRequest { type: 'stats' }
 /** Hold one group (e.g. a widget scrolled out of view): it is not stepped until resumed. */
 export interface HoldRequest { type: 'hold'; group: string; held: boolean }
+/**
+ * Test hook, honoured only after an init with faults: true: every group of `model` throws
+ * at its run `after` frames from now, as a failing session would (the e2e suite's fault tests).
+ */
+export interface FaultRequest { type: 'fault'; model: string; after: number }
 
 /** A request as the page writes it; the client adds the id. */
 export type RequestBody =
   | InitRequest | AddGroupRequest | RemoveGroupRequest | SetTargetRequest | ResetRequest | PlayRequest
-  | StepRequest | SpeedRequest | AutoplayRequest | BackendRequest | StatsRequest | HoldRequest;
+  | StepRequest | SpeedRequest | AutoplayRequest | BackendRequest | StatsRequest | HoldRequest | FaultRequest;
 export type Request = RequestBody & { id: number };
 export type RequestType = RequestBody['type'];
 /** The request of one type, as the worker receives it. */
@@ -77,6 +86,7 @@ export interface Replies {
   backend: { backend: Backend };
   stats: Stats;
   hold: null;
+  fault: null;
 }
 
 export type Reply = { type: 'reply'; id: number } & (
@@ -108,7 +118,8 @@ export interface FrameMessage {
 }
 export interface ProgressMessage { type: 'progress'; what: string; loaded: number; total: number }
 export interface NoticeMessage { type: 'notice'; message: string }
-export interface ErrorMessage { type: 'error'; message: string }
+/** Something failed outside a request: `group` when one group's run failed (it is stopped, the others run on). */
+export interface ErrorMessage { type: 'error'; message: string; group?: string }
 /** Page -> worker without reply: frame buffers handed back for reuse (no allocation per frame). */
 export interface RecycleMessage { type: 'recycle'; buffers: Float32Array[] }
 
@@ -121,6 +132,23 @@ export function frameLayout(g: Pick<GroupFrame, 'count' | 'poseWidth' | 'control
   const pose = 0, control = g.count * g.poseWidth, gating = control + g.count * g.controlWidth;
   const dist = gating + g.count * g.experts;
   return { pose, control, gating, dist, size: dist + g.count * HANDS.length };
+}
+
+/**
+ * The furthest a target may be from its character's root, per axis (m): five times any rig's
+ * reach. The models were trained on targets within reach; measured on the shipped models, a
+ * target 10 m away keeps the pose within ~4 m of the root, one 100 m away throws it 40 m.
+ */
+export const MAX_TARGET_M = 10;
+
+/** A target point, root space: 3 numbers, none beyond MAX_TARGET_M (so none NaN or infinite). */
+export function isTarget(p: unknown): p is [number, number, number] {
+  return Array.isArray(p) && p.length === 3 && p.every((v) => typeof v === 'number' && Math.abs(v) <= MAX_TARGET_M);
+}
+
+/** A frame count a step may ask for: an integer in 0..MAX_STEP. */
+export function isFrames(n: unknown): n is number {
+  return Number.isInteger(n) && (n as number) >= 0 && (n as number) <= MAX_STEP;
 }
 
 /** Check a request's shape (the worker trusts nothing); returns an error message or null. */
@@ -138,22 +166,24 @@ export function checkRequest(r: unknown): string | null {
       return typeof m.group === 'string' ? null : 'removeGroup needs group';
     case 'setTarget': {
       const p = m.position;
-      const okPos = p === null || (Array.isArray(p) && p.length === 3 && p.every((v) => Number.isFinite(v)));
-      return typeof m.group === 'string' && Number.isInteger(m.index) && (m.hand === 'left' || m.hand === 'right') && okPos
-        ? null : 'setTarget needs group, index, hand "left"|"right" and position [x, y, z] or null';
+      return typeof m.group === 'string' && Number.isInteger(m.index) && (m.hand === 'left' || m.hand === 'right') && (p === null || isTarget(p))
+        ? null : `setTarget needs group, index, hand "left"|"right" and position [x, y, z] (root space, each within ${MAX_TARGET_M} m) or null`;
     }
     case 'step':
-      return Number.isInteger(m.frames) && (m.frames as number) >= 0 ? null : 'step needs a non-negative integer frames';
+      return isFrames(m.frames) ? null : `step needs an integer number of frames in 0..${MAX_STEP}`;
     case 'speed':
       return typeof m.speed === 'number' && m.speed > 0 && m.speed <= 8 ? null : 'speed must be in (0, 8]';
     case 'play':
       return typeof m.playing === 'boolean' ? null : 'play needs playing: boolean';
     case 'autoplay':
-      return typeof m.on === 'boolean' ? null : 'autoplay needs on: boolean';
+      return typeof m.on === 'boolean' && (m.seed === undefined || Number.isInteger(m.seed))
+        ? null : 'autoplay needs on: boolean (and an integer seed, if any)';
     case 'backend':
       return m.backend === 'auto' || m.backend === 'wasm' || m.backend === 'webgpu' ? null : 'backend must be auto|wasm|webgpu';
     case 'hold':
       return typeof m.group === 'string' && typeof m.held === 'boolean' ? null : 'hold needs group and held: boolean';
+    case 'fault':
+      return typeof m.model === 'string' && isFrames(m.after) ? null : 'fault needs model and after (frames)';
     case 'reset':
     case 'stats':
       return null;

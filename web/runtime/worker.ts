@@ -9,6 +9,10 @@
  *
  * Backend: WebGPU when the browser offers an adapter (or when asked), wasm otherwise; a WebGPU
  * failure at load or run falls back to wasm and says so with a notice.
+ *
+ * Faults stay with the characters they hit: a model file that is missing, corrupt, or not the
+ * bytes the manifest's sha256 names fails the addGroup of that model alone; a group whose run
+ * throws is stopped and named in an Error message, and every other group runs on.
  */
 import * as ort from 'onnxruntime-web';
 import { Autoplay, inContact } from '../core/autoplay';
@@ -19,7 +23,7 @@ import {
   checkRequest, frameLayout, HANDS, type Backend, type BackendChoice, type ContactEvent, type GroupFrame,
   type InitRequest, type Replies, type Request, type RequestOf, type RequestType, type Stats, type WorkerMessage,
 } from './protocol';
-import { stepRunner } from './session';
+import { SessionError, stepRunner } from './session';
 
 interface Group {
   id: string;
@@ -32,6 +36,10 @@ interface Group {
   autoplay: Autoplay[];
   pool: Float32Array[];
   held: boolean;
+  /** why its run failed: it is no longer stepped (null while it runs) */
+  failed: string | null;
+  /** the frame from which the fault test hook makes its run throw (Infinity: never) */
+  faultAt: number;
   autoplayOn: boolean;
   radius: number; // contact radius of the rig (m)
   shape: Omit<GroupFrame, 'group' | 'data'>; // of its GroupFrame
@@ -92,16 +100,34 @@ async function fetchBytes(url: string, what: string): Promise<Uint8Array> {
   return out;
 }
 
+const hex = (b: ArrayBuffer) => Array.from(new Uint8Array(b), (x) => x.toString(16).padStart(2, '0')).join('');
+
+/** The bytes are the file the manifest names: its size, then its sha256 (Web Crypto). */
+async function checkBytes(bytes: Uint8Array, model: ModelEntry): Promise<void> {
+  if (bytes.length !== model.bytes) {
+    throw new SessionError(`${model.file}: ${bytes.length} bytes, but the manifest says ${model.bytes}`);
+  }
+  if (!globalThis.crypto?.subtle) { // Web Crypto needs a secure context (https or localhost)
+    post({ type: 'notice', message: `${model.file}: not checked against its sha256 (no Web Crypto on a plain-http page)` });
+    return;
+  }
+  const got = hex(await crypto.subtle.digest('SHA-256', bytes as Uint8Array<ArrayBuffer>));
+  if (got !== model.sha256) {
+    throw new SessionError(`${model.file}: sha256 ${got.slice(0, 12)}… does not match the manifest's ${model.sha256.slice(0, 12)}…`);
+  }
+}
+
 function session(model: ModelEntry) {
   let s = sessions.get(model.id);
   if (!s) {
     s = (async () => {
       const bytes = await fetchBytes(new URL(model.file, init!.modelsUrl).href, model.file);
+      await checkBytes(bytes, model);
       let sess: ort.InferenceSession;
       try {
         sess = await ort.InferenceSession.create(bytes, { executionProviders: [backend!] });
       } catch (e) {
-        if (backend !== 'webgpu') throw new Error(`${model.file}: session failed: ${(e as Error).message}`);
+        if (backend !== 'webgpu') throw new SessionError(`${model.file}: session failed: ${(e as Error).message}`);
         post({ type: 'notice', message: `WebGPU failed for ${model.file} (${(e as Error).message}): falling back to wasm` });
         backend = 'wasm';
         sess = await ort.InferenceSession.create(bytes, { executionProviders: ['wasm'] });
@@ -173,7 +199,8 @@ async function addGroup(id: string, modelId: string, count: number) {
   const shape = { count, poseWidth: rollout.poseWidth, controlWidth: rollout.controlWidth, experts: rollout.experts };
   groups.set(id, {
     id, model, rollout, drawn, contact: new Uint8Array(2 * count),
-    reached: new Uint8Array(2 * count), pending: new Uint8Array(2 * count), autoplay, pool: [], held: false, autoplayOn,
+    reached: new Uint8Array(2 * count), pending: new Uint8Array(2 * count), autoplay, pool: [], held: false, failed: null,
+    faultAt: Infinity, autoplayOn,
     radius: rig.reach.contact_radius, shape, frame: frameLayout(shape),
   });
   return { group: id, model: modelId, rig: model.rig, count };
@@ -200,6 +227,7 @@ function stats(): Stats {
 
 async function runGroup(g: Group) {
   const s = await session(g.model);
+  if (frame >= g.faultAt) throw new SessionError(`${g.model.file}: run failed: a fault from the test hook`);
   try {
     await g.rollout.step(s.run);
   } catch (e) {
@@ -215,11 +243,16 @@ async function runGroup(g: Group) {
 async function stepFrame(forcePost = false): Promise<void> {
   const t0 = performance.now();
   for (const g of groups.values()) {
-    if (g.held) continue;
+    if (g.held || g.failed) continue;
     if (g.autoplayOn) {
       for (let i = 0; i < g.rollout.batch; i++) g.autoplay[i].tick(frame, (h, p) => setHand(g, i, h, p));
     }
-    await runGroup(g);
+    try {
+      await runGroup(g);
+    } catch (e) { // this group stops where it is; the others go on
+      g.failed = String((e as Error).message ?? e);
+      post({ type: 'error', group: g.id, message: g.failed });
+    }
   }
   frame++;
   const dt = performance.now() - t0;
@@ -292,7 +325,10 @@ function tick() {
       clockFrames += todo;
       serial(async () => {
         for (let k = 0; k < todo && playing; k++) await stepFrame();
-      }).catch((e) => post({ type: 'error', message: String((e as Error).message ?? e) }))
+      }).catch((e) => { // not one group's fault (those stepFrame keeps to their group): stop, say why once
+        playing = false;
+        post({ type: 'error', message: `simulation paused: ${String((e as Error).message ?? e)}` });
+      })
         .finally(() => {
           ticking = false;
           const behind = Math.floor(((performance.now() - clockStart) / 1000) * fps() * speed) - clockFrames;
@@ -386,6 +422,13 @@ const handlers: { [T in RequestType]: (r: RequestOf<T>) => Promise<Replies[T]> |
   hold: (r) => {
     const g = groups.get(r.group);
     if (g) g.held = r.held;
+    return null;
+  },
+  fault: (r) => {
+    if (!init?.faults) throw new Error('fault is a test hook: init with faults: true (the demo page\'s ?faults=1)');
+    const hit = [...groups.values()].filter((g) => g.model.id === r.model);
+    if (!hit.length) throw new Error(`no group runs ${r.model}`);
+    for (const g of hit) g.faultAt = frame + r.after;
     return null;
   },
 };
