@@ -40,11 +40,16 @@ class ScriptedWorker {
     ScriptedWorker.made.push(this);
   }
 
+  /** models whose addGroup fails, as a missing or corrupt file makes it */
+  readonly broken = new Set<string>();
+
   postMessage(m: Message): void {
     this.sent.push(m);
     if (m.type === 'recycle') return;
     const result = m.type === 'init' ? { backend: 'wasm', manifest } : null;
-    queueMicrotask(() => this.onmessage?.({ data: { type: 'reply', id: m.id, ok: true, result } }));
+    const reply = m.type === 'addGroup' && this.broken.has(m.model as string)
+      ? { ok: false, error: `${m.model}.onnx: HTTP 404` } : { ok: true, result };
+    queueMicrotask(() => this.onmessage?.({ data: { type: 'reply', id: m.id, ...reply } }));
   }
 
   inits(): number {
@@ -140,6 +145,49 @@ describe('OneRigView frames', () => {
     await view.setTarget('c0', 'right', [0.1, 1, 0.3]);
     await view.setTarget('c0', 'left', null);
     near(view.targets('c0'), [entry.home.targets.slice(0, 3), [0.1, 1, 0.3]]);
+    await view.dispose();
+  });
+});
+
+describe('OneRigView under faults and bad values', () => {
+  it('keeps a model that fails to load, or to run, to its own characters', async () => {
+    const own = ownClient(), worker = own.worker as unknown as ScriptedWorker;
+    worker.broken.add('R2-fe-moe-E3');
+    const view = new OneRigView(container, { ...options, client: own });
+    const errors: { message: string; id?: string }[] = [];
+    view.on('error', (e) => errors.push(e));
+    const chars = await view.setModels(['R1-fe-moe-E1', 'R2-fe-moe-E3', 'R3-fe-moe-E3']);
+    expect(chars.map((c) => c.id)).toEqual(['c0', 'c2']);
+    expect(errors).toEqual([{ message: 'R2-fe-moe-E3.onnx: HTTP 404', id: 'c1' }]);
+    // a run that fails: its group's characters are marked, a group of another view is not ours
+    const groups = worker.sent.filter((m) => m.type === 'addGroup').map((m) => m.group as string);
+    worker.onmessage?.({ data: { type: 'error', group: groups[2], message: 'R3-fe-moe-E3.onnx: run failed' } });
+    worker.onmessage?.({ data: { type: 'error', group: 'v999-1-R1-fe-moe-E1', message: 'not ours' } });
+    expect(errors.slice(1)).toEqual([{ message: 'R3-fe-moe-E3.onnx: run failed', id: 'c2' }]);
+    expect(view.characters()).toEqual([{ id: 'c0', rig: 'R1', model: 'R1-fe-moe-E1' },
+      { id: 'c2', rig: 'R3', model: 'R3-fe-moe-E3', error: 'R3-fe-moe-E3.onnx: run failed' }]);
+    await view.dispose();
+  });
+
+  it('refuses bad targets, ids, hands and steps without asking the worker', async () => {
+    const own = ownClient(), worker = own.worker as unknown as ScriptedWorker;
+    const view = new OneRigView(container, { ...options, client: own });
+    await view.setModels(['R1-fe-moe-E1']);
+    const sent = worker.sent.length;
+    const root = view.rootPosition('c0');
+    for (const p of [[NaN, 1, 0], [0, Infinity, 0], [1e9, 1, 0], [0, 1, root[2] + 10.5], [0, 1], '0,1,0', { 0: 0, 1: 1, 2: 0, length: 3 }]) {
+      await expect(view.setTarget('c0', 'left', p as never), JSON.stringify(p)).rejects.toThrow(/^target must be \[x, y, z\] in metres, within 10 m/);
+    }
+    await expect(view.setTarget('c9', 'left', [0, 1, 0.4])).rejects.toThrow(/^unknown character "c9"; characters are c0$/);
+    await expect(view.setTarget('c0', 'middle' as never, [0, 1, 0.4])).rejects.toThrow(/^hand must be "left" or "right"/);
+    for (const n of [-1, 1e9, 601, 1.5, NaN, Infinity]) {
+      await expect(view.step(n), String(n)).rejects.toThrow(/^step\(n\): n must be an integer number of frames in 0\.\.600/);
+    }
+    expect(() => view.handPositions('c9')).toThrow(/unknown character/);
+    await expect(view.placeAt(NaN, 0)).rejects.toThrow(/finite client coordinates/);
+    expect(worker.sent.length, 'nothing reached the worker').toBe(sent);
+    await view.setTarget('c0', 'left', [root[0] + 9.9, 1, root[2]]); // the bound itself is fine
+    expect(worker.sent.at(-1)).toMatchObject({ type: 'setTarget', hand: 'left' });
     await view.dispose();
   });
 });

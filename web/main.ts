@@ -6,7 +6,11 @@
  * URL parameters (all optional): view=all|single, rig=R2, technique=fe|fc-cat|fs, mogen=moe|lstm,
  * start=reference|cold|warm-frozen|warm-tuned, compare=none|cold|warm-frozen|warm-tuned|reference,
  * backend=auto|wasm|webgpu, threads=N (wasm threads; default: up to 4 when cross-origin isolated),
- * autoplay=1, paused=1, render=0 (no drawing: for benchmarks).
+ * autoplay=1, paused=1, render=0 (no drawing: for benchmarks), faults=1 (the worker honours the
+ * e2e suite's fault requests: a test hook, see protocol.ts FaultRequest).
+ *
+ * Errors show as toasts (role="alert"); a character whose model stopped running keeps its
+ * caption, marked failed; one whose model did not load leaves the stage.
  */
 import GUI from 'lil-gui';
 import uPlot from 'uplot';
@@ -36,9 +40,18 @@ const view = new OneRigView(stageEl, {
   ortUrl: new URL('ort/', base).href,
   backend: (params.get('backend') as BackendChoice) || 'auto',
   preserveDrawingBuffer: true,
+  faults: params.get('faults') === '1',
   ...(params.get('threads') ? { threads: Number(params.get('threads')) } : {}),
 });
-view.on('error', (e) => toast(e.message, 'error'));
+view.on('error', (e) => {
+  toast(e.message, 'error');
+  if (e.id) markFailed(document.querySelector<HTMLElement>(`#captions .caption[data-id="${e.id}"]`), e.message);
+});
+
+function markFailed(caption: HTMLElement | null, message: string) {
+  caption?.classList.add('failed');
+  caption?.setAttribute('title', message);
+}
 const notices: string[] = [];
 view.on('notice', (e) => {
   notices.push(e.message);
@@ -146,6 +159,7 @@ function buildCaptions() {
     el.className = 'caption';
     el.dataset.id = c.id;
     el.innerHTML = `<b>${m.rig}</b> <span>${(TECHNIQUES[m.technique] ?? m.technique).split(' ')[0]}-${m.mogen.toUpperCase()}</span> <span class="start ${m.start}">${m.start}</span><div class="bars"></div>`;
+    if (c.error) markFailed(el, c.error);
     caps.append(el);
   }
 }

@@ -6,6 +6,12 @@
  * Characters with the same model form one worker group (one batched run per frame). Targets
  * and positions in this API are world metres; the worker works in each character's root
  * space, and `placement` converts (a character stands at its placement, facing +Z turned by yaw).
+ *
+ * Faults stay with their characters: a model that fails to load takes its characters off the
+ * stage, one whose run fails leaves them standing where they stopped (characters() gives them
+ * an `error`); either way an `error` event names each character (`id`), and the rest run on.
+ * Bad values (a target that is not 3 finite numbers within MAX_TARGET_M of the character, an
+ * unknown id or hand, a step outside 0..MAX_STEP frames) are refused with an Error saying so.
  */
 import { Raycaster, Vector2, Vector3, Group as ThreeGroup } from 'three';
 import { inContact } from '../core/autoplay';
@@ -21,7 +27,8 @@ import { createStage, placements, type Stage } from '../render/scene';
 import { TargetGizmos } from '../render/targets';
 import { SimClient } from '../runtime/client';
 import {
-  frameLayout, HANDS, type BackendChoice, type FrameMessage, type HandName, type Replies, type Stats,
+  frameLayout, HANDS, isFrames, isTarget, MAX_STEP, MAX_TARGET_M, type BackendChoice, type ErrorMessage, type FrameMessage,
+  type HandName, type Replies, type Stats,
 } from '../runtime/protocol';
 
 export type Vec3 = [number, number, number];
@@ -30,6 +37,8 @@ export interface Character {
   id: string;
   rig: string;
   model: string;
+  /** why its model stopped running (only when it did): it stands where it stopped */
+  error?: string;
 }
 
 interface Slot {
@@ -56,6 +65,7 @@ interface Slot {
   dist: Float32Array; // [2] drawn hand to target (m), from the worker
   dirty: boolean; // new pose since the last draw
   stale: boolean; // new pose since pos/rot were computed
+  error: string | null; // its group's run failed (the worker no longer steps it)
 }
 
 export interface ViewOptions {
@@ -65,6 +75,8 @@ export interface ViewOptions {
   threads?: number;
   /** shared simulation (several views on one page use one worker) */
   client?: SimClient;
+  /** test hook: let the worker honour `fault` requests (protocol.ts, FaultRequest) */
+  faults?: boolean;
   catalog?: Catalog;
   interactive?: boolean;
   spacing?: number;
@@ -75,7 +87,8 @@ type Events = {
   contact: { id: string; hand: HandName; frame: number };
   frame: { frame: number; stats: Stats };
   notice: { message: string };
-  error: { message: string };
+  /** id: the character it stopped or kept from loading (none: not one character's) */
+  error: { message: string; id?: string };
   progress: { what: string; loaded: number; total: number };
   render: { time: number };
 };
@@ -132,7 +145,7 @@ export class OneRigView {
     this.stage = createStage(container, { preserveDrawingBuffer: options.preserveDrawingBuffer });
     this.offs.push(this.client.on('frame', (m) => this.onFrame(m)));
     this.offs.push(this.client.on('notice', (m) => this.emit('notice', { message: m.message })));
-    this.offs.push(this.client.on('error', (m) => this.emit('error', { message: m.message })));
+    this.offs.push(this.client.on('error', (m) => this.onError(m)));
     this.offs.push(this.client.on('progress', (m) => this.emit('progress', m)));
     // drawing happens once per rendered frame, however many simulation frames arrived
     this.offs.push(this.stage.onFrame((_dt, time) => {
@@ -158,6 +171,7 @@ export class OneRigView {
         modelsUrl,
         reply: this.client.request({
           type: 'init', modelsUrl, ortUrl: this.options.ortUrl, backend: this.options.backend ?? 'auto', threads,
+          faults: this.options.faults ?? false,
         }),
       };
       inits.set(this.client, (init = mine));
@@ -211,33 +225,60 @@ export class OneRigView {
         id: `c${i}`, model, layout, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, rootPos: Float64Array.of(xs[i], 0, 0), rootRot: yawMatrix(0), root, mannequin, gizmos,
         bones: new PoseToBones(rig, layout.pose), pos: new Float32Array(3 * j), rot: new Float32Array(9 * j),
         pose, control: home.slice(), home,
-        gating: new Float32Array(Math.max(1, model.experts)), dist: new Float32Array(2), dirty: true, stale: true,
+        gating: new Float32Array(Math.max(1, model.experts)), dist: new Float32Array(2), dirty: true, stale: true, error: null,
       };
     });
     this.slots = slots;
     for (const [mid, count] of byModel) {
-      await this.client.request({ type: 'addGroup', group: `${this.prefix}-${gen}-${mid}`, model: mid, count });
+      const group = `${this.prefix}-${gen}-${mid}`;
+      try {
+        await this.client.request({ type: 'addGroup', group, model: mid, count });
+      } catch (e) { // this model's characters leave the stage; the others load on
+        const message = String((e as Error).message ?? e);
+        for (const s of this.slots.filter((x) => x.group === group)) {
+          this.remove(s);
+          this.emit('error', { message, id: s.id });
+        }
+      }
     }
     if (this.autoplayOn) await this.autoplay(true);
-    this.stage.frame(slots.map((s) => s.root), slots.length === 1 ? 1.7 : 1.3); // room for the reach and the panels
+    if (this.slots.length) this.stage.frame(this.slots.map((s) => s.root), this.slots.length === 1 ? 1.7 : 1.3); // room for the reach and the panels
     return this.characters();
   }
 
-  private async clear(): Promise<void> {
-    this.dragDetach?.();
-    this.dragDetach = this.dragSlot = null;
-    const groups = new Set(this.slots.map((s) => s.group));
-    for (const s of this.slots) {
-      this.stage.scene.remove(s.root);
-      s.mannequin.dispose();
-      s.gizmos.dispose();
+  /** A character off the stage and out of the list. */
+  private remove(s: Slot): void {
+    if (this.dragSlot === s) {
+      this.dragDetach?.();
+      this.dragDetach = this.dragSlot = null;
     }
-    this.slots = [];
+    this.stage.scene.remove(s.root);
+    s.mannequin.dispose();
+    s.gizmos.dispose();
+    this.slots = this.slots.filter((x) => x !== s);
+  }
+
+  /** A worker error: one group's (its characters are marked, and named in the event) or everyone's. */
+  private onError(m: ErrorMessage): void {
+    if (m.group === undefined) {
+      this.emit('error', { message: m.message });
+      return;
+    }
+    for (const s of this.slots) {
+      if (s.group !== m.group) continue;
+      s.error = m.message;
+      this.emit('error', { message: m.message, id: s.id });
+    }
+  }
+
+  private async clear(): Promise<void> {
+    const groups = new Set(this.slots.map((s) => s.group));
+    for (const s of [...this.slots]) this.remove(s);
     for (const g of groups) await this.client.request({ type: 'removeGroup', group: g });
   }
 
   characters(): Character[] {
-    return this.slots.map((s) => ({ id: s.id, rig: s.model.rig, model: s.model.id }));
+    return this.slots.map((s) => ({ id: s.id, rig: s.model.rig, model: s.model.id, ...(s.error ? { error: s.error } : {}) }));
   }
 
   private slot(id: string): Slot {
@@ -267,8 +308,10 @@ export class OneRigView {
   async setTarget(id: string, hand: HandName, p: Vec3 | null): Promise<void> {
     const s = this.slot(id);
     if (hand !== 'left' && hand !== 'right') throw new Error(`hand must be "left" or "right", not ${JSON.stringify(hand)}`);
-    if (p && !(p.length === 3 && p.every(Number.isFinite))) throw new Error('target must be [x, y, z] in metres');
+    const bad = () => new Error(`target must be [x, y, z] in metres, within ${MAX_TARGET_M} m of character ${id} on each axis, or null; not ${String(p)}`);
+    if (p !== null && !(Array.isArray(p) && p.length === 3 && p.every(Number.isFinite))) throw bad();
     const root = p ? this.toRoot(s, p) : null;
+    if (root && !isTarget(root)) throw bad();
     await this.client.request({ type: 'setTarget', group: s.group, index: s.index, hand, position: root });
     // reflect it now (the worker's next frame brings the orientation too)
     const h = hand === 'left' ? 0 : 1, o = s.layout.control.targetPos.start + 3 * h;
@@ -326,6 +369,7 @@ export class OneRigView {
 
   /** Advance the (paused) simulation exactly n frames; resolves once they are drawn. */
   async step(n = 1): Promise<number> {
+    if (!isFrames(n)) throw new Error(`step(n): n must be an integer number of frames in 0..${MAX_STEP} (10 s), not ${n}`);
     const { frame } = await this.client.request({ type: 'step', frames: n });
     if (this.lastFrame < frame) await new Promise<void>((resolve) => this.frameWaiters.push({ frame, resolve }));
     return frame;
@@ -453,6 +497,7 @@ export class OneRigView {
 
   /** Place a target where a click at client (x, y) points; returns what was set, or null. */
   async placeAt(clientX: number, clientY: number): Promise<{ id: string; hand: HandName; position: Vec3 } | null> {
+    if (!Number.isFinite(clientX) || !Number.isFinite(clientY)) throw new Error(`placeAt(x, y) needs finite client coordinates, not ${clientX}, ${clientY}`);
     if (!this.slots.length) return null;
     const rect = this.stage.renderer.domElement.getBoundingClientRect();
     _ndc.set(((clientX - rect.left) / rect.width) * 2 - 1, -((clientY - rect.top) / rect.height) * 2 + 1);
