@@ -10,8 +10,13 @@
  * off), camera (front | three-quarter | side), background (a CSS colour or "transparent").
  * Methods: setTarget(hand, [x, y, z]), handPositions(), pose(), stats(); property `ready`. The hands
  * and pose are the ones drawn (the rig's skeleton under the predicted rotations).
- * Events: ready, contact (a drawn hand touches its target; detail: {hand, frame}), error (detail: {message}).
+ * Events: ready (once per load of the element, as <model-viewer>'s load: the first character is
+ * placed and animating after it was connected; detail: {model}), model-change (a later attribute
+ * change put another model in; detail: {model}), contact (a drawn hand touches its target;
+ * detail: {hand, frame}), error (an attribute, a model file or a run failed; detail: {message};
+ * the message also shows inside the element).
  *
+ * Attribute changes made together (in one task, as the parser sets them) are applied once.
  * Every widget on a page shares one worker, and the worker one session per model. A widget
  * off screen holds (no rendering, no stepping); a removed one frees its characters and any
  * session no one else uses. Styles live in a constructable stylesheet inside the shadow root
@@ -46,6 +51,11 @@ export class OneRigReach extends HTMLElement {
   private readonly labelEl: HTMLDivElement;
   private observer: IntersectionObserver | null = null;
   private pending: Promise<void> = Promise.resolve();
+  /** an apply is queued and not started: further attribute changes ride along with it */
+  private queued = false;
+  /** the element's ready event has fired since it was connected */
+  private loaded = false;
+  private lastError = '';
   private readyResolve!: () => void;
   /** Resolves when the first character is loaded and animating. */
   readonly ready: Promise<void>;
@@ -79,6 +89,7 @@ export class OneRigReach extends HTMLElement {
   disconnectedCallback(): void {
     this.observer?.disconnect();
     this.observer = null;
+    this.loaded = false; // connected again, it loads again: a new ready event
     const v = this.view;
     this.view = null;
     this.pending = this.pending.then(() => v?.dispose());
@@ -89,9 +100,11 @@ export class OneRigReach extends HTMLElement {
   }
 
   // ---- the element's API ------------------------------------------------------------------
+  /** Move a hand's target (world metres; null: home). Rejects, rather than waits, if no character loaded. */
   async setTarget(hand: HandName, p: Vec3 | null): Promise<void> {
-    await this.ready;
-    return this.view!.setTarget('c0', hand, p);
+    await this.pending; // the attributes given so far are applied (or failed)
+    if (!this.view?.characters().length) throw new Error(`one-rig-reach: no character loaded${this.lastError ? ` (${this.lastError})` : ''}`);
+    return this.view.setTarget('c0', hand, p);
   }
 
   /** World positions of the drawn hands, [left, right]; null before the character is placed. */
@@ -115,13 +128,19 @@ export class OneRigReach extends HTMLElement {
 
   // ---- internals ----------------------------------------------------------------------------
   private fail(message: string): void {
+    this.lastError = message;
     this.errorEl.textContent = `one-rig-reach: ${message}`;
     this.errorEl.hidden = false;
     this.dispatchEvent(new CustomEvent('error', { detail: { message } }));
   }
 
   private update(): void {
-    this.pending = this.pending.then(() => this.apply()).catch((e) => this.fail(String((e as Error).message ?? e)));
+    if (this.queued) return;
+    this.queued = true;
+    this.pending = this.pending.then(() => {
+      this.queued = false;
+      return this.apply();
+    }).catch((e) => this.fail(String((e as Error).message ?? e)));
   }
 
   private async apply(): Promise<void> {
@@ -159,8 +178,11 @@ export class OneRigReach extends HTMLElement {
       throw new Error(`no ${technique}/${mogen}/${start} model for ${rig}; it has ${have.join(', ')}`);
     }
     this.errorEl.hidden = true;
-    if (this.model !== model.id) {
+    this.lastError = '';
+    const swapped = this.model !== model.id;
+    if (swapped) {
       await view.setModels([model.id]);
+      if (!view.characters().length) return; // its model did not load: the view's error event has said why
       const yaw = CAMERAS[camera];
       const cam = view.stage.camera, target = view.stage.controls.target;
       const d = cam.position.distanceTo(target);
@@ -169,8 +191,13 @@ export class OneRigReach extends HTMLElement {
     }
     this.labelEl.textContent = `${model.rig} · ${model.technique.toUpperCase()}-${model.mogen.toUpperCase()} · ${model.start}`;
     await view.autoplay(this.hasAttribute('autoplay') && this.getAttribute('autoplay') !== 'false');
-    this.readyResolve();
-    this.dispatchEvent(new CustomEvent('ready', { detail: { model: model.id } }));
+    if (!this.loaded) {
+      this.loaded = true;
+      this.readyResolve();
+      this.dispatchEvent(new CustomEvent('ready', { detail: { model: model.id } }));
+    } else if (swapped) {
+      this.dispatchEvent(new CustomEvent('model-change', { detail: { model: model.id } }));
+    }
   }
 }
 
