@@ -16,7 +16,7 @@
  */
 import * as ort from 'onnxruntime-web';
 import { Autoplay, inContact } from '../core/autoplay';
-import { parseManifest, type Catalog, type ModelEntry } from '../core/manifest';
+import { parseManifestText, type Catalog, type ModelEntry } from '../core/manifest';
 import { DrawnHands } from '../core/pose';
 import { Rollout, type RunStep } from '../core/rollout';
 import {
@@ -153,15 +153,10 @@ async function doInit(r: InitRequest): Promise<Replies['init']> {
   if (r.ortUrl) ort.env.wasm.wasmPaths = r.ortUrl;
   ort.env.wasm.numThreads = Math.max(1, r.threads);
   ort.env.logLevel = 'error';
-  const res = await fetch(new URL('manifest.json', r.modelsUrl).href);
-  if (!res.ok) throw new Error(`${new URL('manifest.json', r.modelsUrl).href}: HTTP ${res.status}`);
-  let json: unknown;
-  try {
-    json = await res.json();
-  } catch {
-    throw new Error('manifest.json: not valid JSON');
-  }
-  catalog = parseManifest(json, 'manifest.json');
+  const url = new URL('manifest.json', r.modelsUrl).href;
+  const res = await fetch(url);
+  if (!res.ok) throw new Error(`${url}: HTTP ${res.status}`);
+  catalog = parseManifestText(await res.text(), 'manifest.json');
   backend = await chooseBackend(r.backend);
   return { backend, manifest: catalog.manifest };
 }
