@@ -61,6 +61,12 @@ export async function openDemo(page: Page, url: string): Promise<void> {
   await page.evaluate(() => (window as unknown as { oneRig: { ready: Promise<unknown> } }).oneRig.ready);
 }
 
+/** Serve `html` at `url` (optionally with headers), then open it. */
+export async function openHtml(page: Page, url: string, html: string, headers: Record<string, string> = {}): Promise<void> {
+  await page.route(url, (route) => route.fulfill({ status: 200, contentType: 'text/html', body: html, headers }));
+  await page.goto(url);
+}
+
 /** The built site served at `basePath` and one Chromium, for the tests of a file. */
 export function useSite(basePath = '/'): { readonly url: string; readonly browser: Browser } {
   const site = { url: '', browser: null as unknown as Browser };

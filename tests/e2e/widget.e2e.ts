@@ -1,36 +1,40 @@
 /**
  * The <one-rig-reach> widget and the built site: two widgets on a page, live attribute
- * changes, inline errors, no leaks over add/remove cycles, a strict CSP, and dist/ served from
- * a sub-path with no 404s or console errors.
+ * changes, one ready event per load (model-change for a later swap), inline errors, no leaks
+ * over add/remove cycles, a strict CSP, and dist/ served from a sub-path with no 404s or
+ * console errors.
  */
 import type { Page } from 'playwright-core';
 import { describe, expect, it } from 'vitest';
-import { useSite, watch } from './browser';
+import { openHtml as openAt, useSite, watch } from './browser';
 
 /* eslint-disable @typescript-eslint/no-explicit-any */
 const site = useSite('/some/sub/path/');
 
+// the events of every widget from the start, in the capture phase (they do not bubble)
 const TWO = `<!doctype html><html><head><meta charset="utf-8"><title>two widgets</title>
+<script>window.events = []; for (const t of ['ready', 'model-change']) document.addEventListener(t,
+  (e) => events.push(t + ' ' + e.target.id + ' ' + e.detail.model), true);</script>
 <script type="module" src="./one-rig-reach.js"></script></head><body>
 <one-rig-reach id="a" rig="R1" start="reference" style="width:360px"></one-rig-reach>
 <one-rig-reach id="b" rig="R4" start="warm-frozen" style="width:360px"></one-rig-reach>
 </body></html>`;
 
 /** Serve `html` at `path` under the site (optionally with headers), then open it. */
-async function openHtml(page: Page, path: string, html: string, headers: Record<string, string> = {}) {
-  await page.route(`${site.url}${path}`, (route) => route.fulfill({ status: 200, contentType: 'text/html', body: html, headers }));
-  await page.goto(`${site.url}${path}`);
-}
+const openHtml = (page: Page, path: string, html: string, headers: Record<string, string> = {}) =>
+  openAt(page, `${site.url}${path}`, html, headers);
 
 const readyAll = (page: Page) => page.evaluate(() => Promise.all([...document.querySelectorAll('one-rig-reach')].map((e: any) => e.ready)));
 
 describe('<one-rig-reach>', () => {
-  it('two widgets animate; changing rig on one leaves the other alone; bad attributes fail inline', async () => {
+  it('two widgets animate, each ready once; changing rig on one leaves the other alone; bad attributes fail inline', async () => {
     const page = await site.browser.newPage({ viewport: { width: 800, height: 700 } });
     const problems = watch(page);
     await openHtml(page, 'two.html', TWO);
     await readyAll(page);
     expect(await page.evaluate(() => ['a', 'b'].map((id) => (document.getElementById(id) as any).model))).toEqual(['R1-fe-moe-E1', 'R4-fe-moe-E3']);
+    // rig and start set at start-up: one load, one ready event each
+    expect((await page.evaluate(() => (window as any).events)).sort()).toEqual(['ready a R1-fe-moe-E1', 'ready b R4-fe-moe-E3']);
     // both animate: a target moves each hand
     const moved = await page.evaluate(async () => {
       const out: number[] = [];
@@ -46,14 +50,18 @@ describe('<one-rig-reach>', () => {
     });
     expect(moved[0]).toBeGreaterThan(0.01);
     expect(moved[1]).toBeGreaterThan(0.01);
-    // swap b's rig; a keeps its model and keeps animating
+    // swap b's rig: its own event, not a second ready; a keeps its model and keeps animating;
+    // an attribute that swaps nothing (autoplay) sends neither
     const aPose = await page.evaluate(() => (document.getElementById('a') as any).pose().positions.length);
     await page.evaluate(async () => {
       const b = document.getElementById('b') as any;
-      const done = new Promise((r) => b.addEventListener('ready', r, { once: true }));
+      const done = new Promise((r) => b.addEventListener('model-change', r, { once: true }));
       b.setAttribute('rig', 'R5');
       await done;
+      b.setAttribute('autoplay', '');
+      await b.setTarget('left', null); // settles once the attributes so far are applied
     });
+    expect((await page.evaluate(() => (window as any).events)).slice(2)).toEqual(['model-change b R5-fe-moe-E3']);
     expect(await page.evaluate(() => ['a', 'b'].map((id) => (document.getElementById(id) as any).model))).toEqual(['R1-fe-moe-E1', 'R5-fe-moe-E3']);
     expect(await page.evaluate(() => (document.getElementById('a') as any).pose().positions.length)).toBe(aPose);
     // an invalid attribute: inline error in the shadow root and an error event, the page lives on

@@ -78,7 +78,7 @@ async function chooseBackend(choice: BackendChoice): Promise<Backend> {
 
 async function fetchBytes(url: string, what: string): Promise<Uint8Array> {
   const res = await fetch(url);
-  if (!res.ok) throw new Error(`${url}: HTTP ${res.status}`);
+  if (!res.ok) throw new SessionError(`${what}: HTTP ${res.status} from ${url}`);
   const total = Number(res.headers.get('content-length')) || 0;
   if (!res.body) return new Uint8Array(await res.arrayBuffer());
   const reader = res.body.getReader();
