@@ -12,7 +12,8 @@
  * and nothing else: no other exception, no NaN, no input slower than SLOW_MS.
  *
  * Fast profile (`npm test`): FAST_RUNS inputs per loader. Long profile: `npm run fuzz:long`
- * (FUZZ_RUNS=10000), whose counts docs/hardening.md gives. FUZZ_SEED replays a run.
+ * (FUZZ_RUNS=10000, FUZZ_SEED=2021 unless set), whose counts docs/hardening.md gives. FUZZ_SEED
+ * replays a run (fast-check prints the seed of a failure).
  */
 import { readdirSync, readFileSync } from 'node:fs';
 import { join } from 'node:path';

@@ -61,6 +61,7 @@ describe('the demo page under faults', () => {
     await expect.poll(() => page.evaluate(() => (window as any).oneRig.characters().map((c: any) => c.model)), { timeout: 60_000 })
       .toEqual(['R1-fe-moe-E1', 'R5-fe-moe-E3']);
     const errors = await page.evaluate(() => (window as any).errors) as { id?: string; message: string }[];
+    console.log('errors of the five-rig view:', JSON.stringify(errors));
     expect(errors.map((e) => e.id)).toEqual(['c1', 'c2', 'c3']);
     expect(errors[0].message).toMatch(/^R2-fe-moe-E3\.onnx: HTTP 404 from http:\/\/\S+\/models\/R2-fe-moe-E3\.onnx$/);
     expect(errors[1].message).toMatch(/^R3-fe-moe-E3\.onnx: session failed: /);
