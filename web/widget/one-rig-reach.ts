@@ -17,6 +17,7 @@
  * the message also shows inside the element).
  *
  * Attribute changes made together (in one task, as the parser sets them) are applied once.
+ *
  * Every widget on a page shares one worker, and the worker one session per model. A widget
  * off screen holds (no rendering, no stepping); a removed one frees its characters and any
  * session no one else uses. Styles live in a constructable stylesheet inside the shadow root
