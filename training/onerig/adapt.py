@@ -18,7 +18,8 @@ so an interrupted adapt resumes where it stopped (a training stage mid-way resum
               (the bundled manifest is never touched)
 
 --minutes is the budget of the whole command: the transfer stops (after the epoch in which its
-deadline passes) early enough to leave the evaluation and export their measured share.
+deadline passes) early enough to leave the evaluation and export their measured share. Run it
+again with a larger --minutes and a transfer that its budget stopped early trains on.
 """
 from __future__ import annotations
 
@@ -159,7 +160,10 @@ def adapt(a: Adapt) -> dict:
     precision = None if left >= BF16_MIN_S else "fp32"
     e3 = TrainConfig(model="fe-moe", rig=rig.name, experiment="E3", profile=a.profile, data=str(data),
                      runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run), precision=precision)
-    if "transfer" not in stages.done:
+    was = stages.done.get("transfer")
+    # a rerun with a larger budget goes on training a transfer that its budget stopped early
+    if was is None or (was["epochs"] < was["of"] and a.minutes > was.get("minutes", 0)):
+        stages.done.pop("export", None)
         _say(4, "transfer", f"{max(0, left):.0f} s left for it ({precision or e3.resolved().precision})")
         try:
             e3_run = train(e3, deadline=max(time.monotonic() + 1.0, deadline - RESERVE_S))
@@ -167,7 +171,7 @@ def adapt(a: Adapt) -> dict:
             raise AdaptError(f"{a.core}: {e}") from None
         ck = torch.load(e3_run / "checkpoint.pt", map_location="cpu", weights_only=True)
         stages.finish("transfer", {"run": e3_run.name, "epochs": int(ck["epoch"]),
-                                   "of": e3.resolved().epochs})
+                                   "of": e3.resolved().epochs, "minutes": a.minutes})
     info = stages.done["transfer"]
     e3_run = runs / info["run"]
     _say(4, "transfer", f"{e3_run.name}: {info['epochs']} of {info['of']} epochs in the budget")
