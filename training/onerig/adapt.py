@@ -187,7 +187,9 @@ def adapt(a: Adapt) -> dict:
     packed = work / "checkpoints"
     packed.mkdir(exist_ok=True)
     shutil.copy2(a.core, packed / a.core.name)  # the frozen core the packed E3 file refers to
-    pack_run(e3_run, packed)
+    # the core's step settings (the position blend that smooths the shipped models' motion)
+    core_cfg = json.loads(torch.load(a.core, map_location="cpu", weights_only=True)["model_config"])
+    pack_run(e3_run, packed, position_blend=core_cfg.get("position_blend", 0.0))
     stage = work / "export"
     exported = export_all(packed, data, stage, None, only=[mid], workers=1)
     res = exported["models"][0]["metrics"]
