@@ -9,19 +9,31 @@ Two forms of checkpoint exist, and `load_run` takes either (or a run folder):
     or fp16 ("state", "scales"), and for an E3 run the name of the source whose file holds its
     frozen core ("core_from").
 Both hold only tensors and plain data: they load with torch.load(weights_only=True).
+
+A run's checkpoint is written atomically (files.write_atomic), the one it replaces kept as
+`checkpoint.prev.pt` until the run finishes; a run resumes from `checkpoint.pt` or, when that
+is missing or unreadable, from the previous one (resume_checkpoint).
 """
 from __future__ import annotations
 
 import hashlib
+import io
 import json
+import os
+import sys
 from pathlib import Path
 
 import torch
 
 from onerig.errors import OneRigError
+from onerig.files import write_atomic
 from onerig.models.omg import OMG, OMGConfig
 
 CHECKPOINT = "checkpoint.pt"  # a run folder's checkpoint
+PREVIOUS = "checkpoint.prev.pt"  # the checkpoint before it, kept while the run trains
+# tests only: "<run folder name>:<epoch>" makes the process kill itself (SIGKILL) half way
+# through writing that epoch's checkpoint
+KILL_MID_WRITE = "ONERIG_TEST_KILL_IN_CHECKPOINT"
 CONFIG = "config.json"  # a run folder's {"train": TrainConfig, "model": OMGConfig}
 METRICS = "metrics.json"  # written when a run has finished: its final epoch, sources, commit
 CORE_PREFIXES = ("cost_enc.", "cluster.", "mogen.")
@@ -40,6 +52,37 @@ def load_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"{path}: no such checkpoint") from None
     except Exception as e:  # torch raises many types for a file that is not a checkpoint
         raise CheckpointError(f"{path}: not a readable checkpoint ({str(e).splitlines()[0][:200]})") from None
+
+
+def save_checkpoint(folder: Path, ck: dict) -> None:
+    """A run's checkpoint ck (with its "epoch") -> folder/checkpoint.pt, atomically, the one it
+    replaces kept as checkpoint.prev.pt: whenever the run is killed, a whole checkpoint is left,
+    and a checkpoint.pt damaged later still has the one before it."""
+    buf = io.BytesIO()
+    torch.save(ck, buf)
+    stop = os.environ.get(KILL_MID_WRITE) == f"{folder.name}:{ck['epoch']}"
+    write_atomic(folder / CHECKPOINT, buf.getvalue(), previous=folder / PREVIOUS, stop_halfway=stop)
+
+
+def resume_checkpoint(folder: Path) -> dict | None:
+    """The checkpoint a run folder resumes from (None: it has none, the run starts afresh):
+    checkpoint.pt, or, when that is missing or unreadable (cut short, damaged), the previous
+    one, put back in its place with a line on stderr (the run then redoes the epoch after it).
+    CheckpointError when neither reads."""
+    path, prev = folder / CHECKPOINT, folder / PREVIOUS
+    if not path.exists() and not prev.exists():
+        return None
+    try:
+        return load_checkpoint(path)
+    except CheckpointError as e:
+        why = str(e)
+    try:
+        ck = load_checkpoint(prev)
+    except CheckpointError as e:
+        raise CheckpointError(f"{why}; {e}; move the run folder away to retrain it") from None
+    print(f"{why}; resuming from the previous checkpoint, {prev.name} (epoch {ck['epoch']})", file=sys.stderr)
+    os.replace(prev, path)
+    return ck
 
 
 def deployed_state(ck: dict) -> dict:

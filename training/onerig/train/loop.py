@@ -10,13 +10,18 @@ paired clips, `align_loss`). An LSGAN discriminator learns real vs generated pos
 its losses are reported only.
 
 Run folder runs/<rig>-<model>-<experiment>-<profile>-s<seed>/: config.json, checkpoint.pt
-(written atomically after every epoch, loadable with torch.load(weights_only=True)),
-loss.csv, loss.png, metrics.json. Starting a run whose folder has a checkpoint resumes it.
+(after every epoch, loadable with torch.load(weights_only=True)), loss.csv, loss.png,
+metrics.json, every one written atomically (onerig.files), and checkpoint.prev.pt (the
+checkpoint before the last, while the run trains). Starting a run whose folder has a
+checkpoint resumes it, from the previous checkpoint if the last one is unreadable; a run killed
+at any point and started again ends with the same weights, bit for bit, as one never
+interrupted.
 """
 from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import os
 import sys
@@ -30,11 +35,13 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from onerig.data.dataset import TRAIN, dataset_path, load_dataset, split_indices
 from onerig.errors import OneRigError
+from onerig.files import write_atomic, write_text_atomic
 from onerig.models import build
 from onerig.models.layers import Discriminator
 from onerig.models.omg import OMG
 from onerig.rigs import parse_rig
-from onerig.train.checkpoint import CHECKPOINT, CONFIG, METRICS, checkpoint_digest, load_checkpoint, load_model, run_config
+from onerig.train.checkpoint import (CHECKPOINT, CONFIG, METRICS, PREVIOUS, checkpoint_digest, load_model,
+                                     resume_checkpoint, run_config, save_checkpoint)
 from onerig.train.config import TrainConfig
 from onerig.train.fast import FastRollout, autocast, effective_precision
 
@@ -377,28 +384,33 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
 
     cfg = cfg.resolved()
     torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
-    path = Path(cfg.runs) / cfg.run_name() / CHECKPOINT
-    ck = load_checkpoint(path) if path.exists() else None  # loaded once: its precision, then its state
+    ck = resume_checkpoint(Path(cfg.runs) / cfg.run_name())  # loaded once: its precision, then its state
     r = setup(cfg, ck)
     cfg = r.cfg  # in the precision it trains in here
     resume(r, ck)
     del ck
-    (r.folder / CONFIG).write_text(json.dumps({"train": cfg.to_dict(), "model": r.model.cfg.to_dict()}, indent=1))
+    write_text_atomic(r.folder / CONFIG, json.dumps({"train": cfg.to_dict(), "model": r.model.cfg.to_dict()},
+                                                    indent=1))
     batches = batches_per_epoch(cfg, r.train_x)
+    curves = False  # written this call (a run killed after its last checkpoint has not written them yet)
     with tqdm(total=cfg.epochs * batches, initial=r.epoch * batches, disable=not progress, desc=cfg.run_name(),
               unit="batch") as bar:
         while r.epoch < cfg.epochs:
             r.history.append(train_epoch(r, bar))
             r.epoch += 1
-            _save(r.folder / CHECKPOINT, cfg, r.model, r.ema, r.opt, r.sched, r.disc, r.dopt, r.gen, r.epoch,
-                  r.history, r.sources)
+            _save(r.folder, cfg, r.model, r.ema, r.opt, r.sched, r.disc, r.dopt, r.gen, r.epoch, r.history,
+                  r.sources)
             _write_curves(r.folder, r.history)
+            curves = True
             if stop_after_epoch is not None and r.epoch >= stop_after_epoch:
                 return r.folder
-    (r.folder / METRICS).write_text(json.dumps({
+    if not curves:
+        _write_curves(r.folder, r.history)
+    write_text_atomic(r.folder / METRICS, json.dumps({
         "run": cfg.run_name(), "commit": source_commit(), "sources": r.sources,
         "final": r.history[-1] if r.history else {}, "parameters": sum(p.numel() for p in r.model.parameters()),
         "trainable": sum(p.numel() for p in r.params)}, indent=1))
+    (r.folder / PREVIOUS).unlink(missing_ok=True)  # finished: its last checkpoint is the one that counts
     return r.folder
 
 
@@ -464,7 +476,7 @@ def validate_ae(model: OMG, val_x: torch.Tensor) -> float:
     return float(err)
 
 
-def _save(path, cfg, model, ema, opt, sched, disc, dopt, gen, epoch, history, sources):
+def _save(folder, cfg, model, ema, opt, sched, disc, dopt, gen, epoch, history, sources):
     ck = {"config": json.dumps(cfg.to_dict()), "model_config": json.dumps(model.cfg.to_dict()),
           "model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
           "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "epoch": epoch,
@@ -473,17 +485,16 @@ def _save(path, cfg, model, ema, opt, sched, disc, dopt, gen, epoch, history, so
         ck["ema"], ck["ema_updates"] = ema.module.state_dict(), int(ema.n_averaged)
     if disc:
         ck["disc"], ck["dopt"] = disc.state_dict(), dopt.state_dict()
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(ck, tmp)
-    os.replace(tmp, path)
+    save_checkpoint(folder, ck)
 
 
 def _write_curves(run: Path, history: list[dict]) -> None:
     keys = sorted({k for h in history for k in h})
-    with open(run / "loss.csv", "w", newline="") as f:
-        wr = csv.DictWriter(f, fieldnames=keys)
-        wr.writeheader()
-        wr.writerows(history)
+    f = io.StringIO(newline="")
+    wr = csv.DictWriter(f, fieldnames=keys)
+    wr.writeheader()
+    wr.writerows(history)
+    write_text_atomic(run / "loss.csv", f.getvalue())
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -497,5 +508,7 @@ def _write_curves(run: Path, history: list[dict]) -> None:
     ax.legend()
     ax.set_title(run.name, fontsize=8)
     fig.tight_layout()
-    fig.savefig(run / "loss.png", dpi=90)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=90)
     plt.close(fig)
+    write_atomic(run / "loss.png", png.getvalue())
