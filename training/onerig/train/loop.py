@@ -12,13 +12,14 @@ its losses are reported only.
 Run folder runs/<rig>-<model>-<experiment>-<profile>-s<seed>/: config.json, checkpoint.pt
 (after every epoch, loadable with torch.load(weights_only=True)), loss.csv, loss.png,
 metrics.json, every one written atomically (onerig.files), and checkpoint.prev.pt (the
-checkpoint before the last, while the run trains). Starting a run whose folder has a
-checkpoint resumes it, from the previous checkpoint if the last one is unreadable; a run killed
-at any point and started again ends with the same weights, bit for bit, as one never
-interrupted.
+checkpoint before the last, while the run trains) and train.lock (held while a process trains
+the run). Starting a run whose folder has a checkpoint resumes it, from the previous checkpoint
+if the last one is unreadable; a run killed at any point and started again ends with the same
+weights, bit for bit, as one never interrupted.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -378,11 +379,45 @@ def batches_per_epoch(cfg: TrainConfig, train_x: torch.Tensor) -> int:
     return (n + per - 1) // per
 
 
+LOCK = "train.lock"  # in a run folder: locked by the process training it
+
+
+@contextlib.contextmanager
+def run_lock(folder: Path):
+    """Held while a process trains the run in `folder`: a second one (a train-set started again
+    while a worker of the first still runs, a `train` of the same run by hand) is refused at
+    once instead of racing it on the same checkpoint. An flock, which the system drops when
+    the process ends however it ends; where there is none (Windows) runs are not guarded."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    with open(folder / LOCK, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            raise TrainError(f"{folder}: being trained by another process (pid {f.read().strip() or '?'}); "
+                             "wait for it to finish or stop it") from None
+        f.truncate(0)  # append mode: the pid is the file's only line
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        yield
+
+
 def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None = None) -> Path:
     """Train (or resume) one run; returns its folder. stop_after_epoch simulates an interruption."""
+    cfg = cfg.resolved()
+    folder = Path(cfg.runs) / cfg.run_name()
+    folder.mkdir(parents=True, exist_ok=True)
+    with run_lock(folder):
+        return _train(cfg, progress, stop_after_epoch)
+
+
+def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None) -> Path:
     from tqdm import tqdm
 
-    cfg = cfg.resolved()
     torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
     ck = resume_checkpoint(Path(cfg.runs) / cfg.run_name())  # loaded once: its precision, then its state
     r = setup(cfg, ck)
