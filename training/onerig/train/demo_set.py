@@ -15,17 +15,26 @@ Transfer seeds (`--transfer-seeds S ...`; evaluated, not shipped): stage 2 again
 extra seed, on the same R1 sources and subset autoencoders, so the warm-vs-cold table can be
 read across seeds (a seed changes the new rig's initialisation, batches and windows).
 Runs go two at a time (one core each); finished runs (metrics.json present) are skipped and
-interrupted ones resume from their last epoch, so the command itself can be re-run to resume.
+interrupted ones resume from their last epoch, so the command itself can be re-run to resume,
+however it was stopped: its workers end with it (even after a `kill -9`, which it cannot
+catch), a worker that dies makes it stop with the run named, and a run folder is trained by
+one process at a time (loop.run_lock).
 """
 from __future__ import annotations
 
 import dataclasses
 import json
 import multiprocessing as mp
+import os
 import signal
 import sys
+import threading
+import time
+import traceback
+from multiprocessing.connection import wait
 from pathlib import Path
 
+from onerig.errors import OneRigError
 from onerig.train.checkpoint import run_config, run_summary
 from onerig.train.config import TrainConfig
 
@@ -110,17 +119,86 @@ def _exit_on_sigterm(signum, frame):
     raise SystemExit(f"stopped by signal {signum}")
 
 
+def _exit_with(parent: int) -> None:
+    """A worker's watch on the command that started it: once that is gone (a `kill -9` of it
+    gives it no chance to stop its workers), the worker ends too, within a fraction of a
+    second, instead of training on beside the command started again."""
+    while os.getppid() == parent:
+        time.sleep(0.2)
+    os._exit(1)
+
+
+def _worker(conn, parent: int) -> None:
+    """Trains the configs the command sends over conn, one at a time, answering each with
+    ("ok", message) or ("error", exception, traceback); ends when the pipe closes."""
+    threading.Thread(target=_exit_with, args=(parent,), daemon=True).start()
+    while True:
+        try:
+            cfg = conn.recv()
+        except EOFError:
+            return
+        try:
+            conn.send(("ok", _run(cfg)))
+        except Exception as e:  # sent back whole: the command reports it as its own
+            conn.send(("error", e if isinstance(e, OneRigError) else None, traceback.format_exc()))
+
+
+def _died(cfg: TrainConfig, proc) -> OneRigError:
+    from onerig.train.loop import TrainError
+    proc.join(5)
+    code = proc.exitcode
+    how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+    return TrainError(f"{_folder(cfg)}: the worker training it died ({how}); run train-set again to resume it")
+
+
 def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
-    # a `kill` of this command must not leave its workers training on (they would race the
-    # resumed run on the same checkpoints): SIGTERM exits the `with`, which terminates the pool
+    """Train cfgs on `workers` processes (each reused for several runs), in order; returns when
+    all are done. A failed run or a dead worker stops the stage with its run named; whatever
+    stops it (that, SIGTERM, Ctrl-C) kills the workers first, so none trains on."""
+    # a `kill` of this command exits the `try`, whose `finally` kills the workers
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
-    with mp.get_context("spawn").Pool(workers) as pool:
-        for i, msg in enumerate(pool.imap_unordered(_run, cfgs), 1):
-            print(f"[{i}/{len(cfgs)}] {msg}", file=sys.stderr, flush=True)
-        # let the idle workers exit on their own: the `with`'s terminate() kills them while they
-        # hold the task queue's lock, which the resource tracker then reports as leaked
-        pool.close()
-        pool.join()
+    ctx = mp.get_context("spawn")
+    procs, conns, finished = [], [], False
+    try:
+        for _ in range(max(1, min(workers, len(cfgs)))):
+            here, there = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(there, os.getpid()), daemon=True)
+            proc.start()
+            there.close()  # the worker holds that end: its death closes the pipe
+            procs.append(proc)
+            conns.append(here)
+        todo, busy, idle, done = list(cfgs), {}, list(range(len(procs))), 0
+        while todo or busy:
+            while todo and idle:
+                i = idle.pop(0)
+                busy[i] = todo.pop(0)
+                try:
+                    conns[i].send(busy[i])
+                except OSError:  # the worker is gone
+                    raise _died(busy[i], procs[i]) from None
+            for c in wait([conns[i] for i in busy]):
+                i = conns.index(c)
+                cfg = busy.pop(i)
+                try:
+                    answer = c.recv()
+                except EOFError:
+                    raise _died(cfg, procs[i]) from None
+                if answer[0] == "error":
+                    if answer[1] is not None:
+                        raise answer[1]
+                    raise RuntimeError(f"{_folder(cfg)}: training failed in its worker:\n{answer[2]}")
+                done += 1
+                print(f"[{done}/{len(cfgs)}] {answer[1]}", file=sys.stderr, flush=True)
+                idle.append(i)
+        finished = True
+    finally:
+        for c in conns:
+            c.close()  # an idle worker sees the pipe close and ends
+        for proc in procs:
+            proc.join(30 if finished else 0)
+            if proc.is_alive():  # still training: stopped here, resumable from its last checkpoint
+                proc.kill()
+                proc.join()
 
 
 def train_set_cli(args) -> int:
