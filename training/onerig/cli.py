@@ -84,6 +84,12 @@ def cmd_pack(args: argparse.Namespace) -> int:
     return pack_cli(args)
 
 
+def cmd_soak(args: argparse.Namespace) -> int:
+    from onerig.eval.soak import soak_cli
+
+    return soak_cli(args)
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     from onerig.export import export_cli
 
@@ -203,6 +209,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=2, help="packed models evaluated at a time for the headline metrics")
     s.add_argument("--only", nargs="+", metavar="ID", help="export only these models (e.g. R1-fe-moe-E1)")
     s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("soak", help="long closed loops of every shipped model in onnxruntime, with random and "
+                                    "unreachable targets: finite, within reach, hands back home (exit 1 if a bound breaks)")
+    s.add_argument("--models", default="public/models", help="folder of the manifest and its ONNX files")
+    s.add_argument("--only", nargs="+", metavar="ID", help="soak only these models (e.g. R1-fe-moe-E1)")
+    s.add_argument("--frames", type=int, default=100_000, help="frames each character's loop runs (default 100000)")
+    s.add_argument("--characters", type=int, default=16, help="characters stepped side by side per model (default 16)")
+    s.add_argument("--seed", type=int, default=2021, help="seed of the target schedule")
+    s.add_argument("--out", help="JSON of the results (e.g. results/soak.json)")
+    s.set_defaults(func=cmd_soak)
 
     s = sub.add_parser("pack", help="write compact checkpoints (int8/fp16) of the shipped demo models")
     s.add_argument("--runs", default="runs")

@@ -1,0 +1,110 @@
+"""The soak (onerig.eval.soak) in short: two shipped models, 2,000 frames of random, unreachable
+and home targets in onnxruntime, every bound held; and the checks see a model that drifts off,
+goes non-finite or stays away from home."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onerig.cli import main
+from onerig.data.features import input_layout
+from onerig.eval.soak import HOME_TOLERANCE, MARGIN, broken, chain_lengths, read_manifest, session, soak, soak_model
+from onerig.rigs import load_rig
+
+MODELS = Path(__file__).resolve().parents[2] / "public" / "models"
+# the LSTM (its state fed back too) and a warm-frozen transfer of the default view
+SHORT = ["R1-fe-lstm-E1", "R2-fe-moe-E3"]
+
+
+@pytest.fixture(scope="module")
+def manifest():
+    return read_manifest(MODELS)
+
+
+def entry(manifest, mid):
+    return next(m for m in manifest["models"] if m["id"] == mid)
+
+
+def test_two_shipped_models_hold_every_bound_over_2000_frames():
+    rows = soak(MODELS, SHORT, frames=2000, batch=8)
+    assert [r["id"] for r in rows] == SHORT
+    for r in rows:
+        assert r["frames"] == 2000 and r["characters"] == 8 and r["finite"], r
+        assert broken(r) == {}, (r["id"], broken(r))
+        # the schedule gave every kind of target, and the hands were checked coming home
+        assert r["home_returns"] >= 8 and r["reachable_targets"] > 20 and r["unreachable_targets"] > 5, r
+        assert r["home_error_m"]["max"] <= HOME_TOLERANCE and 0 < r["furthest_joint_m"] < r["furthest_bound_m"]
+        assert 0 < r["touched"] <= 1 and r["closest_approach_m"] < 0.5
+
+
+def test_chain_lengths_are_the_bone_chains_from_the_root():
+    rig = load_rig("R1")
+    chain = chain_lengths(rig)
+    hand = rig.role("left_hand")
+    path, j = 0.0, hand
+    while rig.parents[j] >= 0:
+        path += float(np.linalg.norm(rig.offsets[j]))
+        j = rig.parents[j]
+    assert chain[0] == 0 and chain[hand] == pytest.approx(path)
+    # no pose of the skeleton puts a joint further from the root than its chain: not the rest pose either
+    rest = rig.rest_positions()
+    assert (np.linalg.norm(rest - rest[0], axis=-1) <= chain + 1e-9).all()
+
+
+def faulty(manifest, mid, fault):
+    """The model's session with fault(frame, outputs) applied to what each step returns."""
+    run, frame = session(MODELS / entry(manifest, mid)["file"]).run, [0]
+
+    def step(names, feeds):
+        out = run(names, feeds)
+        fault(frame[0], out)
+        frame[0] += 1
+        return out
+    return step
+
+
+def test_the_checks_see_a_drifting_a_nonfinite_and_a_stuck_model(manifest):
+    e = entry(manifest, "R1-fe-moe-E1")
+    pos = slice(*input_layout(31)["pose"]["pos"])
+
+    def drift(f, out):  # character 0's hand pulled away a centimetre a frame
+        hand = 3 * load_rig("R1").role("left_hand")
+        out[1][0, pos.start + hand] += 0.01 * f
+
+    r = soak_model(MODELS, manifest, e, 300, 2, 7, run=faulty(manifest, e["id"], drift))
+    assert r["finite"] and "reach" in broken(r) and r["furthest_joint_m"] > r["furthest_bound_m"], r
+    assert r["beyond_chain_m"] > MARGIN
+
+    def nan(f, out):
+        if f == 123:
+            out[1][1, 0] = np.nan
+
+    r = soak_model(MODELS, manifest, e, 300, 2, 7, run=faulty(manifest, e["id"], nan))
+    assert not r["finite"] and r["first_nonfinite_frame"] == 123 and list(broken(r)) == ["finite"]
+
+    def stuck(f, out):  # both hands held out in front, whatever the targets
+        for h in ("left_hand", "right_hand"):
+            j = pos.start + 3 * load_rig("R1").role(h)
+            out[1][:, j:j + 3] = [0.0, 1.2, 0.5]
+
+    r = soak_model(MODELS, manifest, e, 900, 2, 7, run=faulty(manifest, e["id"], stuck))
+    assert r["home_returns"] > 0 and "home" in broken(r) and r["home_error_m"]["p50"] > HOME_TOLERANCE, r
+
+
+def test_soak_cli_writes_its_table_and_fails_on_bad_input(tmp_path, capsys):
+    out = tmp_path / "soak.json"
+    assert main(["soak", "--models", str(MODELS), "--only", "R1-fs-moe-E1", "--frames", "300", "--characters", "2",
+                 "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "| R1-fs-moe-E1 | 300 x 2 | yes |" in table
+    res = json.loads(out.read_text())
+    assert res["frames"] == 300 and [m["id"] for m in res["models"]] == ["R1-fs-moe-E1"]
+    assert main(["soak", "--models", str(MODELS), "--only", "R9-none"]) == 2
+    assert "no model R9-none" in capsys.readouterr().err
+    assert main(["soak", "--models", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "manifest.json: missing" in err
+    (tmp_path / "manifest.json").write_text(json.dumps({"models": [{"id": "x", "file": "x.onnx"}], "rigs": {}}))
+    assert main(["soak", "--models", str(tmp_path)]) == 2
+    assert "manifest" in capsys.readouterr().err
