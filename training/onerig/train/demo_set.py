@@ -94,25 +94,31 @@ def studies(base: TrainConfig) -> list[TrainConfig]:
             if r.model == "fe-moe" and r.experiment == "E3"]
 
 
-def _run(cfg: TrainConfig) -> str:
-    from onerig.train.loop import TrainError, changed_sources, config_differences, source_digests, train
+def _finished(cfg: TrainConfig) -> bool:
+    """Whether cfg's run has finished; TrainError if it finished with another config or from
+    sources retrained since (it would not be the run the protocol asks for)."""
+    from onerig.train.loop import TrainError, changed_sources, config_differences, source_digests
     resolved = cfg.resolved()
     run = Path(cfg.runs) / resolved.run_name()
     done = run_summary(run)
-    if done is not None:
-        # a finished run counts only if it was trained with today's profile and options, from
-        # the sources there are today
-        diff = config_differences(run_config(run), resolved)
-        if diff:
-            raise TrainError(f"{run}: trained with a different config ({diff}); "
-                             "move it away to retrain it, or use another --runs folder")
-        changed = changed_sources(done["sources"], source_digests(resolved))
-        if changed:
-            raise TrainError(f"{run}: its {' and '.join(changed)} run was retrained since; "
-                             "move it away to retrain it, or use another --runs folder")
-        return f"{run.name}: already trained"
-    train(cfg, progress=False)
-    return f"{run.name}: trained"
+    if done is None:
+        return False
+    # a finished run counts only if it was trained with today's profile and options, from
+    # the sources there are today
+    diff = config_differences(run_config(run), resolved)
+    if diff:
+        raise TrainError(f"{run}: trained with a different config ({diff}); "
+                         "move it away to retrain it, or use another --runs folder")
+    changed = changed_sources(done["sources"], source_digests(resolved))
+    if changed:
+        raise TrainError(f"{run}: its {' and '.join(changed)} run was retrained since; "
+                         "move it away to retrain it, or use another --runs folder")
+    return True
+
+
+def _run(cfg: TrainConfig) -> str:
+    from onerig.train.loop import train
+    return f"{train(cfg, progress=False).name}: trained"
 
 
 def _exit_on_sigterm(signum, frame):
@@ -130,7 +136,9 @@ def _exit_with(parent: int) -> None:
 
 def _worker(conn, parent: int) -> None:
     """Trains the configs the command sends over conn, one at a time, answering each with
-    ("ok", message) or ("error", exception, traceback); ends when the pipe closes."""
+    ("ok", message) or ("error", exception, traceback); ends when the pipe closes, or on
+    SIGTERM, where it stands (cleanly: what it holds is released)."""
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     threading.Thread(target=_exit_with, args=(parent,), daemon=True).start()
     while True:
         try:
@@ -154,20 +162,27 @@ def _died(cfg: TrainConfig, proc) -> OneRigError:
 def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
     """Train cfgs on `workers` processes (each reused for several runs), in order; returns when
     all are done. A failed run or a dead worker stops the stage with its run named; whatever
-    stops it (that, SIGTERM, Ctrl-C) kills the workers first, so none trains on."""
-    # a `kill` of this command exits the `try`, whose `finally` kills the workers
+    stops it (that, SIGTERM, Ctrl-C) stops the workers first, so none trains on."""
+    # a `kill` of this command exits the `try`, whose `finally` stops the workers
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    done, todo = 0, []
+    for cfg in cfgs:  # finished runs are told here, without starting a worker
+        if _finished(cfg):
+            done += 1
+            print(f"[{done}/{len(cfgs)}] {Path(_folder(cfg)).name}: already trained", file=sys.stderr, flush=True)
+        else:
+            todo.append(cfg)
     ctx = mp.get_context("spawn")
     procs, conns, finished = [], [], False
     try:
-        for _ in range(max(1, min(workers, len(cfgs)))):
+        for _ in range(min(workers, len(todo))):
             here, there = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(there, os.getpid()), daemon=True)
             proc.start()
             there.close()  # the worker holds that end: its death closes the pipe
             procs.append(proc)
             conns.append(here)
-        todo, busy, idle, done = list(cfgs), {}, list(range(len(procs))), 0
+        busy, idle = {}, list(range(len(procs)))
         while todo or busy:
             while todo and idle:
                 i = idle.pop(0)
@@ -195,8 +210,10 @@ def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
         for c in conns:
             c.close()  # an idle worker sees the pipe close and ends
         for proc in procs:
-            proc.join(30 if finished else 0)
-            if proc.is_alive():  # still training: stopped here, resumable from its last checkpoint
+            if not finished:  # one may still be training: stopped where it is, resumable
+                proc.terminate()
+            proc.join(30)
+            if proc.is_alive():
                 proc.kill()
                 proc.join()
 
