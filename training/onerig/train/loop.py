@@ -10,8 +10,9 @@ paired clips, `align_loss`). An LSGAN discriminator learns real vs generated pos
 its losses are reported only.
 
 Run folder runs/<rig>-<model>-<experiment>-<profile>-s<seed>/: config.json, checkpoint.pt
-(after every epoch, loadable with torch.load(weights_only=True)), loss.csv, loss.png,
-metrics.json, every one written atomically (onerig.files), and checkpoint.prev.pt (the
+(after every epoch, loadable with torch.load(weights_only=True)), loss.csv (after every
+epoch), loss.png (its plot: at the end, and meanwhile at most once a minute, since a plot costs
+more than a tiny run's epoch), metrics.json, every one written atomically (onerig.files), and checkpoint.prev.pt (the
 checkpoint before the last, while the run trains) and train.lock (held while a process trains
 the run). Starting a run whose folder has a checkpoint resumes it, from the previous checkpoint
 if the last one is unreadable; a run killed at any point and started again ends with the same
@@ -380,6 +381,7 @@ def batches_per_epoch(cfg: TrainConfig, train_x: torch.Tensor) -> int:
 
 
 LOCK = "train.lock"  # in a run folder: locked by the process training it
+PLOT_SECONDS = 60  # loss.png is redrawn at most this often while a run trains (and at its end)
 
 
 @contextlib.contextmanager
@@ -427,7 +429,8 @@ def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None) -> Pa
     write_text_atomic(r.folder / CONFIG, json.dumps({"train": cfg.to_dict(), "model": r.model.cfg.to_dict()},
                                                     indent=1))
     batches = batches_per_epoch(cfg, r.train_x)
-    curves = False  # written this call (a run killed after its last checkpoint has not written them yet)
+    plotted = time.monotonic()  # when loss.png was last drawn
+    last = False  # this call trained the final epoch and wrote its curves (else, resumed at its end, it writes them)
     with tqdm(total=cfg.epochs * batches, initial=r.epoch * batches, disable=not progress, desc=cfg.run_name(),
               unit="batch") as bar:
         while r.epoch < cfg.epochs:
@@ -435,12 +438,15 @@ def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None) -> Pa
             r.epoch += 1
             _save(r.folder, cfg, r.model, r.ema, r.opt, r.sched, r.disc, r.dopt, r.gen, r.epoch, r.history,
                   r.sources)
-            _write_curves(r.folder, r.history)
-            curves = True
-            if stop_after_epoch is not None and r.epoch >= stop_after_epoch:
+            last = r.epoch == cfg.epochs
+            stop = stop_after_epoch is not None and r.epoch >= stop_after_epoch
+            plot = last or stop or time.monotonic() - plotted >= PLOT_SECONDS
+            _write_curves(r.folder, r.history, plot)
+            plotted = time.monotonic() if plot else plotted
+            if stop:
                 return r.folder
-    if not curves:
-        _write_curves(r.folder, r.history)
+    if not last:
+        _write_curves(r.folder, r.history, True)
     write_text_atomic(r.folder / METRICS, json.dumps({
         "run": cfg.run_name(), "commit": source_commit(), "sources": r.sources,
         "final": r.history[-1] if r.history else {}, "parameters": sum(p.numel() for p in r.model.parameters()),
@@ -523,13 +529,16 @@ def _save(folder, cfg, model, ema, opt, sched, disc, dopt, gen, epoch, history, 
     save_checkpoint(folder, ck)
 
 
-def _write_curves(run: Path, history: list[dict]) -> None:
+def _write_curves(run: Path, history: list[dict], plot: bool) -> None:
+    """loss.csv of the history, and with plot its loss.png."""
     keys = sorted({k for h in history for k in h})
     f = io.StringIO(newline="")
     wr = csv.DictWriter(f, fieldnames=keys)
     wr.writeheader()
     wr.writerows(history)
     write_text_atomic(run / "loss.csv", f.getvalue())
+    if not plot:
+        return
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
