@@ -252,3 +252,10 @@ def test_train_set_killed_resumes_with_every_run_once_and_bit_for_bit(data, tmp_
         stored = json.loads((runs / name / "config.json").read_text())["train"]
         ref = train(TrainConfig(**{**stored, "runs": str(tmp_path / "ref")}), progress=False)
         assert_same_run(ref, runs / name)
+
+
+def test_a_run_that_cannot_start_leaves_no_run_folder(tmp_path):
+    cfg = TrainConfig(rig="R1", profile="tiny", data=str(tmp_path / "none"), runs=str(tmp_path / "runs"))
+    with pytest.raises(TrainError, match="no dataset"):
+        train(cfg, progress=False)
+    assert not (tmp_path / "runs").exists()

@@ -35,6 +35,7 @@ from multiprocessing.connection import wait
 from pathlib import Path
 
 from onerig.errors import OneRigError
+from onerig.files import write_text_atomic
 from onerig.train.checkpoint import run_config, run_summary
 from onerig.train.config import TrainConfig
 
@@ -234,7 +235,7 @@ def train_set_cli(args) -> int:
 
     def names(cfgs):
         return [c.resolved().run_name() for c in cfgs if c.experiment != "E0"]
-    (Path(args.runs) / "demo-set.json").write_text(json.dumps({
+    write_text_atomic(Path(args.runs) / "demo-set.json", json.dumps({
         "profile": args.profile, "fc_cat_cluster": cluster, "clusters_compared": list(clusters),
         "runs": names(stage1(base, clusters) + stage2(base, cluster)), "studies": names(study),
         "seed": base.seed, "transfer_seeds": seeds},

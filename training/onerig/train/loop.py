@@ -52,10 +52,15 @@ class TrainError(OneRigError):
     """A run cannot start or resume (missing data or source run, changed config or source)."""
 
 
-def _dataset(data: str, rig: str) -> tuple[Path, dict]:
+def _dataset_file(data: str, rig: str) -> Path:
     path = dataset_path(data, rig)
     if not path.exists():
         raise TrainError(f"{path}: no dataset (run `python -m onerig data --rig {rig}` first)")
+    return path
+
+
+def _dataset(data: str, rig: str) -> tuple[Path, dict]:
+    path = _dataset_file(data, rig)
     return path, load_dataset(path)
 
 
@@ -411,6 +416,7 @@ def run_lock(folder: Path):
 def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None = None) -> Path:
     """Train (or resume) one run; returns its folder. stop_after_epoch simulates an interruption."""
     cfg = cfg.resolved()
+    _dataset_file(cfg.data, cfg.rig)  # before the run folder is made: a missing dataset leaves none
     folder = Path(cfg.runs) / cfg.run_name()
     folder.mkdir(parents=True, exist_ok=True)
     with run_lock(folder):
