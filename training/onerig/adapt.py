@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 from onerig.errors import OneRigError
+from onerig.files import write_text_atomic
 
 CORE = Path(__file__).resolve().parents[1] / "checkpoints" / "R1-fe-moe-E1-cpu-s2021.pt"
 STAGES = ("import", "data", "ae", "transfer", "evaluate", "export")
@@ -66,9 +67,7 @@ def _digest(path: Path) -> str:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=1) + "\n")
 
 
 class _Stages:

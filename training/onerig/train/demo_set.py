@@ -15,17 +15,27 @@ Transfer seeds (`--transfer-seeds S ...`; evaluated, not shipped): stage 2 again
 extra seed, on the same R1 sources and subset autoencoders, so the warm-vs-cold table can be
 read across seeds (a seed changes the new rig's initialisation, batches and windows).
 Runs go two at a time (one core each); finished runs (metrics.json present) are skipped and
-interrupted ones resume from their last epoch, so the command itself can be re-run to resume.
+interrupted ones resume from their last epoch, so the command itself can be re-run to resume,
+however it was stopped: its workers end with it (even after a `kill -9`, which it cannot
+catch), a worker that dies makes it stop with the run named, and a run folder is trained by
+one process at a time (loop.run_lock).
 """
 from __future__ import annotations
 
 import dataclasses
 import json
 import multiprocessing as mp
+import os
 import signal
 import sys
+import threading
+import time
+import traceback
+from multiprocessing.connection import wait
 from pathlib import Path
 
+from onerig.errors import OneRigError
+from onerig.files import write_text_atomic
 from onerig.train.checkpoint import run_config, run_summary
 from onerig.train.config import TrainConfig
 
@@ -85,42 +95,128 @@ def studies(base: TrainConfig) -> list[TrainConfig]:
             if r.model == "fe-moe" and r.experiment == "E3"]
 
 
-def _run(cfg: TrainConfig) -> str:
-    from onerig.train.loop import TrainError, changed_sources, config_differences, source_digests, train
+def _finished(cfg: TrainConfig) -> bool:
+    """Whether cfg's run has finished; TrainError if it finished with another config or from
+    sources retrained since (it would not be the run the protocol asks for)."""
+    from onerig.train.loop import TrainError, changed_sources, config_differences, source_digests
     resolved = cfg.resolved()
     run = Path(cfg.runs) / resolved.run_name()
     done = run_summary(run)
-    if done is not None:
-        # a finished run counts only if it was trained with today's profile and options, from
-        # the sources there are today
-        diff = config_differences(run_config(run), resolved)
-        if diff:
-            raise TrainError(f"{run}: trained with a different config ({diff}); "
-                             "move it away to retrain it, or use another --runs folder")
-        changed = changed_sources(done["sources"], source_digests(resolved))
-        if changed:
-            raise TrainError(f"{run}: its {' and '.join(changed)} run was retrained since; "
-                             "move it away to retrain it, or use another --runs folder")
-        return f"{run.name}: already trained"
-    train(cfg, progress=False)
-    return f"{run.name}: trained"
+    if done is None:
+        return False
+    # a finished run counts only if it was trained with today's profile and options, from
+    # the sources there are today
+    diff = config_differences(run_config(run), resolved)
+    if diff:
+        raise TrainError(f"{run}: trained with a different config ({diff}); "
+                         "move it away to retrain it, or use another --runs folder")
+    changed = changed_sources(done["sources"], source_digests(resolved))
+    if changed:
+        raise TrainError(f"{run}: its {' and '.join(changed)} run was retrained since; "
+                         "move it away to retrain it, or use another --runs folder")
+    return True
+
+
+def _run(cfg: TrainConfig) -> str:
+    from onerig.train.loop import train
+    return f"{train(cfg, progress=False).name}: trained"
 
 
 def _exit_on_sigterm(signum, frame):
     raise SystemExit(f"stopped by signal {signum}")
 
 
-def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
-    # a `kill` of this command must not leave its workers training on (they would race the
-    # resumed run on the same checkpoints): SIGTERM exits the `with`, which terminates the pool
+def _exit_with(parent: int) -> None:
+    """A worker's watch on the command that started it: once that is gone (a `kill -9` of it
+    gives it no chance to stop its workers), the worker ends too, within a fraction of a
+    second, instead of training on beside the command started again."""
+    while os.getppid() == parent:
+        time.sleep(0.2)
+    os._exit(1)
+
+
+def _worker(conn, parent: int) -> None:
+    """Trains the configs the command sends over conn, one at a time, answering each with
+    ("ok", message) or ("error", exception, traceback); ends when the pipe closes, or on
+    SIGTERM, where it stands (cleanly: what it holds is released)."""
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
-    with mp.get_context("spawn").Pool(workers) as pool:
-        for i, msg in enumerate(pool.imap_unordered(_run, cfgs), 1):
-            print(f"[{i}/{len(cfgs)}] {msg}", file=sys.stderr, flush=True)
-        # let the idle workers exit on their own: the `with`'s terminate() kills them while they
-        # hold the task queue's lock, which the resource tracker then reports as leaked
-        pool.close()
-        pool.join()
+    threading.Thread(target=_exit_with, args=(parent,), daemon=True).start()
+    while True:
+        try:
+            cfg = conn.recv()
+        except EOFError:
+            return
+        try:
+            conn.send(("ok", _run(cfg)))
+        except Exception as e:  # sent back whole: the command reports it as its own
+            conn.send(("error", e if isinstance(e, OneRigError) else None, traceback.format_exc()))
+
+
+def _died(cfg: TrainConfig, proc) -> OneRigError:
+    from onerig.train.loop import TrainError
+    proc.join(5)
+    code = proc.exitcode
+    how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+    return TrainError(f"{_folder(cfg)}: the worker training it died ({how}); run train-set again to resume it")
+
+
+def run_stage(cfgs: list[TrainConfig], workers: int) -> None:
+    """Train cfgs on `workers` processes (each reused for several runs), in order; returns when
+    all are done. A failed run or a dead worker stops the stage with its run named; whatever
+    stops it (that, SIGTERM, Ctrl-C) stops the workers first, so none trains on."""
+    # a `kill` of this command exits the `try`, whose `finally` stops the workers
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    done, todo = 0, []
+    for cfg in cfgs:  # finished runs are told here, without starting a worker
+        if _finished(cfg):
+            done += 1
+            print(f"[{done}/{len(cfgs)}] {Path(_folder(cfg)).name}: already trained", file=sys.stderr, flush=True)
+        else:
+            todo.append(cfg)
+    ctx = mp.get_context("spawn")
+    procs, conns, finished = [], [], False
+    try:
+        for _ in range(min(workers, len(todo))):
+            here, there = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(there, os.getpid()), daemon=True)
+            proc.start()
+            there.close()  # the worker holds that end: its death closes the pipe
+            procs.append(proc)
+            conns.append(here)
+        busy, idle = {}, list(range(len(procs)))
+        while todo or busy:
+            while todo and idle:
+                i = idle.pop(0)
+                busy[i] = todo.pop(0)
+                try:
+                    conns[i].send(busy[i])
+                except OSError:  # the worker is gone
+                    raise _died(busy[i], procs[i]) from None
+            for c in wait([conns[i] for i in busy]):
+                i = conns.index(c)
+                cfg = busy.pop(i)
+                try:
+                    answer = c.recv()
+                except EOFError:
+                    raise _died(cfg, procs[i]) from None
+                if answer[0] == "error":
+                    if answer[1] is not None:
+                        raise answer[1]
+                    raise RuntimeError(f"{_folder(cfg)}: training failed in its worker:\n{answer[2]}")
+                done += 1
+                print(f"[{done}/{len(cfgs)}] {answer[1]}", file=sys.stderr, flush=True)
+                idle.append(i)
+        finished = True
+    finally:
+        for c in conns:
+            c.close()  # an idle worker sees the pipe close and ends
+        for proc in procs:
+            if not finished:  # one may still be training: stopped where it is, resumable
+                proc.terminate()
+            proc.join(30)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
 
 
 def train_set_cli(args) -> int:
@@ -139,7 +235,7 @@ def train_set_cli(args) -> int:
 
     def names(cfgs):
         return [c.resolved().run_name() for c in cfgs if c.experiment != "E0"]
-    (Path(args.runs) / "demo-set.json").write_text(json.dumps({
+    write_text_atomic(Path(args.runs) / "demo-set.json", json.dumps({
         "profile": args.profile, "fc_cat_cluster": cluster, "clusters_compared": list(clusters),
         "runs": names(stage1(base, clusters) + stage2(base, cluster)), "studies": names(study),
         "seed": base.seed, "transfer_seeds": seeds},

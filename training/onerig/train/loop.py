@@ -10,13 +10,20 @@ paired clips, `align_loss`). An LSGAN discriminator learns real vs generated pos
 its losses are reported only.
 
 Run folder runs/<rig>-<model>-<experiment>-<profile>-s<seed>/: config.json, checkpoint.pt
-(written atomically after every epoch, loadable with torch.load(weights_only=True)),
-loss.csv, loss.png, metrics.json. Starting a run whose folder has a checkpoint resumes it.
+(after every epoch, loadable with torch.load(weights_only=True)), loss.csv (after every
+epoch), loss.png (its plot: at the end, and meanwhile at most once a minute, since a plot costs
+more than a tiny run's epoch), metrics.json, every one written atomically (onerig.files), and checkpoint.prev.pt (the
+checkpoint before the last, while the run trains) and train.lock (held while a process trains
+the run). Starting a run whose folder has a checkpoint resumes it, from the previous checkpoint
+if the last one is unreadable; a run killed at any point and started again ends with the same
+weights, bit for bit, as one never interrupted.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import io
 import json
 import os
 import sys
@@ -30,11 +37,13 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from onerig.data.dataset import TRAIN, dataset_path, load_dataset, split_indices
 from onerig.errors import OneRigError
+from onerig.files import write_atomic, write_text_atomic
 from onerig.models import build
 from onerig.models.layers import Discriminator
 from onerig.models.omg import OMG
 from onerig.rigs import parse_rig
-from onerig.train.checkpoint import CHECKPOINT, CONFIG, METRICS, checkpoint_digest, load_checkpoint, load_model, run_config
+from onerig.train.checkpoint import (CHECKPOINT, CONFIG, METRICS, PREVIOUS, checkpoint_digest, load_model,
+                                     resume_checkpoint, run_config, save_checkpoint)
 from onerig.train.config import TrainConfig
 from onerig.train.fast import FastRollout, autocast, effective_precision
 
@@ -43,10 +52,15 @@ class TrainError(OneRigError):
     """A run cannot start or resume (missing data or source run, changed config or source)."""
 
 
-def _dataset(data: str, rig: str) -> tuple[Path, dict]:
+def _dataset_file(data: str, rig: str) -> Path:
     path = dataset_path(data, rig)
     if not path.exists():
         raise TrainError(f"{path}: no dataset (run `python -m onerig data --rig {rig}` first)")
+    return path
+
+
+def _dataset(data: str, rig: str) -> tuple[Path, dict]:
+    path = _dataset_file(data, rig)
     return path, load_dataset(path)
 
 
@@ -371,39 +385,83 @@ def batches_per_epoch(cfg: TrainConfig, train_x: torch.Tensor) -> int:
     return (n + per - 1) // per
 
 
+LOCK = "train.lock"  # in a run folder: locked by the process training it
+PLOT_SECONDS = 60  # loss.png is redrawn at most this often while a run trains (and at its end)
+
+
+@contextlib.contextmanager
+def run_lock(folder: Path):
+    """Held while a process trains the run in `folder`: a second one (a train-set started again
+    while a worker of the first still runs, a `train` of the same run by hand) is refused at
+    once instead of racing it on the same checkpoint. An flock, which the system drops when
+    the process ends however it ends; where there is none (Windows) runs are not guarded."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    with open(folder / LOCK, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            raise TrainError(f"{folder}: being trained by another process (pid {f.read().strip() or '?'}); "
+                             "wait for it to finish or stop it") from None
+        f.truncate(0)  # append mode: the pid is the file's only line
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        yield
+
+
 def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None = None,
           deadline: float | None = None) -> Path:
     """Train (or resume) one run; returns its folder. stop_after_epoch simulates an interruption;
     deadline (a time.monotonic() value) stops after the epoch in which it passes, checkpointed
     like an interruption (a time-budgeted run: `adapt`)."""
+    cfg = cfg.resolved()
+    _dataset_file(cfg.data, cfg.rig)  # before the run folder is made: a missing dataset leaves none
+    folder = Path(cfg.runs) / cfg.run_name()
+    folder.mkdir(parents=True, exist_ok=True)
+    with run_lock(folder):
+        return _train(cfg, progress, stop_after_epoch, deadline)
+
+
+def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadline: float | None) -> Path:
     from tqdm import tqdm
 
-    cfg = cfg.resolved()
     torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
-    path = Path(cfg.runs) / cfg.run_name() / CHECKPOINT
-    ck = load_checkpoint(path) if path.exists() else None  # loaded once: its precision, then its state
+    ck = resume_checkpoint(Path(cfg.runs) / cfg.run_name())  # loaded once: its precision, then its state
     r = setup(cfg, ck)
     cfg = r.cfg  # in the precision it trains in here
     resume(r, ck)
     del ck
-    (r.folder / CONFIG).write_text(json.dumps({"train": cfg.to_dict(), "model": r.model.cfg.to_dict()}, indent=1))
+    write_text_atomic(r.folder / CONFIG, json.dumps({"train": cfg.to_dict(), "model": r.model.cfg.to_dict()},
+                                                    indent=1))
     batches = batches_per_epoch(cfg, r.train_x)
+    plotted = time.monotonic()  # when loss.png was last drawn
+    last = False  # this call trained the final epoch and wrote its curves (else, resumed at its end, it writes them)
     with tqdm(total=cfg.epochs * batches, initial=r.epoch * batches, disable=not progress, desc=cfg.run_name(),
               unit="batch") as bar:
         while r.epoch < cfg.epochs:
             r.history.append(train_epoch(r, bar))
             r.epoch += 1
-            _save(r.folder / CHECKPOINT, cfg, r.model, r.ema, r.opt, r.sched, r.disc, r.dopt, r.gen, r.epoch,
-                  r.history, r.sources)
-            _write_curves(r.folder, r.history)
-            if stop_after_epoch is not None and r.epoch >= stop_after_epoch:
+            _save(r.folder, cfg, r.model, r.ema, r.opt, r.sched, r.disc, r.dopt, r.gen, r.epoch, r.history,
+                  r.sources)
+            last = r.epoch == cfg.epochs
+            stop = ((stop_after_epoch is not None and r.epoch >= stop_after_epoch)
+                    or (deadline is not None and time.monotonic() >= deadline and not last))
+            plot = last or stop or time.monotonic() - plotted >= PLOT_SECONDS
+            _write_curves(r.folder, r.history, plot)
+            plotted = time.monotonic() if plot else plotted
+            if stop:
                 return r.folder
-            if deadline is not None and time.monotonic() >= deadline and r.epoch < cfg.epochs:
-                return r.folder
-    (r.folder / METRICS).write_text(json.dumps({
+    if not last:
+        _write_curves(r.folder, r.history, True)
+    write_text_atomic(r.folder / METRICS, json.dumps({
         "run": cfg.run_name(), "commit": source_commit(), "sources": r.sources,
         "final": r.history[-1] if r.history else {}, "parameters": sum(p.numel() for p in r.model.parameters()),
         "trainable": sum(p.numel() for p in r.params)}, indent=1))
+    (r.folder / PREVIOUS).unlink(missing_ok=True)  # finished: its last checkpoint is the one that counts
     return r.folder
 
 
@@ -469,7 +527,7 @@ def validate_ae(model: OMG, val_x: torch.Tensor) -> float:
     return float(err)
 
 
-def _save(path, cfg, model, ema, opt, sched, disc, dopt, gen, epoch, history, sources):
+def _save(folder, cfg, model, ema, opt, sched, disc, dopt, gen, epoch, history, sources):
     ck = {"config": json.dumps(cfg.to_dict()), "model_config": json.dumps(model.cfg.to_dict()),
           "model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
           "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "epoch": epoch,
@@ -478,17 +536,19 @@ def _save(path, cfg, model, ema, opt, sched, disc, dopt, gen, epoch, history, so
         ck["ema"], ck["ema_updates"] = ema.module.state_dict(), int(ema.n_averaged)
     if disc:
         ck["disc"], ck["dopt"] = disc.state_dict(), dopt.state_dict()
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(ck, tmp)
-    os.replace(tmp, path)
+    save_checkpoint(folder, ck)
 
 
-def _write_curves(run: Path, history: list[dict]) -> None:
+def _write_curves(run: Path, history: list[dict], plot: bool) -> None:
+    """loss.csv of the history, and with plot its loss.png."""
     keys = sorted({k for h in history for k in h})
-    with open(run / "loss.csv", "w", newline="") as f:
-        wr = csv.DictWriter(f, fieldnames=keys)
-        wr.writeheader()
-        wr.writerows(history)
+    f = io.StringIO(newline="")
+    wr = csv.DictWriter(f, fieldnames=keys)
+    wr.writeheader()
+    wr.writerows(history)
+    write_text_atomic(run / "loss.csv", f.getvalue())
+    if not plot:
+        return
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -502,5 +562,7 @@ def _write_curves(run: Path, history: list[dict]) -> None:
     ax.legend()
     ax.set_title(run.name, fontsize=8)
     fig.tight_layout()
-    fig.savefig(run / "loss.png", dpi=90)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=90)
     plt.close(fig)
+    write_atomic(run / "loss.png", png.getvalue())
