@@ -43,6 +43,10 @@ CHAINS = (("hips", "head"),) + tuple(
 )
 ROT_AXES = ("x", "y", "z")
 TRANS_AXES = ("tx", "ty", "tz")
+# Largest number a rig file may hold (offsets and translation limits in metres, rotation limits
+# in degrees): far beyond any body, and small enough that positions summed over any chain and
+# squared lengths stay finite in float32 (the browser) and float64. NaN is not within it.
+MAX_ABS = 1e6
 
 
 class RigError(OneRigError):
@@ -181,8 +185,9 @@ def _out(d: Dof, hi: bool = False) -> float:
 
 
 def _is_num(v) -> bool:
-    """A finite JSON number (booleans are not numbers here, as in the TypeScript parser)."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    """A JSON number of at most MAX_ABS in size (booleans are not numbers here, as in the
+    TypeScript parser; an integer too large for a float is not one either)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and -MAX_ABS <= v <= MAX_ABS
 
 
 def _fail(where: str, problem: str) -> RigError:
@@ -195,7 +200,7 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
         raise _fail(where, "not a JSON object")
     if data.get("format") != FORMAT:
         raise _fail(where, f'"format" must be "{FORMAT}"')
-    if data.get("version") != VERSION:
+    if not _is_num(data.get("version")) or data["version"] != VERSION:
         raise _fail(where, f"unsupported version {data.get('version')!r} (expected {VERSION})")
     name = data.get("name")
     if not isinstance(name, str) or not name:
@@ -205,6 +210,7 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
         raise _fail(where, '"joints" must be a non-empty list')
 
     names: list[str] = []
+    seen_names: set[str] = set()
     parents: list[int] = []
     offsets: list[list[float]] = []
     dofs: list[Dof] = []
@@ -212,9 +218,10 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
         if not isinstance(jd, dict) or not isinstance(jd.get("name"), str) or not jd["name"]:
             raise _fail(where, f"joint {j} has no name")
         jn = jd["name"]
-        if jn in names:
+        if jn in seen_names:
             raise _fail(where, f"duplicate joint name {jn!r}")
         names.append(jn)
+        seen_names.add(jn)
         p = jd.get("parent")
         if not isinstance(p, int) or isinstance(p, bool) or p < -1 or p >= len(joints):
             raise _fail(where, f"joint {jn!r} has invalid parent {p!r}")
@@ -222,7 +229,7 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
         off = jd.get("offset")
         if (not isinstance(off, list) or len(off) != 3
                 or not all(_is_num(v) for v in off)):
-            raise _fail(where, f"joint {jn!r} offset must be 3 finite numbers")
+            raise _fail(where, f"joint {jn!r} offset must be 3 finite numbers within +-{MAX_ABS:g}")
         offsets.append([float(v) for v in off])
         seen = set()
         dof_list = jd.get("dof", [])
@@ -237,7 +244,7 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
             seen.add(axis)
             lo, hi = dd.get("min"), dd.get("max")
             if not all(_is_num(v) for v in (lo, hi)):
-                raise _fail(where, f"joint {jn!r} DOF {axis} limits must be finite numbers")
+                raise _fail(where, f"joint {jn!r} DOF {axis} limits must be finite numbers within +-{MAX_ABS:g}")
             if lo > hi:
                 raise _fail(where, f"joint {jn!r} DOF {axis} limits inverted (min {lo} > max {hi})")
             if axis in TRANS_AXES:
@@ -250,13 +257,16 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
     roots = [names[j] for j, p in enumerate(parents) if p == -1]
     if len(roots) != 1:
         raise _fail(where, f"expected exactly one root joint, found {len(roots)}")
-    for j in range(len(parents)):  # cycle check by walking up at most J steps
-        k, steps = j, 0
-        while k != -1:
-            k = parents[k]
-            steps += 1
-            if steps > len(parents):
+    rooted = [False] * len(parents)  # cycle check: walk up to the root or a joint known to reach it
+    for j in range(len(parents)):
+        path, k = [], j
+        while k != -1 and not rooted[k]:
+            if len(path) > len(parents):
                 raise _fail(where, f"parent cycle through joint {names[j]!r}")
+            path.append(k)
+            k = parents[k]
+        for k in path:
+            rooted[k] = True
     for j, p in enumerate(parents):
         if p >= j:
             raise _fail(where, f"joint {names[j]!r} listed before its parent {names[p]!r}")
@@ -271,7 +281,7 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
     for a, b in CHAINS:
         ia, ib = rig.role(a), rig.role(b)
         if not rig.is_ancestor(ia, ib):
-            raise _fail(where, f"role {b} ({names[ib]}) does not descend from {a} ({names[ia]})")
+            raise _fail(where, f"role {b} ({names[ib]!r}) does not descend from {a} ({names[ia]!r})")
         length, k = 0.0, ib
         while k != ia:
             length += float(np.linalg.norm(rig.offsets[k]))
@@ -288,8 +298,9 @@ def _check_roles(rig: Rig, roles: object, where: str) -> dict:
     spine = roles.get("spine")
     if not isinstance(spine, list) or not spine or not all(isinstance(s, str) for s in spine):
         raise _fail(where, 'missing role "spine" (a list of joint names, hips to chest)')
+    known = set(rig.joint_names)
     for s in spine:
-        if s not in rig.joint_names:
+        if s not in known:
             raise _fail(where, f"role spine names unknown joint {s!r}")
     out["spine"] = list(spine)
     roles = dict(roles)
@@ -302,7 +313,7 @@ def _check_roles(rig: Rig, roles: object, where: str) -> dict:
             continue
         if r not in ROLE_NAMES:
             raise _fail(where, f"unknown role {r!r}")
-        if jn not in rig.joint_names:
+        if not isinstance(jn, str) or jn not in known:
             raise _fail(where, f"role {r} names unknown joint {jn!r}")
         out[r] = jn
     # keep roles in canonical order for stable files
@@ -318,9 +329,13 @@ def load_rig(name_or_path: str | Path) -> Rig:
         raise RigError(f"{name_or_path}: no such rig file or built-in rig (built-ins: {', '.join(BUILTIN)})")
     try:
         data = json.loads(p.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise RigError(f"{p}: not readable JSON ({str(e).splitlines()[0]})") from None
+    except (OSError, ValueError, RecursionError) as e:  # ValueError: bad UTF-8, bad JSON, a 5000-digit int
+        raise RigError(f"{p}: not readable JSON ({_first_line(e)})") from None
     return parse_rig(data, str(p))
+
+
+def _first_line(e: Exception) -> str:
+    return (str(e).splitlines() or [type(e).__name__])[0]
 
 
 def builtin_rigs() -> list[Rig]:
