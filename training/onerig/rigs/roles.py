@@ -97,21 +97,26 @@ def _bare(name: str) -> str:
 
 
 class _Tree:
-    """Parent/child structure and world rest positions of a skeleton, for the chain queries."""
+    """Parent/child structure and world rest positions of a skeleton, for the chain queries.
+
+    Queries stay near-linear in the joint count (sets, one pass in topological order): a file
+    with thousands of joints in one chain must not take minutes.
+    """
 
     def __init__(self, names, parents, offsets):
         self.names = list(names)
         self.parents = [int(p) for p in parents]
         offsets = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)
         self.length = np.linalg.norm(offsets, axis=1)  # [J] length of each joint's offset
-        order = self.topo_order()
+        self.order = self.topo_order()
         self.pos = np.zeros((len(self.names), 3))  # [J, 3] world rest positions
-        for j in order:
+        self.depth = [0] * len(self.names)  # [J] number of strict ancestors
+        for j in self.order:
             p = self.parents[j]
             self.pos[j] = offsets[j] + (self.pos[p] if p >= 0 else 0.0)
-        self.depth = [len(self.ancestors(j)) for j in range(len(self.names))]
+            self.depth[j] = self.depth[p] + 1 if p >= 0 else 0
         self.children = [[] for _ in self.names]
-        for j in order:
+        for j in self.order:
             if self.parents[j] >= 0:
                 self.children[self.parents[j]].append(j)
 
@@ -135,14 +140,26 @@ class _Tree:
         return out
 
     def is_ancestor(self, a: int, b: int) -> bool:
-        """True if a is b or an ancestor of b."""
-        return a == b or a in self.ancestors(b)
+        """True if a is b or an ancestor of b (walks up from b no further than a's depth)."""
+        while b >= 0 and self.depth[b] > self.depth[a]:
+            b = self.parents[b]
+        return a == b
+
+    def subtree(self, top: int) -> set[int]:
+        """top and every joint below it."""
+        out, stack = set(), [top]
+        while stack:
+            j = stack.pop()
+            out.add(j)
+            stack.extend(self.children[j])
+        return out
 
     def lca(self, joints: list[int]) -> int | None:
         common = None
         for j in joints:
             line = [j] + self.ancestors(j)
-            common = line if common is None else [a for a in common if a in line]
+            on_line = set(line)
+            common = line if common is None else [a for a in common if a in on_line]
         return common[0] if common else None
 
     def path(self, top: int, bottom: int) -> list[int]:
@@ -188,15 +205,22 @@ def _chain(t: _Tree, kinds, sides, side, allowed, tip_kind) -> tuple[list[int], 
     one, the deepest candidate ends a chain of generic names.
     """
     cand = [j for j in range(len(t.names)) if sides[j] == side and kinds[j] in allowed]
-    tips = [j for j in cand if kinds[j] == tip_kind
-            and any(a in cand and kinds[a] != tip_kind for a in t.ancestors(j))]
+    is_cand = set(cand)
+    # per joint: does a non-tip candidate lie above it; how many candidates lie above it
+    above_other, above = [False] * len(t.names), [0] * len(t.names)
+    for j in t.order:
+        p = t.parents[j]
+        if p >= 0:
+            above_other[j] = above_other[p] or (p in is_cand and kinds[p] != tip_kind)
+            above[j] = above[p] + (p in is_cand)
+    tips = [j for j in cand if kinds[j] == tip_kind and above_other[j]]
     if tips:
         tip = min(tips, key=lambda j: t.depth[j])
     elif cand:
-        tip = max(cand, key=lambda j: (sum(a in cand for a in t.ancestors(j)), -j))
+        tip = max(cand, key=lambda j: (above[j], -j))
     else:
         return [], None
-    chain = [a for a in reversed(t.ancestors(tip)) if a in cand and kinds[a] != tip_kind] + [tip]
+    chain = [a for a in reversed(t.ancestors(tip)) if a in is_cand and kinds[a] != tip_kind] + [tip]
     return chain, (len(chain) - 1 if kinds[tip] == tip_kind else None)
 
 
@@ -268,7 +292,7 @@ def _leg(t, kinds, sides, side) -> dict:
                 out[f"{side}_{role}"] = j
     if foot is not None and toe is None:
         # The toe is named, or else the foot's only child that is not an end site or helper.
-        named = [j for j in range(len(t.names)) if kinds[j] == "toe" and j != foot and t.is_ancestor(foot, j)]
+        named = [j for j in sorted(t.subtree(foot)) if kinds[j] == "toe" and j != foot]
         plain = [c for c in t.children[foot] if kinds[c] not in ("end", "helper", "twist", "finger")]
         toe = min(named, key=lambda j: t.depth[j]) if named else (plain[0] if len(plain) == 1 else None)
     if toe is not None:
@@ -295,21 +319,25 @@ def _trunk(t: _Tree, kinds, roles: dict) -> None:
     if "chest" not in roles:
         return
     chest = roles["chest"]
-    arm_tops = set(tops)
-    above = [j for j in range(len(t.names)) if j != chest and t.is_ancestor(chest, j)
-             and not any(t.is_ancestor(a, j) for a in arm_tops)]
+    arms = set().union(*(t.subtree(a) for a in tops))
+    above = sorted(t.subtree(chest) - arms - {chest})  # the chest's joints that are not in an arm
     heads = [j for j in above if kinds[j] == "head"]
     if heads:  # exact "head" before "headtracker"-like names, then the shallowest
         head = min(heads, key=lambda j: (_bare(t.names[j]) != "head", t.depth[j]))
     else:
         # Unnamed: follow the longest child chain above the chest to its last non-end joint.
-        head, j = None, chest
+        head, j, in_above = None, chest, set(above)
         reach = np.linalg.norm(t.pos - t.pos[chest], axis=1)  # [J] distance from the chest
+        farthest = np.full(len(t.names), -np.inf)  # [J] the largest reach of the above-chest joints
+        farthest[above] = reach[above]           # in each joint's subtree (children first)
+        for k in reversed(t.order):
+            if t.parents[k] >= 0:
+                farthest[t.parents[k]] = max(farthest[t.parents[k]], farthest[k])
         while True:
-            kids = [c for c in t.children[j] if c in above and kinds[c] not in ("end", "helper")]
+            kids = [c for c in t.children[j] if c in in_above and kinds[c] not in ("end", "helper")]
             if not kids:
                 break
-            j = max(kids, key=lambda c: max(reach[d] for d in above if t.is_ancestor(c, d)))
+            j = max(kids, key=lambda c: farthest[c])
             head = j
     if head is None:
         return
