@@ -39,6 +39,10 @@ from onerig.rigs.roles import classify, detect_roles, missing_roles
 UNITS = ((1.0, "m"), (0.01, "cm"), (0.0254, "in"), (0.0254 / 0.45, "cmu"), (0.001, "mm"))
 HUMAN_HEIGHT = (0.8, 2.5)  # metres: standing heights a file unit is allowed to produce
 GLTF_HEIGHT = (0.3, 5.0)  # metres: glTF heights kept as they are (robots and giants are fine)
+MAX_JOINTS = 5000  # a rig with a full face and fingers has about 1000
+# Largest rest position a file may give a joint, in file units: no unit of UNITS makes a body of
+# it, and squares and sums of it stay finite (parse_rig then bounds the rig's metres).
+MAX_POSITION = 1e12
 
 
 @dataclass
@@ -78,6 +82,11 @@ def skeleton_to_rig(skel: Skeleton, where: str, override: dict, name: str,
     J = len(skel.names)
     if J == 0:
         raise RigError(f"{where}: no joints")
+    if J > MAX_JOINTS:
+        raise RigError(f"{where}: {J} joints, more than a rig may have ({MAX_JOINTS})")
+    if not np.isfinite(skel.pos).all() or np.abs(skel.pos).max() > MAX_POSITION:
+        raise RigError(f"{where}: joint positions are not finite numbers within +-{MAX_POSITION:g} "
+                       "(NaN, infinite or huge offsets or transforms)")
     par = np.array(skel.parents)
     offsets = skel.pos - np.where(par[:, None] >= 0, skel.pos[np.maximum(par, 0)], 0.0)
     roles = detect_roles(skel.names, skel.parents, offsets)
@@ -88,11 +97,12 @@ def skeleton_to_rig(skel: Skeleton, where: str, override: dict, name: str,
                        f"{', '.join(missing)} (a --roles file can name them)")
     idx = {n: j for j, n in enumerate(skel.names)}
     hips = idx[roles["hips"]]
-    keep = [j for j in range(J) if _below(skel.parents, hips, j)]
+    keep = _below(skel.parents, hips)
+    kept = set(keep)
     for r, v in roles.items():
         for n in (v if r == "spine" else [v]):
-            if idx[n] not in keep:
-                raise RigError(f"{where}: role {r} ({n}) is not below the hips ({roles['hips']})")
+            if idx[n] not in kept:
+                raise RigError(f"{where}: role {r} ({n!r}) is not below the hips ({roles['hips']!r})")
     new = {j: k for k, j in enumerate(keep)}
     names = [skel.names[j] for j in keep]
     parents = [new.get(skel.parents[j], -1) for j in keep]
@@ -129,12 +139,18 @@ def skeleton_to_rig(skel: Skeleton, where: str, override: dict, name: str,
     return parse_rig(data, where)
 
 
-def _below(parents, top: int, j: int) -> bool:
-    while j >= 0:
-        if j == top:
-            return True
-        j = parents[j]
-    return False
+def _below(parents: list[int], top: int) -> list[int]:
+    """top and the joints below it, in index order."""
+    children: list[list[int]] = [[] for _ in parents]
+    for j, p in enumerate(parents):
+        if p >= 0:
+            children[p].append(j)
+    out, stack = [], [top]
+    while stack:
+        j = stack.pop()
+        out.append(j)
+        stack.extend(children[j])
+    return sorted(out)
 
 
 def _apply_override(roles: dict, override: dict, skel: Skeleton, where: str) -> dict:
@@ -162,7 +178,7 @@ def read_roles_file(path) -> dict:
     where = str(path)
     try:
         data = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except (OSError, ValueError, RecursionError) as e:  # ValueError: bad UTF-8, bad JSON, a 5000-digit int
         raise RigError(f"{where}: not readable roles JSON ({_one_line(e)})") from None
     if not isinstance(data, dict):
         raise RigError(f"{where}: roles file must be a JSON object of role -> joint name")
@@ -308,9 +324,16 @@ def default_dofs(name: str, roles: dict, leaf: bool, end: bool, zero: bool, root
 _CHANNELS = {"Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation"}
 
 
+def _read(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as e:
+        raise RigError(f"{path}: not readable ({_one_line(e)})") from None
+
+
 def read_bvh(path: Path) -> Skeleton:
     where = str(path)
-    data = path.read_bytes()
+    data = _read(path)
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
@@ -328,6 +351,7 @@ def read_bvh(path: Path) -> Skeleton:
     if not items or items[0][1] != ["HIERARCHY"]:
         raise bad("not a BVH file (no HIERARCHY header)")
     names, parents, offs, ends = [], [], [], []
+    taken: set[str] = set()  # the names, for constant-time look-ups
     stack: list[int] = []  # open joints
     pending = None  # joint declared, waiting for its "{"
     for ln, w in items[1:]:
@@ -346,15 +370,16 @@ def read_bvh(path: Path) -> Skeleton:
             if kw == "End":
                 base = f"{names[stack[-1]]}_End"
                 name, k = base, 2
-                while name in names:
+                while name in taken:
                     name, k = f"{base}{k}", k + 1
             else:
                 name = " ".join(w[1:])
                 if not name:
                     raise bad(f"line {ln}: {kw} without a name")
-                if name in names:
+                if name in taken:
                     raise bad(f"line {ln}: duplicate joint name {name!r}")
             names.append(name)
+            taken.add(name)
             parents.append(stack[-1] if stack else -1)
             offs.append(None)
             ends.append(kw == "End")
@@ -381,8 +406,8 @@ def read_bvh(path: Path) -> Skeleton:
                 raise bad(f"line {ln}: OFFSET values must be finite")
             offs[stack[-1]] = off
         elif kw == "CHANNELS":
-            ok = stack and not ends[stack[-1]] and len(w) >= 2 and w[1].isdigit() \
-                and len(w) == 2 + int(w[1]) and set(w[2:]) <= _CHANNELS
+            ok = stack and not ends[stack[-1]] and len(w) >= 2 and w[1].isascii() and w[1].isdigit() \
+                and len(w[1]) < 4 and len(w) == 2 + int(w[1]) and set(w[2:]) <= _CHANNELS
             if not ok:
                 raise bad(f"line {ln}: malformed CHANNELS line")
         else:
@@ -409,6 +434,7 @@ def read_bvh(path: Path) -> Skeleton:
 _GLB_JSON, _GLB_BIN = 0x4E4F534A, 0x004E4942
 _CTYPE = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
 _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+_MAX_ZEROS = 1 << 22  # values of an accessor without a bufferView (all zeros): beyond, a bad count
 
 
 class _Gltf:
@@ -416,14 +442,16 @@ class _Gltf:
 
     def __init__(self, path: Path):
         self.where, self.folder = str(path), path.parent
-        data = path.read_bytes()
+        data = _read(path)
         self.glb_bin = None
         try:
             if data[:4] == b"glTF":
                 doc = self._glb(data)
             else:
                 doc = json.loads(data.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError, struct.error) as e:
+        except RigError:
+            raise
+        except (ValueError, RecursionError, struct.error) as e:  # bad UTF-8 or JSON, deep nesting
             raise self.bad(f"not a glTF file ({_one_line(e)})") from None
         if not isinstance(doc, dict) or not isinstance(doc.get("asset"), dict):
             raise self.bad("not a glTF file (no \"asset\" object)")
@@ -467,8 +495,11 @@ class _Gltf:
                     data = self.glb_bin
                 elif uri.startswith("data:"):
                     data = base64.b64decode(uri.split(",", 1)[1])
-                else:
-                    data = (self.folder / unquote(uri)).read_bytes()
+                else:  # a regular file beside it (not a device or a pipe that never ends)
+                    file = self.folder / unquote(uri)
+                    if not file.is_file():
+                        raise FileNotFoundError(uri)
+                    data = file.read_bytes()
             except OSError:
                 raise self.bad(f"buffer file {uri!r} not found next to it") from None
             except (IndexError, AttributeError, ValueError, TypeError):
@@ -484,6 +515,8 @@ class _Gltf:
             a = self.list("accessors")[i]
             dt, n, count = np.dtype(_CTYPE[a["componentType"]]), _NCOMP[a["type"]], int(a["count"])
             if "bufferView" not in a:
+                if not 0 <= count * n <= _MAX_ZEROS:
+                    raise ValueError(f"count {count} without a bufferView")
                 return np.zeros((count, n))
             bv = self.list("bufferViews")[a["bufferView"]]
             buf = self.buffer(bv["buffer"])
@@ -495,7 +528,7 @@ class _Gltf:
             out = out.astype(np.float64)
         except RigError:
             raise
-        except (IndexError, KeyError, TypeError, ValueError) as e:
+        except (IndexError, KeyError, TypeError, ValueError, OverflowError) as e:  # Overflow: a count of inf
             raise self.bad(f"accessor {i} is malformed ({_one_line(e)})") from None
         if a.get("normalized") and dt.kind in "iu":
             out = np.maximum(out / np.iinfo(dt).max, -1.0)
@@ -525,13 +558,15 @@ def read_gltf(path: Path) -> Skeleton:
         raise g.bad("malformed nodes")
     parent = {}
     for i, n in enumerate(nodes):
+        if not isinstance(n.get("children", []), list):
+            raise g.bad(f"node {i} children must be a list of node indices")
         for c in n.get("children", []):
             if not isinstance(c, int) or not 0 <= c < len(nodes) or c in parent or c == i:
                 raise g.bad(f"node {i} has a bad or shared child {c!r}")
             parent[c] = i
     try:
         world = _world_matrices(nodes, parent)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, OverflowError) as e:  # Overflow: a 400-digit integer
         raise g.bad(f"malformed node transform ({_one_line(e)})") from None
     skins = g.list("skins")
     skin = skins[0] if skins and isinstance(skins[0], dict) else None
@@ -656,14 +691,16 @@ def _add_mesh_tips(g: _Gltf, skin: dict, skel: Skeleton, index: dict, mesh_to_wo
     skin_i = g.list("skins").index(skin)
     verts: dict[int, list] = {}
     for n in nodes:
-        if n.get("skin") != skin_i or not isinstance(n.get("mesh"), int) or n["mesh"] >= len(meshes):
+        m = n.get("mesh")
+        if n.get("skin") != skin_i or type(m) is not int or not 0 <= m < len(meshes) or not isinstance(meshes[m], dict):
             continue
-        for prim in meshes[n["mesh"]].get("primitives", []):
-            att = prim.get("attributes", {})
-            if not {"POSITION", "JOINTS_0", "WEIGHTS_0"} <= att.keys():
+        prims = meshes[m].get("primitives", [])
+        for prim in prims if isinstance(prims, list) else []:
+            att = prim.get("attributes", {}) if isinstance(prim, dict) else None
+            if not isinstance(att, dict) or not {"POSITION", "JOINTS_0", "WEIGHTS_0"} <= att.keys():
                 continue
             p, jt, wt = (g.accessor(att[k]) for k in ("POSITION", "JOINTS_0", "WEIGHTS_0"))
-            if not len(p) == len(jt) == len(wt):
+            if not (len(p) == len(jt) == len(wt) and p.shape[1] >= 3 and jt.shape[1] == wt.shape[1]):
                 continue
             p = p[:, :3] @ mesh_to_world[:3, :3].T + mesh_to_world[:3, 3]  # [n, 3] bind world
             best = np.argmax(wt, axis=1)
@@ -673,6 +710,7 @@ def _add_mesh_tips(g: _Gltf, skin: dict, skel: Skeleton, index: dict, mesh_to_wo
                 verts.setdefault(int(k), []).append(p[strong & (dominant == k)])
     has_child = set(skel.parents)
     extent = float(np.ptp(skel.pos[:, 1])) or 1.0
+    taken = set(skel.names)
     for k, node in enumerate(skin["joints"]):
         j = index.get(node)
         if j is None or j in has_child or k not in verts:
@@ -684,13 +722,14 @@ def _add_mesh_tips(g: _Gltf, skin: dict, skel: Skeleton, index: dict, mesh_to_wo
         u = mean / np.linalg.norm(mean)
         length = float((v @ u).max())
         if length > 1e-3 * extent:
-            skel.names.append(_unique(f"{skel.names[j]}_end", skel.names))
+            skel.names.append(_unique(f"{skel.names[j]}_end", taken))
+            taken.add(skel.names[-1])
             skel.parents.append(j)
             skel.pos = np.vstack([skel.pos, skel.pos[j] + u * length])
             skel.end.append(True)
 
 
-def _unique(name: str, taken: list[str]) -> str:
+def _unique(name: str, taken: set[str]) -> str:
     base, k = name, 2
     while name in taken:
         name, k = f"{base}{k}", k + 1
