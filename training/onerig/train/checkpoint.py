@@ -8,18 +8,24 @@ Two forms of checkpoint exist, and `load_run` takes either (or a run folder):
     into the page's models): the configs, the deployed weights as int8 with fp16 row scales
     or fp16 ("state", "scales"), and for an E3 run the name of the source whose file holds its
     frozen core ("core_from").
-Both hold only tensors and plain data: they load with torch.load(weights_only=True).
+Both hold only tensors and plain data: they load with torch.load(weights_only=True). Both are
+checked before use (read_packed, load_run): a model config whose fields have the right types and
+sizes, weights whose names, shapes and dtypes are those of the model it builds, finite values. A
+file that fails is a CheckpointError naming it; nothing is half-loaded.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 
 import torch
 
 from onerig.errors import OneRigError
-from onerig.models.omg import OMG, OMGConfig
+from onerig.models import MOGENS
+from onerig.models.layers import CLUSTERS
+from onerig.models.omg import OMG, TECHNIQUES, OMGConfig
 
 CHECKPOINT = "checkpoint.pt"  # a run folder's checkpoint
 CONFIG = "config.json"  # a run folder's {"train": TrainConfig, "model": OMGConfig}
@@ -35,11 +41,18 @@ def load_checkpoint(path: str | Path) -> dict:
     """Checkpoints hold only tensors and plain data: no pickled code runs on load."""
     path = Path(path)
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        ck = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise CheckpointError(f"{path}: no such checkpoint") from None
     except Exception as e:  # torch raises many types for a file that is not a checkpoint
-        raise CheckpointError(f"{path}: not a readable checkpoint ({str(e).splitlines()[0][:200]})") from None
+        raise CheckpointError(f"{path}: not a readable checkpoint ({_first_line(e)[:200]})") from None
+    if not isinstance(ck, dict):
+        raise CheckpointError(f"{path}: not a checkpoint dict (it holds {type(ck).__name__})")
+    return ck
+
+
+def _first_line(e: Exception) -> str:
+    return (str(e).splitlines() or [type(e).__name__])[0]
 
 
 def deployed_state(ck: dict) -> dict:
@@ -93,22 +106,163 @@ def unpack_state(state: dict, scales: dict) -> dict:
 
 
 def read_packed(path: str | Path) -> tuple[dict, dict, dict]:
-    """-> (model config, packed state, row scales), with a shared core pulled from its source."""
+    """-> (model config, packed state, row scales), with a shared core pulled from its source;
+    checked: OMG(OMGConfig(**cfg)).load_state_dict(unpack_state(state, scales)) works and gives
+    finite weights."""
     path = Path(path)
     p = load_checkpoint(path)
     if not is_packed(p):
         raise CheckpointError(f"{path}: not a packed checkpoint (no state/scales)")
-    cfg = json.loads(p["model_config"])
-    state, scales = dict(p["state"]), dict(p["scales"])
-    if p["core_from"]:
-        src_path = path.with_name(f"{p['core_from']}.pt")
-        if not src_path.exists():
+    cfg = model_config(p, path)
+    json_object(p, "train_config", path)
+    state, scales = _packed_tensors(p, path)
+    core = p.get("core_from", "")
+    if not isinstance(core, str) or (core and (Path(core).name != core or core in (".", ".."))):
+        raise CheckpointError(f"{path}: core_from must name a checkpoint beside it, not {_short(core)}")
+    if core:
+        src_path = path.with_name(f"{core}.pt")
+        if not src_path.is_file():
             raise CheckpointError(f"{path}: its frozen core is stored in {src_path.name}, which is missing")
         src = load_checkpoint(src_path)
+        if not is_packed(src):
+            raise CheckpointError(f"{src_path}: not a packed checkpoint (no state/scales), so no core for {path.name}")
+        src_state, src_scales = _packed_tensors(src, src_path)
         shared = shared_prefixes(cfg)
-        state.update({k: v for k, v in src["state"].items() if k.startswith(shared)})
-        scales.update({k: v for k, v in src["scales"].items() if k.startswith(shared)})
+        state.update({k: v for k, v in src_state.items() if k.startswith(shared)})
+        scales.update({k: v for k, v in src_scales.items() if k.startswith(shared)})
+    check_state(cfg, state, scales, path)
     return cfg, state, scales
+
+
+# ---- checks of what a checkpoint holds ----------------------------------------------------------
+# Upper bounds of a model config's sizes: 16 times what the shipped models use, so that a real
+# config passes while one from a corrupted file cannot make building the model run for minutes.
+SIZE_LIMITS = {"joints": 1024, "latent": 4096, "hidden": 4096, "cost_hidden": 4096, "cost_out": 4096,
+               "clusters": 4096, "experts": 64, "gate_hidden": 4096, "lstm_layers": 64}
+
+
+def _int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _indices(v, n: int, low: int = 0) -> bool:
+    return isinstance(v, list) and all(_int(i) and low <= i < n for i in v)
+
+
+def _size(limit: int):
+    return lambda v, cfg: _int(v) and 1 <= v <= limit, f"an integer in 1..{limit}"
+
+
+# field -> (test(value, config), what it must be): every field of OMGConfig (a test holds them equal).
+CONFIG_RULES = {
+    "technique": (lambda v, cfg: isinstance(v, str) and v in TECHNIQUES, f"one of {', '.join(TECHNIQUES)}"),
+    "cluster": (lambda v, cfg: v is None or isinstance(v, str) and v in CLUSTERS, f"null or one of {', '.join(CLUSTERS)}"),
+    "mogen": (lambda v, cfg: isinstance(v, str) and v in MOGENS, f"one of {', '.join(MOGENS)}"),
+    **{k: _size(n) for k, n in SIZE_LIMITS.items()},
+    "selected": (lambda v, cfg: _indices(v, cfg["joints"]), "a list of joint indices"),
+    "key": (lambda v, cfg: _indices(v, cfg["joints"]), "a list of joint indices"),
+    "dropout": (lambda v, cfg: _num(v) and 0 <= v < 1, "a number in [0, 1)"),
+    "phase_blend": (lambda v, cfg: _num(v) and 0 <= v <= 1, "a number in [0, 1]"),
+    "residual": (lambda v, cfg: isinstance(v, bool), "true or false"),
+    "dec_alpha": (lambda v, cfg: _num(v) and v > 0, "a positive number"),
+    "skeleton": (lambda v, cfg: isinstance(v, bool), "true or false"),
+    # parents listed parents-first (a cycle would never end the ancestor walk), offsets [J, 3]
+    "parents": (lambda v, cfg: isinstance(v, list) and all(_int(p) and -1 <= p < j for j, p in enumerate(v)),
+                "a list of parent indices, each -1 or before its joint"),
+    "offsets": (lambda v, cfg: isinstance(v, list) and all(isinstance(o, list) and len(o) == 3 and all(map(_num, o))
+                                                           for o in v), "a list of 3 finite numbers per joint"),
+    "fps": (lambda v, cfg: _num(v) and v > 0, "a positive number"),
+    "position_blend": (lambda v, cfg: _num(v) and 0 <= v < 1, "a number in [0, 1)"),
+}
+
+
+def _short(v) -> str:
+    r = repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+def json_object(ck: dict, key: str, path: Path) -> dict:
+    """A checkpoint's JSON text field (a config) as a dict."""
+    text = ck.get(key)
+    try:
+        out = json.loads(text) if isinstance(text, str) else None
+    except (ValueError, RecursionError):  # bad JSON, a 5000-digit int, deep nesting
+        out = None
+    if not isinstance(out, dict):
+        raise CheckpointError(f"{path}: {key} is not the JSON text of an object")
+    return out
+
+
+def model_config(ck: dict, path: Path) -> dict:
+    """The checkpoint's model config, every field checked (OMGConfig(**cfg) then builds); fields
+    it lacks (files written before they existed) have OMGConfig's defaults."""
+    stored = json_object(ck, "model_config", path)
+    unknown = [k for k in stored if k not in CONFIG_RULES]
+    if unknown:
+        raise CheckpointError(f"{path}: model_config has an unknown field {_short(unknown[0])}")
+    cfg = {**OMGConfig().to_dict(), **stored}
+    for k, v in cfg.items():
+        test, what = CONFIG_RULES[k]
+        if not test(v, cfg):
+            raise CheckpointError(f"{path}: model_config {k} must be {what}, not {_short(v)}")
+    return cfg
+
+
+def _tensors(d, what: str, path: Path) -> dict:
+    if not isinstance(d, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) and v.layout == torch.strided
+                                          for k, v in d.items()):
+        raise CheckpointError(f"{path}: {what} is not a dict of tensor names to dense tensors")
+    return dict(d)
+
+
+def _packed_tensors(ck: dict, path: Path) -> tuple[dict, dict]:
+    """(state, scales) of a packed checkpoint: a scaled tensor is int8 with one fp16 scale per row
+    ([..., 1]); the others are floats (train/pack.py)."""
+    state, scales = _tensors(ck["state"], "state", path), _tensors(ck["scales"], "scales", path)
+    for k, s in scales.items():
+        v = state.get(k)
+        if v is None or v.dtype != torch.int8 or not s.is_floating_point() or v.dim() == 0 \
+                or s.shape != v.shape[:-1] + (1,):
+            raise CheckpointError(f"{path}: scale {k!r} is not one float per row of an int8 tensor")
+    return state, scales
+
+
+def check_state(cfg: dict, state: dict, scales: dict, path: Path) -> None:
+    """The weights fit the model the config builds (names, shapes; floats, or int8 with scales)
+    and are finite, its std positive. The model is built on the meta device: shapes only."""
+    try:
+        with torch.device("meta"):
+            want = OMG(OMGConfig(**cfg)).state_dict()
+    except (ValueError, TypeError, KeyError, IndexError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: model_config does not describe a model ({_first_line(e)[:200]})") from None
+    missing, extra = sorted(set(want) - set(state)), sorted(set(state) - set(want))
+    if missing or extra:
+        which = f"missing {missing[0]!r}" if missing else f"unexpected {extra[0]!r}"
+        raise CheckpointError(f"{path}: weights do not fit its model_config ({which})")
+    for k, w in want.items():
+        v = state[k]
+        if v.shape != w.shape or not (v.is_floating_point() or k in scales):
+            raise CheckpointError(f"{path}: weight {k!r} is {v.dtype} {tuple(v.shape)}, its model_config wants "
+                                  f"{w.dtype} {tuple(w.shape)}")
+    for k, v in [*state.items(), *scales.items()]:
+        if not _finite(v):  # int8 times an fp16 scale is then finite as float32 too
+            raise CheckpointError(f"{path}: weight {k!r} is not finite")
+    if not (unpack_tensor(state["std"], scales.get("std")) > 0).all():  # the features are divided by it
+        raise CheckpointError(f"{path}: weight 'std' is not positive")
+
+
+def _finite(v: torch.Tensor) -> bool:
+    """Every value finite as the float32 it is unpacked to (amax propagates NaN; 8x faster than
+    isfinite on fp16)."""
+    if not v.is_floating_point() or v.numel() == 0:
+        return True
+    if v.dtype not in (torch.float16, torch.bfloat16, torch.float32):
+        v = v.float()  # a float64 of 1e300 is inf as float32
+    return bool(torch.isfinite(v.abs().amax()))
 
 
 # ---- one loader for every form -----------------------------------------------------------------
@@ -123,12 +277,15 @@ def load_run(path: str | Path) -> tuple[OMG, dict]:
         cfg, state, scales = read_packed(path)
         model = OMG(OMGConfig(**cfg))
         model.load_state_dict(unpack_state(state, scales))
-        return model.eval(), json.loads(ck["train_config"])
+        return model.eval(), json_object(ck, "train_config", path)
     if "model" not in ck:
         raise CheckpointError(f"{path}: neither a run checkpoint nor a packed one")
-    model = OMG(OMGConfig(**json.loads(ck["model_config"])))
-    model.load_state_dict(deployed_state(ck))
-    return model.eval(), json.loads(ck["config"])
+    cfg, train_cfg = model_config(ck, path), json_object(ck, "config", path)
+    state = _tensors(deployed_state(ck), "ema" if "ema" in ck else "model", path)
+    check_state(cfg, state, {}, path)
+    model = OMG(OMGConfig(**cfg))
+    model.load_state_dict(state)
+    return model.eval(), train_cfg
 
 
 def load_model(path: str | Path) -> OMG:
