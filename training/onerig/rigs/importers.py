@@ -66,14 +66,14 @@ def import_rig(path, roles_file=None, name=None, scale: float | None = None) -> 
     if not path.is_file():
         raise RigError(f"{where}: no such file")
     ext = path.suffix.lower()
-    if ext == ".bvh":
-        skel = read_bvh(path)
-    elif ext in (".gltf", ".glb"):
-        skel = read_gltf(path)
-    else:
+    if ext not in (".bvh", ".gltf", ".glb"):
         raise RigError(f"{where}: unsupported file type {ext or '(none)'!r} (expected .bvh, .gltf or .glb)")
-    override = read_roles_file(roles_file) if roles_file else {}
-    return skeleton_to_rig(skel, where, override, name or path.stem, scale, source_file=path.name)
+    # A file's huge or NaN numbers overflow on the way; the result is checked for them
+    # (skeleton_to_rig, parse_rig), so numpy's warnings would only add lines to the one error.
+    with np.errstate(all="ignore"):
+        skel = read_bvh(path) if ext == ".bvh" else read_gltf(path)
+        override = read_roles_file(roles_file) if roles_file else {}
+        return skeleton_to_rig(skel, where, override, name or path.stem, scale, source_file=path.name)
 
 
 # ---- the shared pipeline --------------------------------------------------------------------
