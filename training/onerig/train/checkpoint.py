@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import warnings
 from pathlib import Path
 
 import torch
@@ -41,7 +42,9 @@ def load_checkpoint(path: str | Path) -> dict:
     """Checkpoints hold only tensors and plain data: no pickled code runs on load."""
     path = Path(path)
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # a damaged file can warn (e.g. of its pickle protocol) before failing
+            warnings.simplefilter("ignore")
+            ck = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise CheckpointError(f"{path}: no such checkpoint") from None
     except Exception as e:  # torch raises many types for a file that is not a checkpoint
@@ -117,7 +120,7 @@ def read_packed(path: str | Path) -> tuple[dict, dict, dict]:
     json_object(p, "train_config", path)
     state, scales = _packed_tensors(p, path)
     core = p.get("core_from", "")
-    if not isinstance(core, str) or (core and (Path(core).name != core or core in (".", ".."))):
+    if not isinstance(core, str) or (core and not _plain_name(core)):
         raise CheckpointError(f"{path}: core_from must name a checkpoint beside it, not {_short(core)}")
     if core:
         src_path = path.with_name(f"{core}.pt")
@@ -178,6 +181,11 @@ CONFIG_RULES = {
     "fps": (lambda v, cfg: _num(v) and v > 0, "a positive number"),
     "position_blend": (lambda v, cfg: _num(v) and 0 <= v < 1, "a number in [0, 1)"),
 }
+
+
+def _plain_name(name: str) -> bool:
+    """A file name of this folder (no path), printable: it goes into one-line messages."""
+    return Path(name).name == name and name not in (".", "..") and name.isprintable()
 
 
 def _short(v) -> str:
