@@ -30,6 +30,7 @@ import struct
 import sys
 import tempfile
 import time
+import warnings
 from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -52,7 +53,10 @@ from onerig.train.pack import pack_tensor
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints"
-TIME_LIMIT = 5.0  # seconds per input; the slowest valid input (a shipped checkpoint) takes 0.3 s
+# Per input: CPU seconds (what a hang or a blow-up spends; other processes on the machine do not
+# count) and wall seconds (a read that blocks spends no CPU). A shipped checkpoint takes 0.3 s.
+TIME_LIMIT = 5.0
+WALL_LIMIT = 60.0
 CKPT_LIMIT = 16_000_000  # bytes: a mutation that would write a bigger checkpoint keeps the base
 
 
@@ -62,31 +66,50 @@ class Failure(AssertionError):
 
 
 class InputTimeout(BaseException):
-    """Raised by the per-input alarm; a BaseException, so a loader's `except Exception` cannot
+    """Raised by the per-input alarms; a BaseException, so a loader's `except Exception` cannot
     swallow it."""
 
 
 @contextmanager
-def time_limit(seconds: float = TIME_LIMIT):
-    """Every input runs under an alarm: a hang is a failure, not a stuck run (main thread only)."""
-    def on_alarm(*_):
-        raise InputTimeout(f"over {seconds} s")
+def time_limit(cpu: float = TIME_LIMIT, wall: float = WALL_LIMIT):
+    """Every input runs under two alarms (main thread only): a hang is a failure, not a stuck run.
+    An alarm that fires inside a callback whose exceptions Python ignores (a gc callback) still
+    fails the input when the block ends."""
+    fired = []
 
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
+    def on_alarm(signum, _frame):
+        fired.append(f"over {cpu} s of CPU" if signum == signal.SIGPROF else f"over {wall} s")
+        raise InputTimeout(fired[-1])
+
+    old = {s: signal.signal(s, on_alarm) for s in (signal.SIGPROF, signal.SIGALRM)}
+    signal.setitimer(signal.ITIMER_PROF, cpu)
+    signal.setitimer(signal.ITIMER_REAL, wall)
     try:
         yield
     finally:
+        signal.setitimer(signal.ITIMER_PROF, 0)
         signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
+        for s, handler in old.items():
+            signal.signal(s, handler)
+    if fired:
+        raise InputTimeout(fired[0])
 
 
 def outcome(call: Callable, check: Callable, error: type, names: tuple[str, ...]) -> str:
     """"accepted" (call() returned and check(result) passed) or "rejected" (it raised `error`
-    with one line naming one of `names`); raises Failure otherwise."""
+    with one line naming one of `names`); raises Failure otherwise. A warning is a failure too:
+    the CLI would print it to stderr beside its one line."""
     try:
-        with time_limit():
-            result = call()
+        with time_limit(), warnings.catch_warnings(record=True) as warned:
+            warnings.simplefilter("always")
+            try:
+                result = call()
+            finally:
+                if warned:
+                    w = warned[0]
+                    raise Failure(f"{w.category.__name__} at {Path(w.filename).name}:{w.lineno}: {w.message}")
+    except Failure:
+        raise
     except error as e:
         msg = str(e)
         if len(msg.splitlines()) != 1 or not any(n in msg for n in names):
@@ -522,7 +545,7 @@ def mutated_checkpoint_dict(draw, ck: dict, marker: Path):
                     new = draw(st.one_of(st.text(max_size=12), st.sampled_from(sorted(d, key=str))))
                     d[new] = d.pop(k)
                 else:
-                    d[draw(st.one_of(st.text(max_size=12), st.sampled_from(sorted(ck["state"], key=str))))] = draw(
+                    d[draw(st.one_of(st.text(max_size=12), st.sampled_from(sorted(d, key=str))))] = draw(
                         st.one_of(weird, st.just(d[k])))
         elif op == "top":
             ck = draw(weird)
@@ -687,7 +710,8 @@ def long_settings(n: int, stop: bool = False) -> settings:
 
 
 def run_long(key: str, n: int, seed_: int, work: Path, stop: bool = False) -> tuple[str, Counter, list[str], float]:
-    """(loader name, counts: tried/accepted/rejected/other, the first failures' messages, seconds)."""
+    """(loader name, counts: tried/accepted/rejected/other and the slowest input's CPU ms, the
+    first failures' messages, seconds)."""
     loader = LOADERS[key](work, shipped=True)
     counts, failures = Counter(), []
 
@@ -696,6 +720,7 @@ def run_long(key: str, n: int, seed_: int, work: Path, stop: bool = False) -> tu
     @given(loader.strategy)
     def fuzz(inp):
         counts["tried"] += 1
+        t = time.process_time()
         try:
             counts[loader.run(inp)] += 1
         except Failure as e:
@@ -704,6 +729,8 @@ def run_long(key: str, n: int, seed_: int, work: Path, stop: bool = False) -> tu
             counts["other"] += 1
             if len(failures) < 5:
                 failures.append(str(e))
+        finally:
+            counts["slowest_ms"] = max(counts["slowest_ms"], round(1000 * (time.process_time() - t)))
 
     t = time.time()
     fuzz()
@@ -718,7 +745,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stop", action="store_true", help="stop at the first failure and show it, shrunk, with its traceback")
     args = p.parse_args(argv)
     bad, t0 = 0, time.time()
-    print(f"{'loader':<20}{'tried':>8}{'accepted':>10}{'rejected':>10}{'other':>7}{'seconds':>9}", flush=True)
+    print(f"{'loader':<20}{'tried':>8}{'accepted':>10}{'rejected':>10}{'other':>7}{'seconds':>9}{'slowest CPU s':>15}",
+          flush=True)
     for key in args.loader or list(LOADERS):
         work = Path(tempfile.mkdtemp(prefix=f"fuzz-{key}-"))
         try:
@@ -726,7 +754,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             shutil.rmtree(work, ignore_errors=True)
         bad += c["other"]
-        print(f"{name:<20}{c['tried']:>8}{c['accepted']:>10}{c['rejected']:>10}{c['other']:>7}{s:>9.0f}", flush=True)
+        print(f"{name:<20}{c['tried']:>8}{c['accepted']:>10}{c['rejected']:>10}{c['other']:>7}{s:>9.0f}"
+              f"{c['slowest_ms'] / 1000:>15.2f}", flush=True)
         for f in failures:
             print(f"  {f}", flush=True)
     print(f"total {time.time() - t0:.0f} s, seed {args.seed}")

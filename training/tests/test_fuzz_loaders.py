@@ -9,6 +9,7 @@ import json
 import re
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -19,7 +20,7 @@ from hypothesis import strategies as st
 import fuzz_loaders as F
 from onerig import cli
 from onerig.rigs import RIG_DIR, RigError, load_rig
-from onerig.rigs.exporters import export_bvh, export_gltf
+from onerig.rigs.exporters import export_bvh
 from onerig.rigs.importers import import_rig
 from onerig.models.omg import OMGConfig
 from onerig.train.checkpoint import CONFIG_RULES, CheckpointError, load_checkpoint, load_model, read_packed
@@ -107,26 +108,26 @@ def test_fuzz_cli_rigs(loaders, cli_dir, capsys):
 
 
 def test_cli_process_exits_2_one_line_no_file(tmp_path):
-    """The real process on a fuzz-found GLB (a translation of 10**400): exit 2, one line, no file."""
-    export_gltf(load_rig("R1"), tmp_path / "r1.glb")
-    doc, binary = F.glb_parts((tmp_path / "r1.glb").read_bytes())
-    doc["nodes"][1]["translation"] = [10**400, 0, 0]
-    path = tmp_path / "bad.glb"
-    path.write_bytes(F.glb_bytes([(F.GLB_JSON, F.dumps(doc)), (F.GLB_BIN, binary)]))
+    """The real process on a fuzz-found BVH whose offsets overflow to inf (numpy's overflow
+    warnings once came before the error): exit 2, one line on stderr, no file."""
+    export_bvh(load_rig("R1"), tmp_path / "r1.bvh")
+    path = _write(tmp_path / "bad.bvh", (tmp_path / "r1.bvh").read_text().replace(
+        "OFFSET 0.000000 0.099931", "OFFSET 0 1e308", 2))
     out = tmp_path / "out.json"
     r = subprocess.run([sys.executable, "-m", "onerig", "import-rig", str(path), "--out", str(out)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
-    assert len(r.stderr.splitlines()) == 1 and "bad.glb" in r.stderr and "Traceback" not in r.stderr
+    assert r.stderr.startswith("error: ") and len(r.stderr.splitlines()) == 1 and "bad.bvh" in r.stderr, r.stderr
     assert not list(tmp_path.glob("out.json*"))
 
 
 # ---- regressions: inputs the fuzzing found (reduced), each once a traceback, a hang or a bad result
 def _expect(load, check, error, path: Path, words: str | None) -> None:
     """load(path) under the per-input time limit: a valid result when words is None, else the
-    project's error, one line naming the file and containing words."""
+    project's error, one line naming the file and containing words; no warning either way."""
     try:
-        with F.time_limit():
+        with F.time_limit(), warnings.catch_warnings():
+            warnings.simplefilter("error")
             try:
                 result, msg = load(path), None
             except error as e:
@@ -301,6 +302,7 @@ def _skeleton_cycle(ck):
 CHECKPOINTS = {  # name: (edit of the dict, or a whole object, words or None)
     "no core_from": (lambda ck: ck.pop("core_from"), None),
     "core_from a/b": (lambda ck: ck.update(core_from="a/b"), "core_from must name a checkpoint beside it"),
+    "core_from with a line break": (lambda ck: ck.update(core_from="src\rx"), "core_from must name a checkpoint beside it"),
     "unknown config field": (_ck_config(colour="red"), "unknown field 'colour'"),
     "config technique a dict": (_ck_config(technique={}), "model_config technique must be"),
     "lstm_layers 100000": (_ck_config(mogen="lstm", lstm_layers=100000), "lstm_layers must be an integer in 1..64"),
@@ -332,6 +334,15 @@ def test_regression_checkpoint(tmp_path, tiny, name):
 def test_config_rules_cover_omgconfig():
     """A model_config field without a rule would be refused as unknown: every OMGConfig field has one."""
     assert set(CONFIG_RULES) == {f.name for f in dataclasses.fields(OMGConfig)}
+
+
+def test_regression_pickle_protocol_byte(tmp_path, tiny):
+    """A file whose pickle protocol byte reads 116: torch warns (a line before any error, or
+    beside the loaded model), the loaders do not."""
+    data = F._save(tiny)
+    at = data.index(b"\x80\x02", data.index(b"data.pkl"))  # PROTO 2, the pickle's first opcode
+    path = _write(tmp_path / "input.pt", data[:at + 1] + bytes([116]) + data[at + 2:])
+    _expect(load_model, F.check_model, CheckpointError, path, None)
 
 
 def test_pickled_code_is_refused(tmp_path, tiny):
