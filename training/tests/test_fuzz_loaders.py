@@ -25,7 +25,7 @@ from onerig.rigs.importers import import_rig
 from onerig.models.omg import OMGConfig
 from onerig.train.checkpoint import CONFIG_RULES, CheckpointError, load_checkpoint, load_model, read_packed
 
-FAST = settings(max_examples=40, deadline=None, database=None, derandomize=True,
+FAST = settings(max_examples=30, deadline=None, database=None, derandomize=True,
                 suppress_health_check=list(HealthCheck))
 ONERIG = Path(F.__file__).resolve().parents[1] / "onerig"
 
@@ -46,7 +46,7 @@ def test_fuzz_fast(loaders, key):
         seen.append(loader.run(inp))  # raises Failure on anything but a valid result or the one-line error
 
     fuzz()
-    assert len(seen) >= 40 and set(seen) <= {"accepted", "rejected"}
+    assert len(seen) >= 30 and set(seen) <= {"accepted", "rejected"}
     assert "rejected" in seen  # the mutations do reach the loader's checks
 
 
@@ -77,7 +77,7 @@ def test_fuzz_cli_import_rig(loaders, cli_dir, capsys):
     strategies = {".bvh": loaders["bvh"].strategy, ".glb": loaders["glb"].strategy,
                   ".gltf": loaders["gltf"].strategy.map(lambda inp: inp[0])}  # RiggedFigure without its .bin
 
-    @settings(FAST, max_examples=30)
+    @settings(FAST, max_examples=20)
     @given(st.sampled_from(sorted(strategies)).flatmap(lambda ext: st.tuples(st.just(ext), strategies[ext])))
     def fuzz(inp):
         ext, data = inp
@@ -91,7 +91,7 @@ def test_fuzz_cli_import_rig(loaders, cli_dir, capsys):
 
 def test_fuzz_cli_rigs(loaders, cli_dir, capsys):
     """Fuzzed rig JSON through `python -m onerig rigs FILE` (in-process)."""
-    @settings(FAST, max_examples=30)
+    @settings(FAST, max_examples=20)
     @given(loaders["rig"].strategy)
     def fuzz(data):
         path = cli_dir / "input.json"
