@@ -173,7 +173,7 @@ RIG_JSON = {  # name: (file bytes, words of the expected error; None: a valid ri
     "offset 1e300": (_rig_doc(lambda d: d["joints"][3].update(offset=[1e300, 1e300, 0])), "offset must be 3 finite"),
     "version true": (_rig_doc(lambda d: d.update(version=True)), "unsupported version True"),
     "newline in a role's joint name": (_rig_doc(_renamed_hand), "does not descend"),
-    "20000-joint chain": (_rig_doc(lambda d: _chain(d, 20000)), None),  # was quadratic: a minute
+    "20000-joint chain": (_rig_doc(lambda d: _chain(d, 20000)), None),  # was quadratic: over 5 s
 }
 
 
@@ -202,7 +202,7 @@ BVH = {
     "OFFSET 1e300": (lambda t: t.replace("OFFSET 0.000000 0.099931", "OFFSET 1e300 1e300", 1), "within"),
     "OFFSET 1e308 twice (overflows to inf)": (lambda t: t.replace("OFFSET 0.000000 0.099931", "OFFSET 0 1e308", 2),
                                               "joint positions are not finite"),
-    "3000 joints named LeftHand in a chain": (lambda t: _nested_bvh(t, "LeftHand", 3000), None),  # was cubic: 1.5 min
+    "3000 joints named LeftHand in a chain": (lambda t: _nested_bvh(t, "LeftHand", 3000), None),  # was cubic: over 5 s
     "6000 joints": (lambda t: _nested_bvh(t, "n", 6000), "more than a rig may have"),
 }
 
