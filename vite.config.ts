@@ -104,8 +104,8 @@ const USER_MODELS = process.env.ONERIG_USER_MODELS ?? join(ROOT, 'public', 'mode
 
 /**
  * Serves public/models/user/ live in dev and in preview, so a rig adapted after the build shows
- * up without rebuilding; a missing file is a 404 (the page treats that as "no adapted rigs"),
- * never the SPA fallback. A static build copies the folder as it was (public/), and a static
+ * up without rebuilding; no manifest is 204 (the page: "no adapted rigs"), another missing file
+ * a 404, never the SPA fallback. A static build copies the folder as it was (public/), and a static
  * host serves whatever is copied there later.
  */
 function userModelsPlugin(): Plugin {
@@ -117,8 +117,10 @@ function userModelsPlugin(): Plugin {
       try {
         body = readFileSync(join(USER_MODELS, m[1]));
       } catch {
-        res.statusCode = 404;
-        res.end(`models/user/${m[1]}: not there`);
+        // no adapted rigs yet: the page asks for the manifest on every load, so its absence is
+        // 204 No Content (not an error in the console); any other missing file is a 404
+        res.statusCode = m[1] === 'manifest.json' ? 204 : 404;
+        res.end(res.statusCode === 404 ? `models/user/${m[1]}: not there` : undefined);
         return;
       }
       res.setHeader('Content-Type', m[1].endsWith('.json') ? 'application/json' : 'application/octet-stream');

@@ -153,7 +153,8 @@ async function withUserRigs(bundled: Catalog, modelsUrl: string): Promise<Catalo
   let user: unknown;
   try {
     const res = await fetch(url);
-    if (!res.ok || !(res.headers.get('content-type') ?? '').includes('json')) return bundled;
+    // absent (204 from the dev and preview servers, 404 or an HTML fallback from a static host)
+    if (res.status !== 200 || !(res.headers.get('content-type') ?? '').includes('json')) return bundled;
     user = await res.json();
   } catch {
     post({ type: 'notice', message: `${USER_DIR}manifest.json: not readable JSON; adapted rigs not loaded` });
