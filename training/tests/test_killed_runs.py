@@ -218,13 +218,19 @@ def test_train_set_killed_resumes_with_every_run_once_and_bit_for_bit(data, tmp_
     assert load_checkpoint(runs / victim / CHECKPOINT)["epoch"] == 1
     assert (runs / victim / (CHECKPOINT + ".tmp")).exists()  # the half-written one
     interrupted = {victim}
-    # kill -9 of the command itself at a seeded random point of stage 2 (its last 20 runs): its
-    # workers must not train on
-    rng = random.Random(2021)
-    k = rng.randint(12, 24)
+    # kill -9 of the command itself at a seeded random point of stage 2 (its last 20 runs): once
+    # k runs have finished, as soon as one under way has written its first epoch's checkpoint;
+    # its workers must not train on
+    k = random.Random(2021).randint(12, 24)
+
+    def under_way():
+        return [d for d in runs.iterdir() if d.is_dir() and not (d / "metrics.json").exists()]
+
+    def due():
+        return (len(list(runs.glob("*/metrics.json"))) >= k
+                and any((d / CHECKPOINT).exists() for d in under_way() if d.name != victim))
     p = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    assert wait_for(lambda: len(list(runs.glob("*/metrics.json"))) >= k, p), p.communicate()[1][-2000:]
-    time.sleep(rng.uniform(0.0, 1.0))
+    assert wait_for(due, p), p.communicate()[1][-2000:]
     workers = children(p.pid)
     p.send_signal(signal.SIGKILL)
     p.communicate()
@@ -233,7 +239,7 @@ def test_train_set_killed_resumes_with_every_run_once_and_bit_for_bit(data, tmp_
     while any(alive(w) for w in workers) and time.monotonic() < end:
         time.sleep(0.05)
     assert not any(alive(w) for w in workers), "a worker lives on after its command was killed"
-    interrupted |= {c.parent.name for c in runs.glob(f"*/{CHECKPOINT}") if not (c.parent / "metrics.json").exists()}
+    interrupted |= {d.name for d in under_way()}
     # rerun: completes with every run of the protocol trained once, nothing left half-written
     r = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
