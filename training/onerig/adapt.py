@@ -140,7 +140,7 @@ def adapt(a: Adapt) -> dict:
         stages.finish("data", {"clips": a.clips})
     else:
         report = json.loads(path.with_name(f"{rig.name}.report.json").read_text())
-    tg = report.get("targets", report)
+    tg = report["targets"]
     rate = tg.get("contact_rate_of_reachable")
     _say(2, "data", f"{path}: {a.clips} clips; the IK hand contacts "
                     f"{'n/a' if rate is None else f'{rate:.1%}'} of the reachable targets "
