@@ -16,6 +16,8 @@ Conventions (shared with the rig format):
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from onerig.rigs import ROT_AXES, TRANS_AXES, Rig
@@ -273,10 +275,40 @@ def two_bone_ik(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, t: torch.Tens
     return q1, q2
 
 
+def clavicle_swing(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, t: torch.Tensor,
+                   cap: float) -> torch.Tensor:
+    """The clavicle's turn that brings an arm within reach of its hand's target.
+
+    p, a, b, c [..., 3]: the clavicle joint, the arm's root (upper arm), middle (elbow) and end
+    (hand) joints; t [..., 3] the target; cap: the largest turn (radians). Where t is beyond the
+    arm's span (l1 + l2, with two_bone_ik's (1 - 1e-7)) from a, the rotation q0 [..., 3, 3]
+    about p, in the plane of (a - p) and (t - p), by the smallest angle theta that brings
+    a' = p + q0 (a - p) within the span of t, or by min(phi, cap) where that is not enough.
+    With r = |a - p|, D = |t - p| and phi the angle between a - p and t - p,
+    |t - a'|^2 = r^2 + D^2 - 2 r D cos(phi - theta), so theta = phi - arccos((r^2 + D^2 -
+    span^2) / (2 r D)), clamped to [0, min(phi, cap)]. Exactly the identity where t is within
+    the span (or a - p and t - p are parallel), so a pose that reaches is left as it is."""
+    l1, l2 = (b - a).norm(dim=-1), (c - b).norm(dim=-1)
+    span = (l1 + l2) * (1 - 1e-7)
+    pa, pt = a - p, t - p
+    r, d = pa.norm(dim=-1), pt.norm(dim=-1)
+    n = torch.cross(pa, pt, dim=-1)
+    s = n.norm(dim=-1)
+    phi = torch.atan2(s, (pa * pt).sum(-1))
+    cos_x = ((r * r + d * d - span * span) / (2 * r * d).clamp_min(1e-12)).clamp(-1, 1)
+    swing = ((t - a).norm(dim=-1) > span) & (s > 1e-9 * r * d)
+    theta = torch.where(swing, (phi - torch.arccos(cos_x)).clamp_min(0).minimum(phi.clamp_max(cap)), 0.0)
+    axis = torch.where(swing[..., None], n / s.clamp_min(1e-12)[..., None], torch.tensor([1.0, 0.0, 0.0], dtype=p.dtype))
+    return axis_angle_to_matrix(axis, theta)
+
+
 LIMB_ROLES = tuple((f"{s}_{a}", f"{s}_{b}", f"{s}_{c}") for s in ("left", "right")
                    for a, b, c in (("upper_arm", "forearm", "hand"), ("thigh", "shin", "foot")))
 # where a straight limb bends (root space): elbows down and back, knees forward
 LIMB_POLES = {"hand": (0.0, -0.7071067811865476, -0.7071067811865476), "foot": (0.0, 0.0, 1.0)}
+# the clavicle's largest turn toward a hand beyond the arm's reach (a shrug or a protraction;
+# chosen on the validation clips, docs/training.md)
+CLAVICLE_CAP = math.radians(25.0)
 
 
 class Limbs:
@@ -284,24 +316,33 @@ class Limbs:
     hand; thigh, shin, foot, per side) then bent by two_bone_ik so their ends reach given
     points: what the page draws from a pose whose positions and rotations disagree.
 
-    A limb's upper segment (the joints under its root joint and above its middle one, twist
-    joints included) turns by q1, its lower segment by q2 q1; the end joint and everything
-    under it (hand and fingers, foot and toes) keep their root-space rotations, so the hand
-    keeps its orientation. Bone lengths are the rig's by construction."""
+    An arm whose hand's point is beyond its span from the shoulder first swings its clavicle
+    (the rig's left_shoulder / right_shoulder role, where it has one) toward it by
+    clavicle_swing, at most clavicle_cap (radians): the clavicle's segment (the joints under the
+    clavicle joint and above the upper arm) turns by q0. A limb's upper segment (the joints
+    under its root joint and above its middle one, twist joints included) turns by q1 (q1 q0
+    for an arm), its lower segment by q2 q1 (q2 q1 q0); the end joint and everything under it
+    (hand and fingers, foot and toes) keep their root-space rotations, so the hand keeps its
+    orientation. Bone lengths are the rig's by construction."""
 
-    def __init__(self, rig: Rig):
+    def __init__(self, rig: Rig, clavicle_cap: float = CLAVICLE_CAP):
         par = torch.tensor(rig.parents)
         self.parents, self.ancestors = par.clamp_min(0), ancestor_matrix(list(rig.parents))
         self.offsets = torch.tensor(rig.offsets) * (par >= 0)[:, None]
+        self.clavicle_cap = clavicle_cap
         j = rig.num_joints
         under = torch.tensor([[rig.is_ancestor(a, b) for b in range(j)] for a in range(j)])  # [a, b]: b under a
-        self.ends, self.upper, self.lower, self.poles = [], [], [], []
+        self.ends, self.upper, self.lower, self.poles, self.clavicles = [], [], [], [], []
         for a, b, c in LIMB_ROLES:
             ia, ib, ic = rig.role(a), rig.role(b), rig.role(c)
             self.ends.append(ic)
             self.upper.append(torch.nonzero(under[ia] & ~under[ib])[:, 0])
             self.lower.append(torch.nonzero(under[ib] & ~under[ic])[:, 0])
             self.poles.append(torch.tensor(LIMB_POLES[c.split("_")[-1]]))
+            # an arm's clavicle joint and its segment (the joints it turns), or None
+            clav = a.replace("upper_arm", "shoulder")
+            self.clavicles.append((rig.role(clav), torch.nonzero(under[rig.role(clav)] & ~under[ia])[:, 0])
+                                  if clav != a and rig.has_role(clav) else None)
         self.abc = torch.tensor([[rig.role(r) for r in limb] for limb in LIMB_ROLES])  # [4, 3]
 
     def skeleton(self, rot: torch.Tensor, root_pos: torch.Tensor) -> torch.Tensor:
@@ -314,10 +355,20 @@ class Limbs:
         the limbs' ends should reach (LIMB_ROLES' order) -> (rotations, positions) of the skeleton
         with its limbs bent to them."""
         pos = self.skeleton(rot, root_pos)
-        q = torch.eye(3, dtype=rot.dtype).expand(rot.shape).clone()
-        for k, ((ia, ib, ic), upper, lower, pole) in enumerate(zip(self.abc.tolist(), self.upper, self.lower,
-                                                                   self.poles)):
-            q1, q2 = two_bone_ik(pos[..., ia, :], pos[..., ib, :], pos[..., ic, :], ends[..., k, :], pole)
+        eye = torch.eye(3, dtype=rot.dtype)
+        q = eye.expand(rot.shape).clone()
+        for k, ((ia, ib, ic), upper, lower, pole, clav) in enumerate(zip(
+                self.abc.tolist(), self.upper, self.lower, self.poles, self.clavicles)):
+            a, b, c, t = pos[..., ia, :], pos[..., ib, :], pos[..., ic, :], ends[..., k, :]
+            q0 = eye
+            if clav is not None:
+                p = pos[..., clav[0], :]
+                q0 = clavicle_swing(p, a, b, c, t, self.clavicle_cap)
+                # the arm turned with it about p; x + (q0 - I)(x - p) is x exactly where q0 is I
+                a, b, c = (x + ((q0 - eye) @ (x - p)[..., None])[..., 0] for x in (a, b, c))
+                q[..., clav[1], :, :] = q0[..., None, :, :]
+            q1, q2 = two_bone_ik(a, b, c, t, pole)
+            q1 = q1 @ q0
             q[..., upper, :, :] = q1[..., None, :, :]
             q[..., lower, :, :] = (q2 @ q1)[..., None, :, :]
         rot = q @ rot

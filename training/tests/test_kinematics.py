@@ -1,4 +1,6 @@
 """Rotation conversions, forward kinematics and root space against independent references."""
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -185,9 +187,11 @@ def test_limbs_bend_each_limb_alone(name):
     torch.testing.assert_close(same_rot, rot)
     ends = pos[:, limbs.ends] + torch.randn(8, 4, 3, generator=g, dtype=torch.float64) * 0.05
     new_rot, new_pos = limbs.reach(rot, root, ends)
+    tops = [a.replace("upper_arm", "shoulder") if rig.has_role(a.replace("upper_arm", "shoulder")) else a
+            for a, _, _ in LIMB_ROLES]  # an arm's clavicle swings too
     moved = {rig.index(n) for n in rig.joint_names if any(
         rig.is_ancestor(rig.role(a), rig.index(n)) and not rig.is_ancestor(rig.role(c), rig.index(n))
-        for a, _, c in LIMB_ROLES)}
+        for a, (_, _, c) in zip(tops, LIMB_ROLES))}
     fixed = [i for i in range(j) if i not in moved]
     torch.testing.assert_close(new_rot[:, fixed], rot[:, fixed])  # spine, head, hands, feet, fingers, toes
     par = torch.tensor(rig.parents)
@@ -200,3 +204,112 @@ def test_limbs_bend_each_limb_alone(name):
     reachable = (ends - new_pos[:, abc[0]]).norm(dim=-1) < 0.999 * span
     assert reachable.float().mean() > 0.25
     assert miss[reachable].max() < 1e-6
+
+
+def test_clavicle_swing_is_the_smallest_turn_that_reaches_within_its_cap():
+    """Random clavicles, arms and targets (a batch, float64): a target within the arm's span
+    leaves the clavicle exactly still; beyond it the shoulder turns about the clavicle joint, in
+    the plane of the clavicle and the target, never away from the target, by at most the cap;
+    where the cap allows, by the smallest angle that puts the target at the arm's span."""
+    from onerig.kinematics import clavicle_swing
+    g = torch.Generator().manual_seed(2)
+    n = 20_000
+    cap = math.radians(25)
+    p = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    a = p + torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.1
+    b = a + torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.2
+    c = b + torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.2
+    t = a + torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.5
+    q0 = clavicle_swing(p, a, b, c, t, cap)
+    span = ((b - a).norm(dim=-1) + (c - b).norm(dim=-1)) * (1 - 1e-7)
+    before = (t - a).norm(dim=-1)
+    inside = before <= span
+    assert inside.float().mean() > 0.2 and (~inside).float().mean() > 0.2
+    assert torch.equal(q0[inside], torch.eye(3, dtype=torch.float64).expand(int(inside.sum()), 3, 3))
+    torch.testing.assert_close(q0.transpose(-1, -2) @ q0, torch.eye(3, dtype=torch.float64).expand(n, 3, 3))
+    angle = matrix_to_axis_angle(q0).norm(dim=-1)
+    assert angle.max() <= cap + 1e-12
+    a2 = p + (q0 @ (a - p)[..., None])[..., 0]
+    after = (t - a2).norm(dim=-1)
+    assert (after <= before + 1e-12).all()  # never farther
+    normal = torch.cross(a - p, t - p, dim=-1)
+    assert ((a2 - a) * normal).sum(-1).abs().max() < 1e-12  # in the plane of the clavicle and the target
+    # where neither the cap nor the target's side (phi: a turn past it goes away again) stops
+    # the turn, the target is at the arm's span, and a smaller turn would not do
+    cos_phi = torch.nn.functional.cosine_similarity(a - p, t - p, dim=-1)
+    phi = torch.arccos(cos_phi.clamp(-1, 1))
+    reached = ~inside & (angle < cap - 1e-9) & (angle < phi - 1e-6)
+    assert reached.float().mean() > 0.05
+    torch.testing.assert_close(after[reached], span[reached], atol=1e-9, rtol=0)
+    axis = torch.nn.functional.normalize(normal, dim=-1)
+    less = rotvec_to_matrix(axis * (angle - 1e-4)[:, None])
+    short = (t - p - (less @ (a - p)[..., None])[..., 0]).norm(dim=-1)
+    assert (short[reached] > span[reached]).all()
+    # a turn stopped by the cap still got nearer: the cap binds somewhere
+    capped = ~inside & (angle > cap - 1e-9)
+    assert capped.any() and (after[capped] < before[capped]).all()
+
+
+def limbs_without_clavicles(limbs, rot, root, ends):
+    """Limbs.reach as it was before the clavicle swing: each limb's two-bone IK from the
+    skeleton's own shoulder or hip (the reference the swing must leave untouched)."""
+    from onerig.kinematics import two_bone_ik
+    pos = limbs.skeleton(rot, root)
+    q = torch.eye(3, dtype=rot.dtype).expand(rot.shape).clone()
+    for k, ((ia, ib, ic), upper, lower, pole) in enumerate(zip(limbs.abc.tolist(), limbs.upper, limbs.lower,
+                                                               limbs.poles)):
+        q1, q2 = two_bone_ik(pos[..., ia, :], pos[..., ib, :], pos[..., ic, :], ends[..., k, :], pole)
+        q[..., upper, :, :] = q1[..., None, :, :]
+        q[..., lower, :, :] = (q2 @ q1)[..., None, :, :]
+    rot = q @ rot
+    return rot, limbs.skeleton(rot, root)
+
+
+@pytest.mark.parametrize("name", BUILTIN)
+def test_limbs_swing_the_clavicle_only_for_a_hand_out_of_reach(name):
+    """On each rig: a pose whose hands are within reach is drawn exactly as without the swing;
+    an out-of-reach hand gets nearer its point (and meets it where the cap allows), the
+    clavicle turns by at most the cap, bone lengths stay the rig's; a rig without clavicle
+    roles (R4) is drawn exactly as before."""
+    from onerig.kinematics import CLAVICLE_CAP, Limbs
+    rig = load_rig(name)
+    limbs = Limbs(rig)
+    g = torch.Generator().manual_seed(3)
+    n, j = 64, rig.num_joints
+    rot = rotvec_to_matrix(torch.randn(n, j, 3, generator=g, dtype=torch.float64) * 0.3)
+    root = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    pos = limbs.skeleton(rot, root)
+    ends = pos[:, limbs.ends] + torch.randn(n, 4, 3, generator=g, dtype=torch.float64) * 0.15
+    new_rot, new_pos = limbs.reach(rot, root, ends)
+    old_rot, old_pos = limbs_without_clavicles(limbs, rot, root, ends)
+    abc = limbs.abc.T
+    span = ((pos[:, abc[1]] - pos[:, abc[0]]).norm(dim=-1) + (pos[:, abc[2]] - pos[:, abc[1]]).norm(dim=-1)) * (1 - 1e-7)
+    out = (ends - pos[:, abc[0]]).norm(dim=-1) > span  # [n, 4] beyond reach of the unswung shoulder
+    arms = [k for k, clav in enumerate(limbs.clavicles) if clav is not None]
+    still = ~out[:, arms].any(-1) if arms else torch.ones(n, dtype=torch.bool)
+    assert still.any() and (~still).any() if arms else True
+    assert torch.equal(new_rot[still], old_rot[still]) and torch.equal(new_pos[still], old_pos[still])
+    if not arms:  # no clavicle role: nothing changes
+        assert name == "R4"
+        assert torch.equal(new_rot, old_rot) and torch.equal(new_pos, old_pos)
+    miss_new = (new_pos[:, limbs.ends] - ends).norm(dim=-1)
+    miss_old = (old_pos[:, limbs.ends] - ends).norm(dim=-1)
+    for k in arms:
+        clav, _ = limbs.clavicles[k]
+        turn = matrix_to_axis_angle(new_rot[:, clav] @ rot[:, clav].transpose(-1, -2)).norm(dim=-1)
+        assert turn.max() <= CLAVICLE_CAP + 1e-9
+        assert (turn[~out[:, k]] == 0).all()
+        o = out[:, k]
+        assert (miss_new[o, k] <= miss_old[o, k] + 1e-9).all() and (miss_new[o, k] < miss_old[o, k] - 1e-3).any()
+        # met where neither the cap nor the target's side of the clavicle (phi) stopped the turn
+        phi = torch.arccos(torch.nn.functional.cosine_similarity(
+            pos[:, abc[0, k]] - pos[:, clav], ends[:, k] - pos[:, clav], dim=-1).clamp(-1, 1))
+        free = o & (turn < CLAVICLE_CAP - 1e-6) & (turn < phi - 1e-6)
+        assert free.any() and (miss_new[free, k] < 1e-6).all()
+    par = torch.tensor(rig.parents)
+    child = torch.nonzero(par >= 0)[:, 0]
+    lengths = (new_pos[:, child] - new_pos[:, par[child]]).norm(dim=-1)
+    torch.testing.assert_close(lengths, torch.tensor(rig.bone_lengths)[None].expand_as(lengths), atol=1e-12, rtol=0)
+    # without a cap there is no swing: the drawing before it
+    rot0, pos0 = Limbs(rig, clavicle_cap=0.0).reach(rot, root, ends)
+    assert torch.equal(rot0, old_rot) and torch.equal(pos0, old_pos)

@@ -30,7 +30,7 @@ from onerig.kinematics import Limbs, matrix_to_6d, sixd_to_matrix
 from onerig.models.omg import OMG
 from onerig.rigs import Rig, parse_rig
 
-EVAL_VERSION = 3  # bumped when a metric is added or changes: cached evaluations are redone
+EVAL_VERSION = 4  # bumped when a metric is added or changes (4: the drawn pose swings its clavicles): cached evaluations are redone
 LEFT_AFTER = (10, 20, 30)  # frames after a spawn at which the distance still to go is reported
 
 
