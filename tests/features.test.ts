@@ -10,7 +10,7 @@ import { fileURLToPath } from 'node:url';
 import { describe, expect, it } from 'vitest';
 import { costsFromPose, controlFor, targetRotation } from '../web/core/features';
 import {
-  forwardKinematics, fromRootSpace, LIMB_ROLES, localFromGlobal, matrixTo6d, matrixToQuat, quatToMatrix, rootFrame,
+  CLAVICLE_CAP, forwardKinematics, fromRootSpace, LIMB_ROLES, localFromGlobal, matrixTo6d, matrixToQuat, quatToMatrix, rootFrame,
   rotationBetween, sixdToMatrix, toRootSpace,
 } from '../web/core/kinematics';
 import { dataLayout, parseManifest, type Block } from '../web/core/manifest';
@@ -91,6 +91,24 @@ describe.each([...catalog.rigs.keys()])('features of %s', (rigName) => {
       }
     }
     expect(unreachable, 'the fixture\'s right hand is out of reach').toBeGreaterThanOrEqual(1);
+    // both hands are beyond the arm's reach from the shoulder that plain FK draws; where the rig
+    // has clavicles (left_shoulder / right_shoulder roles) they swing, by at most CLAVICLE_CAP,
+    // and the left hand (1.5 cm beyond) is then met; R4 has none and its left hand stays short
+    const fk = flat(fx.forward_kinematics.pos), decoded = flat(fx.sixd_to_matrix);
+    for (const [k, side] of (['left', 'right'] as const).entries()) {
+      const [a, b, c] = LIMB_ROLES[2 * k].map((role) => rig.role(role));
+      expect(dist(moved, c, fk, a), `${side} hand beyond the arm's reach`).toBeGreaterThan(dist(fk, a, fk, b) + dist(fk, b, fk, c));
+      if (!rig.hasRole(`${side}_shoulder`)) continue;
+      const i = rig.role(`${side}_shoulder`);
+      let trace = 0; // of R_drawn R_decoded^T
+      for (let m = 0; m < 9; m++) trace += r[9 * i + m] * decoded[9 * i + m];
+      const turn = Math.acos(Math.min(1, (trace - 1) / 2));
+      expect(turn, `${side} clavicle turned`).toBeGreaterThan(0.01);
+      expect(turn, `${side} clavicle within its cap`).toBeLessThanOrEqual(CLAVICLE_CAP + 1e-5);
+    }
+    const hand = rig.role('left_hand'), short = dist(p, hand, moved, hand);
+    if (rig.hasRole('left_shoulder')) expect(short, 'left hand met after the swing').toBeLessThan(1e-6);
+    else expect(short, 'left hand short by 1.5 cm').toBeCloseTo(0.015, 5);
     for (let i = 1; i < j; i++) {
       const l = Math.hypot(rig.offsets[3 * i], rig.offsets[3 * i + 1], rig.offsets[3 * i + 2]);
       expect(Math.abs(dist(p, i, p, rig.parents[i]) - l), `bone ${i}`).toBeLessThan(1e-6);

@@ -185,6 +185,38 @@ export const LIMB_ROLES = (['left', 'right'] as const).flatMap((s) => [
 /** Where a straight limb bends (root space), per limb end: elbows down and back, knees forward. */
 export const LIMB_POLES = { hand: [0, -Math.SQRT1_2, -Math.SQRT1_2], foot: [0, 0, 1] } as const;
 
+/** The clavicle's largest turn toward a hand beyond the arm's reach (radians), CLAVICLE_CAP in Python. */
+export const CLAVICLE_CAP = (25 * Math.PI) / 180;
+
+/**
+ * The clavicle's turn that brings an arm within reach of its hand's target, as clavicle_swing
+ * in Python: the clavicle joint p, the arm's root a, middle b and end c (3-vectors at offsets
+ * in p) and the target t -> q0 (out, about p) in the plane of (a - p) and (t - p), by the
+ * smallest angle that brings a' = p + q0 (a - p) within the arm's span of t, at most
+ * min(phi, cap) (phi the angle between a - p and t - p). Exactly the identity where t is
+ * within the span, so a pose that reaches is left as it is.
+ */
+export function clavicleSwing(p: ArrayLike<number>, po: number, ao: number, bo: number, co: number,
+  t: ArrayLike<number>, to: number, cap: number, out: Arr, oo = 0): void {
+  const l1 = Math.hypot(p[bo] - p[ao], p[bo + 1] - p[ao + 1], p[bo + 2] - p[ao + 2]);
+  const l2 = Math.hypot(p[co] - p[bo], p[co + 1] - p[bo + 1], p[co + 2] - p[bo + 2]);
+  const span = (l1 + l2) * (1 - 1e-7);
+  const ax = p[ao] - p[po], ay = p[ao + 1] - p[po + 1], az = p[ao + 2] - p[po + 2];
+  const tx = t[to] - p[po], ty = t[to + 1] - p[po + 1], tz = t[to + 2] - p[po + 2];
+  const r = Math.hypot(ax, ay, az), d = Math.hypot(tx, ty, tz);
+  const nx = ay * tz - az * ty, ny = az * tx - ax * tz, nz = ax * ty - ay * tx;
+  const s = Math.hypot(nx, ny, nz);
+  const far = Math.hypot(t[to] - p[ao], t[to + 1] - p[ao + 1], t[to + 2] - p[ao + 2]) > span;
+  if (!far || !(s > 1e-9 * r * d)) {
+    axisAngleToMatrix(1, 0, 0, 0, out, oo);
+    return;
+  }
+  const phi = Math.atan2(s, ax * tx + ay * ty + az * tz);
+  const cosX = Math.min(Math.max((r * r + d * d - span * span) / Math.max(2 * r * d, 1e-12), -1), 1);
+  const theta = Math.min(Math.max(phi - Math.acos(cosX), 0), Math.min(phi, cap));
+  axisAngleToMatrix(nx / s, ny / s, nz / s, theta, out, oo);
+}
+
 // scratch for twoBoneIk (module-level: no allocation per call; the runtime is single-threaded)
 const ikV = new Float64Array(12);
 

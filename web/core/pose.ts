@@ -3,15 +3,17 @@
  * kinematics with the rig's own offsets, so bones keep their lengths whatever the network
  * predicts for positions; then each limb bent by two-bone IK so its hand or foot is where the
  * pose's positions put it (the model's positions and rotations disagree by centimetres, and
- * plain FK would draw a hand the model never placed). Root position: the predicted position of
- * joint 0. The mirror of DrawnPose / kinematics.Limbs in Python.
+ * plain FK would draw a hand the model never placed), an arm whose hand is beyond its reach
+ * first swinging its clavicle toward it (clavicleSwing, at most CLAVICLE_CAP). Root position:
+ * the predicted position of joint 0. The mirror of DrawnPose / kinematics.Limbs in Python.
  *
  * This is the one place the drawn pose is computed: the renderer draws it, the page's API
  * reports it (handPositions, pose), and contacts are tested on its hands (DrawnHands).
  */
 import type { Rig } from '../rig';
 import {
-  forwardKinematics, LIMB_POLES, LIMB_ROLES, localFromGlobal, matMul, sixdToMatrix, twoBoneIk,
+  CLAVICLE_CAP, clavicleSwing, forwardKinematics, LIMB_POLES, LIMB_ROLES, localFromGlobal, matMul, sixdToMatrix,
+  twoBoneIk,
 } from './kinematics';
 import type { Layout } from './manifest';
 
@@ -28,11 +30,17 @@ export class PoseToBones {
   /** per limb: the joints of its upper segment (turned by q1) and of its lower one (q2 q1) */
   private readonly upper: Int32Array[];
   private readonly lower: Int32Array[];
+  /** per limb: its clavicle joint (an arm's left_shoulder / right_shoulder role), or -1 */
+  private readonly clavicle: Int32Array;
+  /** per limb: the joints of the clavicle's segment (turned by q0), under the clavicle and above the upper arm */
+  private readonly clavicleSegment: Int32Array[];
   private readonly poles: Float64Array;
   private readonly fkPos: Float64Array;
   private readonly fkRot: Float64Array;
-  /** [4 limbs * 18]: q1 then q2 q1 of each limb */
+  /** [4 limbs * 27]: q0, q1 q0 and q2 q1 q0 of each limb */
   private readonly q: Float64Array;
+  /** the limb's root, middle and end joints turned with the clavicle by q0 [9] */
+  private readonly swung = new Float64Array(9);
   private readonly tmp = new Float64Array(9);
 
   /**
@@ -54,10 +62,16 @@ export class PoseToBones {
       (i) => under(this.abc[3 * k], i) && !under(this.abc[3 * k + 1], i))));
     this.lower = LIMB_ROLES.map((_, k) => Int32Array.from(all.filter(
       (i) => under(this.abc[3 * k + 1], i) && !under(this.abc[3 * k + 2], i))));
+    this.clavicle = Int32Array.from(LIMB_ROLES.map((limb) => {
+      const role = limb[0].replace('upper_arm', 'shoulder');
+      return role !== limb[0] && rig.hasRole(role) ? rig.role(role) : -1;
+    }));
+    this.clavicleSegment = LIMB_ROLES.map((_, k) => Int32Array.from(this.clavicle[k] < 0 ? [] : all.filter(
+      (i) => under(this.clavicle[k], i) && !under(this.abc[3 * k], i))));
     this.poles = Float64Array.from(LIMB_ROLES.flatMap((limb) => LIMB_POLES[limb[2].endsWith('hand') ? 'hand' : 'foot']));
     this.fkPos = new Float64Array(3 * j);
     this.fkRot = new Float64Array(9 * j);
-    this.q = new Float64Array(18 * LIMB_ROLES.length);
+    this.q = new Float64Array(27 * LIMB_ROLES.length);
   }
 
   /** A pose row at po -> joint positions outPos [J*3] and rotations outRot [J*9], root space. */
@@ -67,18 +81,40 @@ export class PoseToBones {
     localFromGlobal(this.parents, this.global, this.local);
     if (this.reach) {
       forwardKinematics(this.parents, this.offsets, this.local, pose, pos, this.fkPos, this.fkRot);
-      const q = this.q, tmp = this.tmp;
+      const q = this.q, tmp = this.tmp, fk = this.fkPos;
       for (let k = 0; k < this.upper.length; k++) {
-        const a = this.abc[3 * k], b = this.abc[3 * k + 1], c = this.abc[3 * k + 2], o = 18 * k;
-        twoBoneIk(this.fkPos, 3 * a, 3 * b, 3 * c, pose, pos + 3 * c, this.poles, 3 * k, q, o, q, o + 9);
-        matMul(q, o + 9, q, o, tmp); // q2 q1
-        for (let i = 0; i < 9; i++) q[o + 9 + i] = tmp[i];
-        this.turn(this.upper[k], o);
-        this.turn(this.lower[k], o + 9);
+        const a = this.abc[3 * k], b = this.abc[3 * k + 1], c = this.abc[3 * k + 2], o = 27 * k;
+        const cl = this.clavicle[k];
+        if (cl < 0) {
+          twoBoneIk(fk, 3 * a, 3 * b, 3 * c, pose, pos + 3 * c, this.poles, 3 * k, q, o + 9, q, o + 18);
+        } else {
+          clavicleSwing(fk, 3 * cl, 3 * a, 3 * b, 3 * c, pose, pos + 3 * c, CLAVICLE_CAP, q, o);
+          this.swing(cl, k, o);
+          twoBoneIk(this.swung, 0, 3, 6, pose, pos + 3 * c, this.poles, 3 * k, q, o + 9, q, o + 18);
+          matMul(q, o + 9, q, o, tmp); // q1 q0
+          for (let i = 0; i < 9; i++) q[o + 9 + i] = tmp[i];
+          this.turn(this.clavicleSegment[k], o);
+        }
+        matMul(q, o + 18, q, o + 9, tmp); // q2 q1 (q0)
+        for (let i = 0; i < 9; i++) q[o + 18 + i] = tmp[i];
+        this.turn(this.upper[k], o + 9);
+        this.turn(this.lower[k], o + 18);
       }
       localFromGlobal(this.parents, this.global, this.local);
     }
     forwardKinematics(this.parents, this.offsets, this.local, pose, pos, outPos, outRot);
+  }
+
+  /** swung = limb k's root, middle and end joints of fkPos turned about the clavicle cl by q0 (q at
+   * qo): x + (q0 - I)(x - p), which is x exactly where q0 is the identity. */
+  private swing(cl: number, k: number, qo: number): void {
+    const p = this.fkPos, q = this.q, s = this.swung;
+    for (let n = 0; n < 3; n++) {
+      const x = 3 * this.abc[3 * k + n], dx = p[x] - p[3 * cl], dy = p[x + 1] - p[3 * cl + 1], dz = p[x + 2] - p[3 * cl + 2];
+      s[3 * n] = p[x] + ((q[qo] - 1) * dx + q[qo + 1] * dy + q[qo + 2] * dz);
+      s[3 * n + 1] = p[x + 1] + (q[qo + 3] * dx + (q[qo + 4] - 1) * dy + q[qo + 5] * dz);
+      s[3 * n + 2] = p[x + 2] + (q[qo + 6] * dx + q[qo + 7] * dy + (q[qo + 8] - 1) * dz);
+    }
   }
 
   /** global[j] = q[qo..qo+9] global[j] for the joints of one segment. */

@@ -63,12 +63,18 @@ def feature_fixture(rig: Rig, x_test: np.ndarray, home: dict) -> dict:
     f64 = dict(dtype=torch.float64)
     trot = target_rotation(targets, torch.tensor(home["shoulder"], **f64), torch.tensor(home["hand_pos"], **f64),
                            torch.tensor(home["hand_rot"], **f64).view(2, 3, 3))
-    # the drawn pose of a pose whose positions disagree with its rotations: its ends moved (the
-    # right hand out of reach), the limbs bent to them (what PoseToBones draws)
+    # the drawn pose of a pose whose positions disagree with its rotations: its ends moved, the
+    # limbs bent to them (what PoseToBones draws). The left hand 1.5 cm beyond the straight arm
+    # from the shoulder (a clavicle's swing makes that up), the right hand far out of reach (its
+    # clavicle swings as far as it may), the feet within reach.
     limbs = Limbs(rig)
     moved = pos.clone()
-    moved[limbs.ends] += torch.tensor([[0.06, -0.05, 0.04], [0.03, 0.02, -0.04], [-0.5, 0.3, 0.9],
+    moved[limbs.ends] += torch.tensor([[0.0, 0.0, 0.0], [0.03, 0.02, -0.04], [-0.5, 0.3, 0.9],
                                        [-0.02, 0.03, 0.05]], dtype=torch.float64)
+    left = limbs.ends[0]
+    a, b, c = limbs.skeleton(mat, pos[0])[limbs.abc[0]]  # the left arm as FK draws it
+    out = torch.nn.functional.normalize(pos[left] - a, dim=0) * ((b - a).norm() + (c - b).norm() + 0.015)
+    moved[left] = torch.from_numpy(rounded(a + out)).double()
     moved_pose = pose.clone()
     moved_pose[slice(*input_layout(j)["pose"]["pos"])] = moved.flatten()
     drawn_rot, drawn_pos = limbs.reach(mat, moved[0], moved[limbs.ends])
