@@ -42,8 +42,8 @@ from onerig.models import build
 from onerig.models.layers import Discriminator
 from onerig.models.omg import OMG
 from onerig.rigs import parse_rig
-from onerig.train.checkpoint import (CHECKPOINT, CONFIG, METRICS, PREVIOUS, checkpoint_digest, load_model,
-                                     resume_checkpoint, run_config, save_checkpoint)
+from onerig.train.checkpoint import (CHECKPOINT, CONFIG, METRICS, PREVIOUS, checkpoint_digest, load_model, load_run,
+                                     resume_checkpoint, save_checkpoint)
 from onerig.train.config import TrainConfig
 from onerig.train.fast import FastRollout, autocast, effective_precision
 
@@ -82,14 +82,13 @@ def load_clips(cfg: TrainConfig):
 def source_pairs(cfg: TrainConfig, mine: dict):
     """For latent alignment: (source model, its rig's poses of cfg's training clips [N, T, 12J']).
     mine: cfg's own rig's dataset (load_dataset), whose clips the source's must pair with."""
-    src_cfg = run_config(cfg.warm_from)
+    src, src_cfg = load_run(cfg.warm_from)  # a run folder or a packed checkpoint
     path, d = _dataset(cfg.data, src_cfg["rig"])
     if d["X"].shape[:2] != mine["X"].shape[:2] or not np.array_equal(d["subset16"], mine["subset16"]):
         raise TrainError(f"{path}: {d['X'].shape[0]} clips of {d['X'].shape[1]} frames, {cfg.rig} has "
                          f"{mine['X'].shape[0]} of {mine['X'].shape[1]}; alignment needs datasets generated with the "
                          "same clip settings")
     x = d["X"][train_indices(cfg, d)]
-    src = load_model(cfg.warm_from)
     for p in src.parameters():
         p.requires_grad_(False)
     return src, torch.from_numpy(x[..., src.sl["S"]])
