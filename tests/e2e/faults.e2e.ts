@@ -8,6 +8,9 @@
  * promise or spinner waits forever.
  */
 import { createHash } from 'node:crypto';
+import { readFileSync } from 'node:fs';
+import { join } from 'node:path';
+import { fileURLToPath } from 'node:url';
 import type { Page, Route } from 'playwright-core';
 import { describe, expect, it } from 'vitest';
 import { openDemo, openHtml, useSite } from './browser';
@@ -16,6 +19,10 @@ import { openDemo, openHtml, useSite } from './browser';
 const site = useSite('/');
 
 const CORRUPT = Buffer.alloc(4096, 0x5a); // not an ONNX graph
+// the default view's model of each rig (the faults hit R2-R4's, the run fault R5's)
+const MANIFEST = JSON.parse(readFileSync(join(fileURLToPath(new URL('../..', import.meta.url)), 'public', 'models', 'manifest.json'), 'utf8'));
+const DV: Record<string, string> = Object.fromEntries((MANIFEST.default_view as string[]).map((id) => [id.split('-')[0], id]));
+const SHA_R4 = (MANIFEST.models as { id: string; sha256: string }[]).find((m) => m.id === DV.R4)!.sha256.slice(0, 12);
 const sha256 = (b: Buffer) => createHash('sha256').update(b).digest('hex');
 
 /** The routes of the faults: R2's file 404s, R3's is corrupt (and the manifest says so), R4's has one byte changed. */
@@ -23,13 +30,13 @@ async function injectFaults(page: Page): Promise<void> {
   await page.route('**/models/manifest.json', async (route: Route) => {
     const response = await route.fetch();
     const json = await response.json();
-    const m = json.models.find((x: { id: string }) => x.id === 'R3-fe-moe-E3');
+    const m = json.models.find((x: { id: string }) => x.id === DV.R3);
     Object.assign(m, { bytes: CORRUPT.length, sha256: sha256(CORRUPT) });
     await route.fulfill({ response, json });
   });
-  await page.route('**/models/R2-fe-moe-E3.onnx', (route) => route.fulfill({ status: 404, body: 'not here' }));
-  await page.route('**/models/R3-fe-moe-E3.onnx', (route) => route.fulfill({ status: 200, body: CORRUPT, contentType: 'application/octet-stream' }));
-  await page.route('**/models/R4-fe-moe-E3.onnx', async (route) => {
+  await page.route(`**/models/${DV.R2}.onnx`, (route) => route.fulfill({ status: 404, body: 'not here' }));
+  await page.route(`**/models/${DV.R3}.onnx`, (route) => route.fulfill({ status: 200, body: CORRUPT, contentType: 'application/octet-stream' }));
+  await page.route(`**/models/${DV.R4}.onnx`, async (route) => {
     const response = await route.fetch();
     const body = await response.body();
     body[body.length >> 1] ^= 0xff;
@@ -59,13 +66,13 @@ describe('the demo page under faults', () => {
     });
     await page.keyboard.press('v'); // the panel's "all rigs" view: R1 .. R5, as a visitor switches to it
     await expect.poll(() => page.evaluate(() => (window as any).oneRig.characters().map((c: any) => c.model)), { timeout: 60_000 })
-      .toEqual(['R1-fe-moe-E1', 'R5-fe-moe-E3']);
+      .toEqual(['R1-fe-moe-E1', DV.R5]);
     const errors = await page.evaluate(() => (window as any).errors) as { id?: string; message: string }[];
     console.log('errors of the five-rig view:', JSON.stringify(errors));
     expect(errors.map((e) => e.id)).toEqual(['c1', 'c2', 'c3']);
-    expect(errors[0].message).toMatch(/^R2-fe-moe-E3\.onnx: HTTP 404 from http:\/\/\S+\/models\/R2-fe-moe-E3\.onnx$/);
-    expect(errors[1].message).toMatch(/^R3-fe-moe-E3\.onnx: session failed: /);
-    expect(errors[2].message).toMatch(/^R4-fe-moe-E3\.onnx: sha256 [0-9a-f]{12}… does not match the manifest's 38fc23627d17…$/);
+    expect(errors[0].message).toMatch(new RegExp(`^${DV.R2}\\.onnx: HTTP 404 from http://\\S+/models/${DV.R2}\\.onnx$`));
+    expect(errors[1].message).toMatch(new RegExp(`^${DV.R3}\\.onnx: session failed: `));
+    expect(errors[2].message).toMatch(new RegExp(`^${DV.R4}\\.onnx: sha256 [0-9a-f]{12}… does not match the manifest's ${SHA_R4}…$`));
     // on the page: one alert per fault, nothing left loading
     const toasts = page.locator('#toasts .toast.error');
     await expect.poll(() => toasts.count()).toBe(3);
@@ -89,12 +96,12 @@ describe('the demo page under faults', () => {
 
     // a run that throws mid-way (the test hook): R5 stops where it is, R1 runs on
     const t0 = Date.now();
-    await page.evaluate(() => (window as any).oneRig.view.client.request({ type: 'fault', model: 'R5-fe-moe-E3', after: 3 }));
+    await page.evaluate((model) => (window as any).oneRig.view.client.request({ type: 'fault', model, after: 3 }), DV.R5);
     const c = await posesAfter(page, ['c0', 'c4'], 10);
     const d = await posesAfter(page, ['c0', 'c4'], 10);
     expect(Date.now() - t0, 'the steps after the fault return').toBeLessThan(20_000);
     const last = (await page.evaluate(() => (window as any).errors.at(-1))) as { id: string; message: string };
-    expect(last).toEqual({ id: 'c4', message: 'R5-fe-moe-E3.onnx: run failed: a fault from the test hook' });
+    expect(last).toEqual({ id: 'c4', message: `${DV.R5}.onnx: run failed: a fault from the test hook` });
     expect(moved(c[0], d[0]), 'R1 keeps moving').toBeGreaterThan(0.001);
     expect(moved(c[1], d[1]), 'R5 stands where it stopped').toBe(0);
     expect([...c, ...d].flat().every(Number.isFinite)).toBe(true);
@@ -154,7 +161,7 @@ describe('the demo page under faults', () => {
 describe('<one-rig-reach> under faults', () => {
   it('a widget whose model 404s shows it and sends an error event; the widget beside it runs; a later good rig loads it', async () => {
     const page = await site.browser.newPage({ viewport: { width: 800, height: 400 } });
-    await page.route('**/models/R3-fe-moe-E3.onnx', (route) => route.fulfill({ status: 404, body: 'not here' }));
+    await page.route(`**/models/${DV.R3}.onnx`, (route) => route.fulfill({ status: 404, body: 'not here' }));
     await openHtml(page, `${site.url}widgets.html`, '<!doctype html><html><head><meta charset="utf-8"><title>faults</title>'
       + '<script type="module" src="./one-rig-reach.js"></script></head><body></body></html>');
     const res = await page.evaluate(async () => {
@@ -197,10 +204,10 @@ describe('<one-rig-reach> under faults', () => {
     // one event each, whichever came first
     expect(res.log).toHaveLength(2);
     expect(res.log).toContain('good ready R1-fe-moe-E1');
-    expect(res.log.find((x) => x.startsWith('bad '))).toMatch(/^bad error R3-fe-moe-E3\.onnx: HTTP 404 from http:\/\/\S+\/models\/R3-fe-moe-E3\.onnx$/);
+    expect(res.log.find((x) => x.startsWith('bad '))).toMatch(new RegExp(`^bad error ${DV.R3}\\.onnx: HTTP 404 from http://\\S+/models/${DV.R3}\\.onnx$`));
     expect(res.shown).toBe(true);
-    expect(res.text).toMatch(/^one-rig-reach: R3-fe-moe-E3\.onnx: HTTP 404 from /);
-    expect(res.target).toMatch(/^one-rig-reach: no character loaded \(R3-fe-moe-E3\.onnx: HTTP 404 from .*\)$/);
+    expect(res.text).toMatch(new RegExp(`^one-rig-reach: ${DV.R3}\\.onnx: HTTP 404 from `));
+    expect(res.target).toMatch(new RegExp(`^one-rig-reach: no character loaded \\(${DV.R3}\\.onnx: HTTP 404 from .*\\)$`));
     expect(res.model).toBe('');
     expect(res.fault).toMatch(/^fault is a test hook/);
     expect(res.stepped, 'the good widget runs on').toBeGreaterThan(10);
@@ -212,7 +219,7 @@ describe('<one-rig-reach> under faults', () => {
       await done;
       return { model: bad.model, hidden: bad.shadowRoot.querySelector('.error').hidden };
     });
-    expect(after).toEqual({ model: 'R4-fe-moe-E3', hidden: true });
+    expect(after).toEqual({ model: DV.R4, hidden: true });
     await page.close();
   });
 });

@@ -180,7 +180,8 @@ def test_precision_defaults_by_profile():
     assert TrainConfig(model="fe-moe").resolved().precision == "bf16"  # the core: 3840 steps
     assert TrainConfig(model="fe-lstm").resolved().precision == "bf16"
     assert TrainConfig(experiment="E0").resolved().precision == "bf16"
-    assert TrainConfig(experiment="E4").resolved().precision == "fp32"  # 200 steps: compiling would not pay
+    assert TrainConfig(model="fs-moe", experiment="E4").resolved().precision == "fp32"  # 200 steps: compiling would not pay
+    assert TrainConfig(experiment="E4").resolved().precision == "bf16"  # FE-MoE E4: 1,000 steps
     assert TrainConfig(model="fs-moe", experiment="E3").resolved().precision == "fp32"
     assert TrainConfig(experiment="E3").resolved().precision == "bf16"  # FE-MoE E3: 1,000 steps
     assert TrainConfig(profile="tiny").resolved().precision == "fp32"

@@ -185,10 +185,13 @@ def test_profile_budgets_resolve_and_options_override():
     assert e1.ema == 0.0 and TrainConfig(model="fe-moe", ema=0.0).resolved().ema == 0.0
     e3 = TrainConfig(model="fs-moe", experiment="E3", lr_step=7, window_fraction=1.0).resolved()
     assert (e3.epochs, e3.window_fraction, e3.lr_step, e3.window, e3.cost_weight) == (40, 1.0, 7, 13, 0.0)
-    # the default view's transfer has its own "E3:fe-moe" entry; E2 and E4 of FE-MoE keep the group's
-    fe3 = TrainConfig(experiment="E3").resolved()
-    assert (fe3.epochs, fe3.window_fraction, fe3.cost_weight, fe3.precision) == (200, 0.5, 1.0, "bf16")
-    assert TrainConfig(experiment="E4").resolved().epochs == 40
+    # the default view's transfer (E4) and the headline E3 have their own "E4:fe-moe" and
+    # "E3:fe-moe" entries; E2 of FE-MoE and the other models' E4 keep the group's
+    for ex in ("E3", "E4"):
+        fe = TrainConfig(experiment=ex).resolved()
+        assert (fe.epochs, fe.window_fraction, fe.cost_weight, fe.precision) == (200, 0.5, 1.0, "bf16")
+    assert TrainConfig(model="fs-moe", experiment="E4").resolved().epochs == 40
+    assert TrainConfig(experiment="E2").resolved().epochs == 40
     assert TrainConfig(experiment="E3", cost_weight=0.0).resolved().cost_weight == 0.0
     assert TrainConfig(experiment="E3", window=31).resolved().window == 31
     assert TrainConfig(profile="paper").resolved().lr == 1e-4

@@ -5,7 +5,8 @@
  *   <one-rig-reach rig="R4" technique="fe" start="warm-frozen" autoplay></one-rig-reach>
  *
  * Attributes (all live): rig, technique (fe | fc-cat | fs), mogen (moe | lstm), start (reference |
- * cold | warm-frozen | warm-tuned), models (base URL of manifest.json and the .onnx files;
+ * cold | warm-frozen | warm-tuned; default: the start of the rig's model in the manifest's
+ * default view, else reference on R1 and warm-frozen elsewhere), models (base URL of manifest.json and the .onnx files;
  * default: models/ next to this module), autoplay, interactive ("false" turns click-to-place
  * off), camera (front | three-quarter | side), background (a CSS colour or "transparent").
  * Methods: setTarget(hand, [x, y, z]), handPositions(), pose(), stats(); property `ready`. The hands
@@ -169,7 +170,9 @@ export class OneRigReach extends HTMLElement {
     if (!cat.rigs.has(rig)) throw new Error(`unknown rig "${rig}"; known: ${[...cat.rigs.keys()].join(', ')}`);
     const technique = this.getAttribute('technique') || 'fe';
     const mogen = this.getAttribute('mogen') || 'moe';
-    const start = this.getAttribute('start') || (rig === 'R1' ? 'reference' : 'warm-frozen');
+    const shipped = cat.manifest.default_view.map((id) => cat.models.get(id))
+      .find((m) => m?.rig === rig && m.technique === technique && m.mogen === mogen);
+    const start = this.getAttribute('start') || shipped?.start || (rig === 'R1' ? 'reference' : 'warm-frozen');
     if (!STARTS.includes(start as Start)) throw new Error(`start must be one of ${STARTS.join(', ')}, not "${start}"`);
     const camera = this.getAttribute('camera') || 'three-quarter';
     if (!(camera in CAMERAS)) throw new Error(`camera must be one of ${Object.keys(CAMERAS).join(', ')}, not "${camera}"`);

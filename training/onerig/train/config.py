@@ -56,6 +56,8 @@ PROFILES = {
             # the default view's transfer: five times the E3 steps on the bf16 path, and the
             # loss on the fed-back costs (docs/training.md, "Reaching with the hand you see")
             "E3:fe-moe": Budget(200, (1, 2), window_fraction=0.5, cost_weight=1.0),
+            # the default view's R2-R5: E4 with E3's recipe (the core tuned too, from R1's)
+            "E4:fe-moe": Budget(200, (1, 2), window_fraction=0.5, cost_weight=1.0),
             # the LSTM keeps every window (fewer cost it contact accuracy)
             "E1:fe-lstm": Budget(20, (1, 2))},
     "tiny": {"E0": Budget(2, (), 4, precision="fp32"), "E1": Budget(2, (1,), 4, precision="fp32"),
