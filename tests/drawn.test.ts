@@ -28,7 +28,7 @@ vi.mock('../web/render/scene', async (importActual) => {
         stage.renders.push(fn);
         return () => stage.renders.splice(stage.renders.indexOf(fn), 1);
       },
-      start() {}, stop() {}, dispose() {}, frame() {},
+      start() {}, stop() {}, dispose() {}, frame() {}, invalidate() {}, willRender: true,
     }),
   };
 });
@@ -44,19 +44,22 @@ const TOL = 1e-5; // m
 type Message = { data: unknown };
 type Vec3 = [number, number, number];
 
-/** The page's end of the worker and the worker's `self`, joined in this process. */
+/** The page's end of the worker and the worker's `self`, joined in this process. A message is
+ * copied when posted, its transfer list moved, as postMessage does (the worker reuses its objects). */
 const page = {
   onmessage: null as ((e: Message) => void) | null,
   onerror: null as ((e: unknown) => void) | null,
-  postMessage(m: unknown) {
-    queueMicrotask(() => workerSelf.onmessage?.({ data: m }));
+  postMessage(m: unknown, transfer: Transferable[] = []) {
+    const copy = structuredClone(m, { transfer });
+    queueMicrotask(() => workerSelf.onmessage?.({ data: copy }));
   },
   terminate() {},
 };
 const workerSelf = {
   onmessage: null as ((e: Message) => void) | null,
-  postMessage(m: unknown) {
-    queueMicrotask(() => page.onmessage?.({ data: m }));
+  postMessage(m: unknown, transfer: Transferable[] = []) {
+    const copy = structuredClone(m, { transfer });
+    queueMicrotask(() => page.onmessage?.({ data: copy }));
   },
 };
 

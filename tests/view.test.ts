@@ -19,7 +19,7 @@ vi.mock('../web/render/scene', async (importActual) => {
   return {
     ...actual,
     createStage: () => ({
-      scene: new Scene(), onFrame: () => () => undefined, start() {}, stop() {}, dispose() {}, frame() {},
+      scene: new Scene(), onFrame: () => () => undefined, start() {}, stop() {}, dispose() {}, frame() {}, invalidate() {},
     }),
   };
 });

@@ -140,7 +140,7 @@ function apply() {
 const readout = $('#readout');
 const badge = $('#backend');
 let fpsFrames = 0, fpsT0 = performance.now(), fps = 0;
-view.stage.onFrame(() => {
+view.on('render', () => { // frames drawn (the stage draws on demand: none while paused and untouched)
   fpsFrames++;
   const now = performance.now();
   if (now - fpsT0 > 500) {

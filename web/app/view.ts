@@ -107,6 +107,14 @@ export function workerClient(): SimClient {
   return sharedClient;
 }
 
+/** dst[0..n) = src[from..from+n) (a loop: no subarray view per call) */
+function copyRow(src: Float32Array, from: number, dst: Float32Array, n: number): void {
+  for (let i = 0; i < n; i++) dst[i] = src[from + i];
+}
+
+/** after the last frame from the worker, how long the view keeps animating (ms) */
+const LIVE_MS = 250;
+
 const _ndc = new Vector2();
 const _p3 = new Float64Array(3);
 
@@ -137,24 +145,36 @@ export class OneRigView {
   private readonly offs: (() => void)[] = [];
   private disposed = false;
   private frameWaiters: { frame: number; resolve: () => void }[] = [];
+  /** per worker group: its characters by index in the group, and the layout of its frame data */
+  private byGroup = new Map<string, { slots: (Slot | undefined)[]; layout: ReturnType<typeof frameLayout> | null }>();
   private lastFrame = 0;
+  private lastFrameAt = -Infinity; // performance.now() of the last frame from the worker
   private lastStats: Stats | null = null;
 
   constructor(readonly container: HTMLElement, readonly options: ViewOptions) {
     this.client = options.client ?? workerClient();
-    this.stage = createStage(container, { preserveDrawingBuffer: options.preserveDrawingBuffer });
+    this.stage = createStage(container, { preserveDrawingBuffer: options.preserveDrawingBuffer, renderOnDemand: true });
     this.offs.push(this.client.on('frame', (m) => this.onFrame(m)));
     this.offs.push(this.client.on('notice', (m) => this.emit('notice', { message: m.message })));
     this.offs.push(this.client.on('error', (m) => this.onError(m)));
     this.offs.push(this.client.on('progress', (m) => this.emit('progress', m)));
-    // drawing happens once per rendered frame, however many simulation frames arrived
+    // drawing happens once per rendered frame, however many simulation frames arrived; a page
+    // that gets no frames (paused) and is not touched draws nothing (the stage renders on demand)
     this.offs.push(this.stage.onFrame((_dt, time) => {
-      for (const s of this.slots) {
-        if (s.dirty) this.draw(s);
-        s.dirty = false;
-        s.gizmos.update(time);
+      const slots = this.slots;
+      const live = performance.now() - this.lastFrameAt < LIVE_MS; // frames are coming: animate the gizmos too
+      let drew = false;
+      for (let i = 0; i < slots.length; i++) {
+        const s = slots[i];
+        if (s.dirty) {
+          this.draw(s);
+          s.dirty = false;
+          drew = true;
+        }
+        if (live) s.gizmos.update(time);
       }
-      this.emit('render', { time });
+      if (live || drew) this.stage.invalidate();
+      if (this.stage.willRender) this.emit('render', { time });
     }));
     if (options.interactive !== false) this.bindPointer();
     this.ready = this.init();
@@ -229,6 +249,7 @@ export class OneRigView {
       };
     });
     this.slots = slots;
+    this.indexGroups();
     for (const [mid, count] of byModel) {
       const group = `${this.prefix}-${gen}-${mid}`;
       try {
@@ -253,9 +274,21 @@ export class OneRigView {
       this.dragDetach = this.dragSlot = null;
     }
     this.stage.scene.remove(s.root);
+    this.stage.invalidate();
     s.mannequin.dispose();
     s.gizmos.dispose();
     this.slots = this.slots.filter((x) => x !== s);
+    this.indexGroups();
+  }
+
+  /** byGroup from the slots (when they change; onFrame reads it every frame). */
+  private indexGroups(): void {
+    this.byGroup.clear();
+    for (const s of this.slots) {
+      let g = this.byGroup.get(s.group);
+      if (!g) this.byGroup.set(s.group, (g = { slots: [], layout: null }));
+      g.slots[s.index] = s;
+    }
   }
 
   /** A worker error: one group's (its characters are marked, and named in the event) or everyone's. */
@@ -316,7 +349,8 @@ export class OneRigView {
     // reflect it now (the worker's next frame brings the orientation too)
     const h = hand === 'left' ? 0 : 1, o = s.layout.control.targetPos.start + 3 * h;
     s.control.set(root ?? s.home.subarray(o, o + 3), o);
-    s.gizmos.setTarget(h, s.control.subarray(o, o + 3));
+    s.gizmos.setTarget(h, s.control, o);
+    this.stage.invalidate();
   }
 
   /**
@@ -407,6 +441,7 @@ export class OneRigView {
       s.gizmos.setTrailVisible(on);
       if (!on) s.gizmos.clearTrail();
     }
+    this.stage.invalidate();
   }
 
   async dispose(): Promise<void> {
@@ -418,31 +453,43 @@ export class OneRigView {
   }
 
   // ---- frames from the worker --------------------------------------------------------------
+  // Allocates nothing of its own per frame: the group's slots and frame layout are looked up
+  // (byGroup), rows copied with plain loops (no subarray views), the waiters compacted in place.
   private onFrame(m: FrameMessage): void {
-    for (const g of m.groups) {
-      const lay = frameLayout(g);
-      for (const s of this.slots) {
-        if (s.group !== g.group) continue;
-        const i = s.index;
-        s.pose.set(g.data.subarray(lay.pose + i * g.poseWidth, lay.pose + (i + 1) * g.poseWidth));
-        s.control.set(g.data.subarray(lay.control + i * g.controlWidth, lay.control + (i + 1) * g.controlWidth));
-        s.gating.set(g.data.subarray(lay.gating + g.experts * i, lay.gating + g.experts * (i + 1)));
-        s.dist.set(g.data.subarray(lay.dist + 2 * i, lay.dist + 2 * i + 2));
+    for (let k = 0; k < m.groups.length; k++) {
+      const g = m.groups[k], mine = this.byGroup.get(g.group);
+      if (!mine) continue; // another view's group (shared worker)
+      let lay = mine.layout;
+      if (!lay || lay.size !== g.data.length) lay = mine.layout = frameLayout(g);
+      const d = g.data;
+      for (let i = 0; i < mine.slots.length; i++) {
+        const s = mine.slots[i];
+        if (!s) continue; // a character that left the stage
+        copyRow(d, lay.pose + i * g.poseWidth, s.pose, g.poseWidth);
+        copyRow(d, lay.control + i * g.controlWidth, s.control, g.controlWidth);
+        copyRow(d, lay.gating + i * g.experts, s.gating, g.experts);
+        copyRow(d, lay.dist + 2 * i, s.dist, 2);
         s.dirty = s.stale = true;
         if (this.trails) this.pushTrails(s);
       }
     }
-    for (const c of m.contacts) {
-      const s = this.slots.find((x) => x.group === c.group && x.index === c.index);
+    for (let k = 0; k < m.contacts.length; k++) {
+      const c = m.contacts[k], s = this.byGroup.get(c.group)?.slots[c.index];
       if (s) this.emit('contact', { id: s.id, hand: c.hand, frame: c.frame });
     }
     this.lastFrame = m.frame;
+    this.lastFrameAt = performance.now();
     this.lastStats = m.stats;
-    this.emit('frame', { frame: m.frame, stats: m.stats });
-    this.frameWaiters = this.frameWaiters.filter((w) => {
-      if (w.frame <= m.frame) w.resolve();
-      return w.frame > m.frame;
-    });
+    if (this.listeners.get('frame')?.size) this.emit('frame', { frame: m.frame, stats: m.stats });
+    const w = this.frameWaiters;
+    if (w.length) {
+      let kept = 0;
+      for (let k = 0; k < w.length; k++) {
+        if (w[k].frame <= m.frame) w[k].resolve();
+        else w[kept++] = w[k];
+      }
+      w.length = kept;
+    }
   }
 
   /**
@@ -460,7 +507,7 @@ export class OneRigView {
     s.mannequin.update(s.pos, s.rot);
     const radius = s.entry.reach.contact_radius, o = s.layout.control.targetPos.start;
     for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) {
-      s.gizmos.setTarget(h, s.control.subarray(o + 3 * h, o + 3 * h + 3));
+      s.gizmos.setTarget(h, s.control, o + 3 * h);
       s.gizmos.setContact(h, inContact(s.dist[h], radius));
     }
   }
@@ -487,11 +534,15 @@ export class OneRigView {
       if (this.slots.some((s) => s.gizmos.busy)) return; // or moves a target's handles
       void this.placeAt(e.clientX, e.clientY).catch((err) => this.emit('error', { message: String(err.message ?? err) }));
     };
+    // a pointer over the canvas may light a drag handle or move a target: draw (on demand)
+    const redraw = () => this.stage.invalidate();
     el.addEventListener('pointerdown', onDown);
     el.addEventListener('pointerup', onUp);
+    el.addEventListener('pointermove', redraw);
     this.offs.push(() => {
       el.removeEventListener('pointerdown', onDown);
       el.removeEventListener('pointerup', onUp);
+      el.removeEventListener('pointermove', redraw);
     });
   }
 

@@ -64,26 +64,28 @@ export class Autoplay {
     for (let k = 0; k < n; k++) if (Math.cos((2 * Math.PI * k) / n) >= -1e-9) this.frontal.push(k);
   }
 
-  /** Call once per frame; spawns new targets when due. */
+  /** Call once per frame; spawns new targets when due (allocates nothing). */
   tick(frame: number, spawn: Spawn): void {
     if (frame < this.next) return;
-    const [t0, t1] = this.reach.reach_time;
-    this.next = frame + Math.round(this.fps * (t0 + t1 + 0.6 + 0.8 * this.random()));
+    const t = this.reach.reach_time;
+    this.next = frame + Math.round(this.fps * (t[0] + t[1] + 0.6 + 0.8 * this.random()));
     if (this.random() < 0.15) {
       spawn(0, null);
       spawn(1, null);
       return;
     }
-    const pick = (out: Float64Array) => {
-      const level = Math.floor(this.random() * this.reach.levels);
-      const k = this.frontal[Math.floor(this.random() * this.frontal.length)];
-      const radius = this.reach.radii[Math.floor(this.random() * this.reach.radii.length)];
-      spawnPoint(this.reach, level * this.reach.points_per_level + k, radius, out);
-    };
-    pick(this.a);
-    pick(this.b);
-    const [l, r] = this.a[0] >= this.b[0] ? [this.a, this.b] : [this.b, this.a];
-    spawn(0, l);
-    spawn(1, r);
+    this.pick(this.a);
+    this.pick(this.b);
+    const aLeft = this.a[0] >= this.b[0]; // the point further to the character's left (+X) is the left hand's
+    spawn(0, aLeft ? this.a : this.b);
+    spawn(1, aLeft ? this.b : this.a);
+  }
+
+  /** A random frontal spawn point into out. */
+  private pick(out: Float64Array): void {
+    const level = Math.floor(this.random() * this.reach.levels);
+    const k = this.frontal[Math.floor(this.random() * this.frontal.length)];
+    const radius = this.reach.radii[Math.floor(this.random() * this.reach.radii.length)];
+    spawnPoint(this.reach, level * this.reach.points_per_level + k, radius, out);
   }
 }

@@ -4,6 +4,11 @@
  *
  * Characters stand on the ground (y = 0) in a row along X, `placements(n, spacing)` apart;
  * the shadow camera covers up to 5 characters 1.6 m apart (x in [-3.2, 3.2]) with reach room.
+ *
+ * Rendering on demand (StageOptions.renderOnDemand): the loop still runs every animation
+ * frame (callbacks, orbit damping), but draws only when something asked for it (invalidate():
+ * a new pose, a moved target), the camera moved, or the canvas was resized; a paused, untouched
+ * page draws nothing.
  */
 import {
   ACESFilmicToneMapping, BackSide, Box3, Color, DirectionalLight, Fog, HemisphereLight, Matrix4,
@@ -32,8 +37,15 @@ export interface Stage {
    * `margin` (default 1.15).
    */
   frame(targets: readonly Object3D[] | Box3, margin?: number): void;
-  /** Register a per-frame callback (dt and time in seconds); returns its remover. */
+  /** Register a per-frame callback (dt and time in seconds); returns its remover. Callbacks run
+   * every animation frame, after the orbit controls' update, before the frame is drawn (if it is). */
   onFrame(cb: FrameCallback): () => void;
+  /** Draw at the next animation frame (renderOnDemand; otherwise every frame is drawn anyway). */
+  invalidate(): void;
+  /** Whether this animation frame will be drawn (read it in an onFrame callback). */
+  readonly willRender: boolean;
+  /** frames drawn so far */
+  readonly rendered: number;
   start(): void;
   stop(): void;
   /** Render one frame now (callbacks not run). */
@@ -52,6 +64,8 @@ export interface StageOptions {
   pixelRatio?: number;
   /** keep the drawing buffer for screenshots (default false) */
   preserveDrawingBuffer?: boolean;
+  /** draw only when invalidated, the camera moved or the canvas resized (default false: every frame) */
+  renderOnDemand?: boolean;
 }
 
 /** x offsets of n characters `spacing` apart, centred on 0 (e.g. 3, 1.6 -> [-1.6, 0, 1.6]). */
@@ -218,18 +232,29 @@ export function createStage(container: HTMLElement, options: StageOptions = {}):
 
   const callbacks: FrameCallback[] = [];
   let last = -1;
+  const onDemand = options.renderOnDemand ?? false;
+  let invalid = true; // draw the first frame
+  let rendered = 0;
+  const invalidate = () => {
+    invalid = true;
+  };
+  controls.addEventListener('change', invalidate); // orbiting, zooming, damping, frame()
 
   function render(): void {
     sky.position.copy(camera.position);
     renderer.render(scene, camera);
+    rendered++;
   }
 
   function loop(ms: number): void {
     const t = ms / 1000;
     const dt = last < 0 ? 0 : Math.min(0.1, t - last);
     last = t;
+    controls.update(dt); // a moved camera invalidates (its change event)
+    if (!onDemand) invalid = true;
     for (let i = 0; i < callbacks.length; i++) callbacks[i](dt, t);
-    controls.update(dt);
+    if (!invalid) return;
+    invalid = false;
     render();
   }
 
@@ -238,6 +263,7 @@ export function createStage(container: HTMLElement, options: StageOptions = {}):
     renderer.setSize(w, h);
     camera.aspect = w / h;
     camera.updateProjectionMatrix();
+    invalid = true;
   }
   const observer = new ResizeObserver(resize);
   observer.observe(container);
@@ -288,6 +314,13 @@ export function createStage(container: HTMLElement, options: StageOptions = {}):
       gridUniforms.gridOpacity.value = v;
     },
     frame,
+    invalidate,
+    get willRender() {
+      return invalid;
+    },
+    get rendered() {
+      return rendered;
+    },
     onFrame(cb) {
       callbacks.push(cb);
       return () => {
@@ -297,6 +330,7 @@ export function createStage(container: HTMLElement, options: StageOptions = {}):
     },
     start() {
       last = -1;
+      invalid = true;
       renderer.setAnimationLoop(loop);
     },
     stop() {
@@ -307,6 +341,7 @@ export function createStage(container: HTMLElement, options: StageOptions = {}):
     dispose() {
       renderer.setAnimationLoop(null);
       observer.disconnect();
+      controls.removeEventListener('change', invalidate);
       controls.dispose();
       callbacks.length = 0;
       skyGeo.dispose();

@@ -198,9 +198,9 @@ export class TargetGizmos {
     this.setTarget(1, [-0.3, 1.2, 0.4]);
   }
 
-  /** Move a target (root space). */
-  setTarget(hand: Hand, p: ArrayLike<number>): void {
-    this.gizmos[hand].root.position.fromArray(p);
+  /** Move a target to p[o..o+3] (root space). */
+  setTarget(hand: Hand, p: ArrayLike<number>, o = 0): void {
+    this.gizmos[hand].root.position.fromArray(p, o);
     this.layout(hand);
   }
 

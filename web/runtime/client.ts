@@ -5,7 +5,9 @@
  * that fails to start or dies (its `error` event) settles every request still waiting with that
  * error, so no caller waits for a reply that will never come.
  */
-import type { ErrorMessage, FrameMessage, NoticeMessage, ProgressMessage, Replies, RequestBody, WorkerMessage } from './protocol';
+import type {
+  ErrorMessage, FrameMessage, NoticeMessage, ProgressMessage, RecycleMessage, Replies, RequestBody, WorkerMessage,
+} from './protocol';
 
 type Pushed = FrameMessage | ProgressMessage | NoticeMessage | ErrorMessage;
 type Listener<T extends Pushed['type']> = (m: Extract<Pushed, { type: T }>) => void;
@@ -14,6 +16,9 @@ export class SimClient {
   private nextId = 1;
   private readonly waiting = new Map<number, { resolve: (v: unknown) => void; reject: (e: Error) => void }>();
   private readonly listeners = new Map<string, Set<(m: never) => void>>();
+  /** the recycle message and its transfer list, reused for every frame (postMessage copies them) */
+  private readonly recycle: RecycleMessage = { type: 'recycle', buffers: [] };
+  private readonly recycleTransfer: Transferable[] = [];
 
   constructor(readonly worker: Worker) {
     worker.onmessage = (e: MessageEvent<WorkerMessage>) => this.receive(e.data);
@@ -51,7 +56,8 @@ export class SimClient {
   }
 
   private emit(m: Pushed): void {
-    for (const fn of this.listeners.get(m.type) ?? []) (fn as (x: Pushed) => void)(m);
+    const set = this.listeners.get(m.type);
+    if (set) for (const fn of set) (fn as (x: Pushed) => void)(m);
   }
 
   private receive(m: WorkerMessage): void {
@@ -65,8 +71,14 @@ export class SimClient {
     }
     this.emit(m);
     if (m.type === 'frame') {
-      const buffers = m.groups.map((g) => g.data);
-      this.worker.postMessage({ type: 'recycle', buffers }, buffers.map((b) => b.buffer));
+      const { buffers } = this.recycle, transfer = this.recycleTransfer;
+      buffers.length = transfer.length = m.groups.length;
+      for (let k = 0; k < m.groups.length; k++) {
+        buffers[k] = m.groups[k].data;
+        transfer[k] = m.groups[k].data.buffer;
+      }
+      this.worker.postMessage(this.recycle, transfer);
+      buffers.length = transfer.length = 0; // hold no detached buffers
     }
   }
 }

@@ -16,7 +16,22 @@ export class SessionError extends Error {
   }
 }
 
-/** The step runner of one session. Input tensors wrap the rollout's own buffers (no copy). */
+/** The feeds of one rollout's inputs: ort.Tensors over its own fixed buffers (no copy). */
+interface Feeds {
+  batch: number;
+  phase: Float32Array;
+  pose: Float32Array;
+  control: Float32Array;
+  h: Float32Array | undefined;
+  c: Float32Array | undefined;
+  feeds: Record<string, Ort.Tensor>;
+}
+
+/**
+ * The step runner of one session. Input tensors wrap the rollout's own buffers (no copy), and
+ * are made once per rollout: a rollout passes the same StepInputs (same typed arrays) every
+ * frame, so its feeds are kept (by that object, checked against its arrays) and reused.
+ */
 export function stepRunner(ort: OrtModule, session: Ort.InferenceSession, model: ModelEntry): RunStep {
   const width = (name: string) => {
     const spec = model.inputs.find((t) => t.name === name);
@@ -24,8 +39,10 @@ export function stepRunner(ort: OrtModule, session: Ort.InferenceSession, model:
   };
   const wPhase = width('phase'), wPose = width('pose'), wControl = width('control');
   const layers = model.state?.layers ?? 0, hidden = model.state?.hidden ?? 0;
-  let queue: Promise<unknown> = Promise.resolve();
-  const runOnce = async (x: StepInputs): Promise<StepOutputs> => {
+  const made = new WeakMap<StepInputs, Feeds>(); // one entry per rollout (several groups may share a session)
+  const feedsOf = (x: StepInputs): Record<string, Ort.Tensor> => {
+    const f = made.get(x);
+    if (f && f.batch === x.batch && f.phase === x.phase && f.pose === x.pose && f.control === x.control && f.h === x.h && f.c === x.c) return f.feeds;
     const b = x.batch;
     const feeds: Record<string, Ort.Tensor> = {
       phase: new ort.Tensor('float32', x.phase, [b, wPhase]),
@@ -36,6 +53,12 @@ export function stepRunner(ort: OrtModule, session: Ort.InferenceSession, model:
       feeds.h = new ort.Tensor('float32', x.h, [layers, b, hidden]);
       feeds.c = new ort.Tensor('float32', x.c, [layers, b, hidden]);
     }
+    made.set(x, { batch: b, phase: x.phase, pose: x.pose, control: x.control, h: x.h, c: x.c, feeds });
+    return feeds;
+  };
+  let queue: Promise<unknown> = Promise.resolve();
+  const runOnce = async (x: StepInputs): Promise<StepOutputs> => {
+    const feeds = feedsOf(x);
     let r: Ort.InferenceSession.OnnxValueMapType;
     try {
       r = await session.run(feeds);

@@ -3,7 +3,12 @@
  * shared by every group that uses it) and runs the autoregressive loop at a fixed 60 Hz
  * (simulated time; `speed` scales it), all characters of a group batched into one session run
  * per frame. After each frame it posts every group's poses as transferable Float32Arrays;
- * the page hands the buffers back (recycle) so nothing is allocated per frame in steady state.
+ * the page hands the buffers back (recycle). In steady state the loop allocates nothing of its
+ * own per frame: frame layouts and the frame message are built once per set of groups,
+ * contacts go into a reused array of pooled events, the step-time percentiles are sorted every
+ * STATS_EVERY frames (and on a stats request), autoplay calls a spawn function made once per
+ * character, and the session's input tensors are made once per rollout (session.ts); what
+ * onnxruntime allocates inside a run (its output tensors) is its own.
  * Contacts, contact accuracy and the hand distances it posts are those of the hands the page
  * draws (DrawnHands), not of the joint positions in the model's pose row.
  *
@@ -15,13 +20,13 @@
  * throws is stopped and named in an Error message, and every other group runs on.
  */
 import * as ort from 'onnxruntime-web';
-import { Autoplay, inContact } from '../core/autoplay';
+import { Autoplay, inContact, type Spawn } from '../core/autoplay';
 import { parseManifest, parseManifestText, USER_DIR, withUserManifest, type Catalog, type ModelEntry } from '../core/manifest';
 import { DrawnHands } from '../core/pose';
 import { Rollout, type RunStep } from '../core/rollout';
 import {
   checkRequest, frameLayout, HANDS, type Backend, type BackendChoice, type ContactEvent, type GroupFrame,
-  type InitRequest, type Replies, type Request, type RequestOf, type RequestType, type Stats, type WorkerMessage,
+  type FrameMessage, type InitRequest, type Replies, type Request, type RequestOf, type RequestType, type Stats, type WorkerMessage,
 } from './protocol';
 import { SessionError, stepRunner } from './session';
 
@@ -34,6 +39,8 @@ interface Group {
   reached: Uint8Array; // [B*2] the current target has been touched
   pending: Uint8Array; // [B*2] a reach event is open (a target was placed away from home)
   autoplay: Autoplay[];
+  /** per character: autoplay's spawn function, made once (not a closure per frame) */
+  spawns: Spawn[];
   pool: Float32Array[];
   held: boolean;
   /** why its run failed: it is no longer stepped (null while it runs) */
@@ -42,7 +49,8 @@ interface Group {
   faultAt: number;
   autoplayOn: boolean;
   radius: number; // contact radius of the rig (m)
-  shape: Omit<GroupFrame, 'group' | 'data'>; // of its GroupFrame
+  /** its entry of the frame message, made once (data: the buffer of the frame going out) */
+  out: GroupFrame;
   frame: ReturnType<typeof frameLayout>; // offsets and size of GroupFrame.data
 }
 
@@ -53,15 +61,21 @@ let init: InitRequest | null = null;
 let backend: Backend | null = null;
 const sessions = new Map<string, Promise<{ session: ort.InferenceSession; run: RunStep }>>();
 const groups = new Map<string, Group>();
+/** the groups in insertion order, as an array (the per-frame loops index it: no iterators) */
+let groupList: Group[] = [];
 let playing = true, speed = 1, autoplayOn = false, autoplaySeed = 1;
 let frame = 0;
 let clockStart = 0, clockFrames = 0; // wall time of the last (re)start and frames stepped since
 const stepMs = new Float64Array(240);
 let stepCount = 0;
+/** frames between two sorts of stepMs for the stats that go with frames (a stats request sorts at once) */
+const STATS_EVERY = 30;
 let events = 0, hits = 0; // reach events closed (touched, or replaced untouched) and touched
 let busy: Promise<void> = Promise.resolve();
 let inFlight = 0; // frame messages the page has not handed back yet
+/** contacts since the last frame that went out: events from contactPool, reused */
 const contacts: ContactEvent[] = [];
+const contactPool: ContactEvent[] = [];
 
 function fps(): number {
   return catalog?.manifest.models[0]?.fps ?? 60;
@@ -205,6 +219,8 @@ function setHand(g: Group, i: number, h: 0 | 1, p: ArrayLike<number> | null) {
   }
 }
 
+const NO_DATA = new Float32Array(0); // a group's `out` before its first frame
+
 async function addGroup(id: string, modelId: string, count: number) {
   if (!catalog) throw new Error('not initialised');
   const model = catalog.models.get(modelId);
@@ -217,13 +233,25 @@ async function addGroup(id: string, modelId: string, count: number) {
   const drawn = new DrawnHands(skeleton, layout, rig.key, count);
   drawn.update(rollout.pose);
   const shape = { count, poseWidth: rollout.poseWidth, controlWidth: rollout.controlWidth, experts: rollout.experts };
-  groups.set(id, {
+  const frameOf = frameLayout(shape);
+  const g: Group = {
     id, model, rollout, drawn, contact: new Uint8Array(2 * count),
-    reached: new Uint8Array(2 * count), pending: new Uint8Array(2 * count), autoplay, pool: [], held: false, failed: null,
+    reached: new Uint8Array(2 * count), pending: new Uint8Array(2 * count), autoplay, spawns: [], pool: [], held: false, failed: null,
     faultAt: Infinity, autoplayOn,
-    radius: rig.reach.contact_radius, shape, frame: frameLayout(shape),
-  });
+    radius: rig.reach.contact_radius, out: { group: id, ...shape, data: NO_DATA }, frame: frameOf,
+  };
+  g.spawns = Array.from({ length: count }, (_, i): Spawn => (h, p) => setHand(g, i, h, p));
+  setGroup(g);
   return { group: id, model: modelId, rig: model.rig, count };
+}
+
+/** groups changed: the list the frame loops index, and the frame message's group entries */
+function setGroup(g: Group | null, remove?: string) {
+  if (g) groups.set(g.id, g);
+  if (remove !== undefined) groups.delete(remove);
+  groupList = [...groups.values()];
+  frameGroups.length = transfer.length = groupList.length;
+  for (let k = 0; k < groupList.length; k++) frameGroups[k] = groupList[k].out;
 }
 
 function percentile(sorted: Float64Array, q: number): number {
@@ -231,18 +259,49 @@ function percentile(sorted: Float64Array, q: number): number {
 }
 
 const sortScratch = new Float64Array(stepMs.length);
-function stats(): Stats {
+let sortedAt = -1; // stepCount when frameStats' percentiles were last computed
+/** the stats that go out with frames: one object, updated in place (postMessage copies it) */
+const frameStats: Stats = {
+  backend: null, msPerStep: { p50: 0, p95: 0 }, framesStepped: 0, contactAccuracy: null, groups: 0, characters: 0, sessions: 0,
+};
+
+/** p50 and p95 of the last stepMs.length step times, into out. */
+function percentiles(out: Stats['msPerStep']): void {
   const n = Math.min(stepCount, stepMs.length);
   const s = sortScratch.subarray(0, n);
   s.set(stepMs.subarray(0, n));
   s.sort();
+  out.p50 = percentile(s, 0.5);
+  out.p95 = percentile(s, 0.95);
+}
+
+/** Everything but the percentiles, into out. */
+function counters(out: Stats): Stats {
   let chars = 0;
-  for (const g of groups.values()) chars += g.rollout.batch;
-  return {
-    backend, msPerStep: { p50: percentile(s, 0.5), p95: percentile(s, 0.95) }, framesStepped: frame,
-    contactAccuracy: events > 0 ? hits / events : null, groups: groups.size, characters: chars,
-    sessions: sessions.size,
-  };
+  for (let k = 0; k < groupList.length; k++) chars += groupList[k].rollout.batch;
+  out.backend = backend;
+  out.framesStepped = frame;
+  out.contactAccuracy = events > 0 ? hits / events : null;
+  out.groups = groups.size;
+  out.characters = chars;
+  out.sessions = sessions.size;
+  return out;
+}
+
+/** The stats of a frame message: counters now, percentiles re-sorted every STATS_EVERY frames. */
+function frameStatsNow(): Stats {
+  if (sortedAt < 0 || stepCount - sortedAt >= STATS_EVERY) {
+    percentiles(frameStats.msPerStep);
+    sortedAt = stepCount;
+  }
+  return counters(frameStats);
+}
+
+/** Stats as a stats request gets them: a new object, sorted now. */
+function stats(): Stats {
+  const out = counters({ ...frameStats, msPerStep: { p50: 0, p95: 0 } });
+  percentiles(out.msPerStep);
+  return out;
 }
 
 async function runGroup(g: Group) {
@@ -262,10 +321,12 @@ async function runGroup(g: Group) {
 /** One simulation frame for every group, then a Frame message, unless the page is behind. */
 async function stepFrame(forcePost = false): Promise<void> {
   const t0 = performance.now();
-  for (const g of groups.values()) {
+  const list = groupList; // a group added or removed meanwhile waits for the next frame
+  for (let k = 0; k < list.length; k++) {
+    const g = list[k];
     if (g.held || g.failed) continue;
     if (g.autoplayOn) {
-      for (let i = 0; i < g.rollout.batch; i++) g.autoplay[i].tick(frame, (h, p) => setHand(g, i, h, p));
+      for (let i = 0; i < g.rollout.batch; i++) g.autoplay[i].tick(frame, g.spawns[i]);
     }
     try {
       await runGroup(g);
@@ -285,14 +346,20 @@ async function stepFrame(forcePost = false): Promise<void> {
 
 /** Contacts of the drawn hands (DrawnHands, updated here from the poses just stepped). */
 function detectContacts() {
-  for (const g of groups.values()) {
+  for (let n = 0; n < groupList.length; n++) {
+    const g = groupList[n];
     const r = g.rollout, radius = g.radius;
     g.drawn.update(r.pose);
     for (let i = 0; i < r.batch; i++) {
       for (let h = 0; h < 2; h++) {
         const k = 2 * i + h, inside = inContact(g.drawn.distance(i, h as 0 | 1, r.control), radius) ? 1 : 0;
         if (inside && !g.contact[k]) {
-          contacts.push({ group: g.id, index: i, hand: HANDS[h], frame });
+          const e = contactPool[contacts.length] ?? (contactPool[contacts.length] = { group: '', index: 0, hand: 'left', frame: 0 });
+          e.group = g.id;
+          e.index = i;
+          e.hand = HANDS[h];
+          e.frame = frame;
+          contacts.push(e);
           if (g.pending[k] && !g.reached[k]) {
             g.reached[k] = 1;
             hits++;
@@ -305,55 +372,68 @@ function detectContacts() {
   }
 }
 
+/** The frame message, one object: its groups (frameGroups, each group's `out`) are set by
+ * setGroup, the rest here; postMessage copies it at once, so it is reused for the next frame. */
+const frameGroups: GroupFrame[] = [];
+const transfer: Transferable[] = []; // the buffers of frameGroups, in order
+const frameMessage: FrameMessage = { type: 'frame', frame: 0, groups: frameGroups, contacts, stats: frameStats };
+
 function postFrame() {
-  const frames: GroupFrame[] = [];
-  const transfer: Transferable[] = [];
-  for (const g of groups.values()) {
-    const r = g.rollout, lay = g.frame;
-    const buf = g.pool.pop() ?? new Float32Array(lay.size);
+  for (let k = 0; k < groupList.length; k++) {
+    const g = groupList[k], r = g.rollout, lay = g.frame;
+    const buf = g.pool.pop() ?? new Float32Array(lay.size); // none in the pool: the page is behind or a buffer was lost
     buf.set(r.pose, lay.pose);
     buf.set(r.control, lay.control);
     buf.set(r.gating, lay.gating);
     for (let i = 0; i < r.batch; i++) {
       for (let h = 0; h < 2; h++) buf[lay.dist + 2 * i + h] = g.drawn.distance(i, h as 0 | 1, r.control);
     }
-    frames.push({ group: g.id, ...g.shape, data: buf });
-    transfer.push(buf.buffer);
+    g.out.data = buf;
+    transfer[k] = buf.buffer;
   }
-  post({ type: 'frame', frame, groups: frames, contacts: contacts.splice(0), stats: stats() }, transfer);
+  frameMessage.frame = frame;
+  frameStatsNow();
+  post(frameMessage, transfer);
+  contacts.length = 0;
   inFlight++;
 }
 
 /** Serialise everything that touches the rollouts (frames, requests) through one chain. */
+const settled = () => undefined;
 function serial<T>(fn: () => Promise<T> | T): Promise<T> {
   const p = busy.then(fn);
-  busy = p.then(() => undefined, () => undefined);
+  busy = p.then(settled, settled);
   return p;
 }
 
 let ticking = false; // a batch of frames is queued or running
+let todo = 0; // frames of that batch
+
+// the tick's steps, made once (not closures per tick)
+const runDue = async () => {
+  for (let k = 0; k < todo && playing; k++) await stepFrame();
+};
+const onTickError = (e: unknown) => { // not one group's fault (those stepFrame keeps to their group): stop, say why once
+  playing = false;
+  post({ type: 'error', message: `simulation paused: ${String((e as Error).message ?? e)}` });
+};
+const onTickDone = () => {
+  ticking = false;
+  const behind = Math.floor(((performance.now() - clockStart) / 1000) * fps() * speed) - clockFrames;
+  if (behind > 8) restartClock();
+};
 
 function tick() {
-  if (playing && !ticking && groups.size && catalog) {
+  if (playing && !ticking && groupList.length && catalog) {
     const due = Math.floor(((performance.now() - clockStart) / 1000) * fps() * speed);
     // at most 4 frames per tick, and nothing new until they are done: a slow machine (or a
     // software WebGPU adapter) runs in slow motion instead of queueing a backlog that would
     // hold up every request behind it
-    const todo = Math.min(4, due - clockFrames);
+    todo = Math.min(4, due - clockFrames);
     if (todo > 0) {
       ticking = true;
       clockFrames += todo;
-      serial(async () => {
-        for (let k = 0; k < todo && playing; k++) await stepFrame();
-      }).catch((e) => { // not one group's fault (those stepFrame keeps to their group): stop, say why once
-        playing = false;
-        post({ type: 'error', message: `simulation paused: ${String((e as Error).message ?? e)}` });
-      })
-        .finally(() => {
-          ticking = false;
-          const behind = Math.floor(((performance.now() - clockStart) / 1000) * fps() * speed) - clockFrames;
-          if (behind > 8) restartClock();
-        });
+      serial(runDue).catch(onTickError).finally(onTickDone);
     }
   }
   setTimeout(tick, 4);
@@ -369,7 +449,7 @@ const handlers: { [T in RequestType]: (r: RequestOf<T>) => Promise<Replies[T]> |
   init: doInit,
   addGroup: (r) => addGroup(r.group, r.model, r.count),
   removeGroup: async (r) => {
-    groups.delete(r.group);
+    setGroup(null, r.group);
     // sessions no group uses any more are released
     for (const [id, s] of sessions) {
       if (![...groups.values()].some((g) => g.model.id === id)) {
@@ -424,7 +504,7 @@ const handlers: { [T in RequestType]: (r: RequestOf<T>) => Promise<Replies[T]> |
       autoplaySeed = r.seed;
       for (const g of groups.values()) {
         const rig = catalog!.rigs.get(g.model.rig)!.entry;
-        g.autoplay = g.autoplay.map((_, i) => new Autoplay(rig.reach, g.model.fps, r.seed! + 7919 * i));
+        g.autoplay = g.autoplay.map((_, i) => new Autoplay(rig.reach, g.model.fps, r.seed! + 7919 * i)); // spawns stay: they name the group and index
       }
     }
     return null;
@@ -461,8 +541,11 @@ self.onmessage = (e: MessageEvent) => {
   const msg = e.data;
   if (msg?.type === 'recycle') {
     inFlight = Math.max(0, inFlight - 1);
-    for (const b of msg.buffers as Float32Array[]) {
-      for (const g of groups.values()) {
+    const buffers = msg.buffers as Float32Array[];
+    for (let n = 0; n < buffers.length; n++) {
+      const b = buffers[n];
+      for (let k = 0; k < groupList.length; k++) {
+        const g = groupList[k];
         if (g.pool.length < 3 && b.length === g.frame.size) {
           g.pool.push(b);
           break;
