@@ -72,9 +72,13 @@ function rigsPlugin(): Plugin {
   };
 }
 
-/** onnxruntime-web's runtime files, served by the app itself at ort/ (no CDN; works offline). */
+/**
+ * onnxruntime-web's runtime files, served by the app itself at ort/ (no CDN; works offline):
+ * the plain wasm build's (the wasm backend) and the JSEP build's (WebGPU only); the worker loads
+ * one build or the other (web/runtime/ort.ts), so a page on wasm fetches only the first pair.
+ */
 const ORT_DIR = join(ROOT, 'node_modules', 'onnxruntime-web', 'dist');
-const ORT_FILES = ['ort-wasm-simd-threaded.jsep.wasm', 'ort-wasm-simd-threaded.jsep.mjs'];
+const ORT_FILES = ['ort-wasm-simd-threaded.wasm', 'ort-wasm-simd-threaded.mjs', 'ort-wasm-simd-threaded.jsep.wasm', 'ort-wasm-simd-threaded.jsep.mjs'];
 
 function ortPlugin(): Plugin {
   return {
@@ -166,5 +170,8 @@ export default defineConfig({
   test: {
     include: ['tests/**/*.test.ts'],
     environment: 'node',
+    // Node has one build of onnxruntime-web (the package's node entry, plain wasm): the worker's
+    // import of the browser's plain build resolves to it
+    alias: [{ find: /^onnxruntime-web\/wasm$/, replacement: 'onnxruntime-web' }],
   },
 });

@@ -22,6 +22,8 @@ describe('checkRequest', () => {
     expect(checkRequest({ id: 1, type: 'setTarget', group: 'g', index: 0, hand: 'left', position: [0, NaN, 0] })).toMatch(/position/);
     expect(checkRequest({ id: 1, type: 'speed', speed: 0 })).toMatch(/speed/);
     expect(checkRequest({ id: 1, type: 'backend', backend: 'webgl' })).toMatch(/backend/);
+    expect(checkRequest({ id: 1, type: 'init', modelsUrl: '', ortUrl: '', backend: 'wasm', threads: 1, wasmBuild: 'webgl' })).toBe('init: wasmBuild must be plain|jsep');
+    expect(checkRequest({ id: 1, type: 'init', modelsUrl: '', ortUrl: '', backend: 'wasm', threads: 1, wasmBuild: 'jsep' })).toBeNull();
   });
 
   it('bounds what would freeze the worker or blow up a pose: steps, targets, seeds', () => {
@@ -47,7 +49,7 @@ describe('checkRequest', () => {
 
 describe('SimClient.request', () => {
   it('is typed by the reply of its request (checked by tsc) and settles by id', async () => {
-    const replies: Partial<Replies> = { stats: { backend: 'wasm', msPerStep: { p50: 1, p95: 2 }, framesStepped: 3,
+    const replies: Partial<Replies> = { stats: { backend: 'wasm', build: 'plain', msPerStep: { p50: 1, p95: 2 }, framesStepped: 3,
       contactAccuracy: null, groups: 0, characters: 0, sessions: 0 }, step: { frame: 7 }, backend: { backend: 'wasm' }, hold: null };
     const worker = {
       onmessage: null as ((e: { data: unknown }) => void) | null,

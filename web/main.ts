@@ -6,6 +6,7 @@
  * URL parameters (all optional): view=all|single, rig=R2, technique=fe|fc-cat|fs, mogen=moe|lstm,
  * start=reference|cold|warm-frozen|warm-tuned, compare=none|cold|warm-frozen|warm-tuned|reference,
  * backend=auto|wasm|webgpu, threads=N (wasm threads; default: up to 4 when cross-origin isolated),
+ * wasmbuild=plain|jsep (the onnxruntime-web build of the wasm backend; benchmarks compare them),
  * autoplay=1, paused=1, render=0 (no drawing: for benchmarks), faults=1 (the worker honours the
  * e2e suite's fault requests: a test hook, see protocol.ts FaultRequest).
  *
@@ -42,6 +43,7 @@ const view = new OneRigView(stageEl, {
   preserveDrawingBuffer: true,
   faults: params.get('faults') === '1',
   ...(params.get('threads') ? { threads: Number(params.get('threads')) } : {}),
+  ...(params.get('wasmbuild') === 'jsep' ? { wasmBuild: 'jsep' as const } : {}),
 });
 view.on('error', (e) => {
   toast(e.message, 'error');

@@ -143,6 +143,7 @@ describe('demo page', () => {
     await openDemo(page, `${site.url}?view=single&rig=R1&start=reference&compare=none&backend=webgpu&paused=1`);
     const stats = await page.evaluate(() => (window as any).oneRig.stats());
     expect(stats.backend).toBe('wasm');
+    expect(stats.build).toBe('plain');
     expect((await page.evaluate(() => (window as any).oneRig.notices())).join(' ')).toContain('WebGPU is not available');
     expect(problems).toEqual([]);
     await page.close();
@@ -160,7 +161,7 @@ describe('WebGPU (software adapter)', () => {
     const run = async (b: Browser, backend: string) => {
       const page = await b.newPage({ viewport: { width: 640, height: 400 } });
       await openDemo(page, `${site.url}?view=single&rig=R1&start=reference&compare=none&backend=${backend}&paused=1`);
-      const used = (await page.evaluate(() => (window as any).oneRig.stats())).backend;
+      const { backend: used, build } = await page.evaluate(() => (window as any).oneRig.stats());
       const poses = await page.evaluate(async () => {
         const r = (window as any).oneRig;
         await r.reset();
@@ -173,12 +174,14 @@ describe('WebGPU (software adapter)', () => {
         return out;
       });
       await page.close();
-      return { used, poses };
+      return { used, build, poses };
     };
     const a = await run(gpu, 'webgpu');
     const b = await run(site.browser, 'wasm');
     expect(a.used).toBe('webgpu');
     expect(b.used).toBe('wasm');
+    // each on its own onnxruntime-web build: WebGPU on the JSEP one, wasm on the plain wasm one
+    expect([a.build, b.build]).toEqual(['jsep', 'plain']);
     let worst = 0;
     a.poses.forEach((frame, f) => frame.forEach((p, j) => {
       const q = b.poses[f][j];

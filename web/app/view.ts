@@ -26,6 +26,7 @@ import { nearestCharacter, pickTarget } from '../render/picking';
 import { createStage, placements, type Stage } from '../render/scene';
 import { TargetGizmos } from '../render/targets';
 import { SimClient } from '../runtime/client';
+import type { OrtBuild } from '../runtime/ort';
 import {
   frameLayout, HANDS, isFrames, isTarget, MAX_STEP, MAX_TARGET_M, type BackendChoice, type ErrorMessage, type FrameMessage,
   type HandName, type Replies, type Stats,
@@ -73,6 +74,8 @@ export interface ViewOptions {
   ortUrl: string;
   backend?: BackendChoice;
   threads?: number;
+  /** onnxruntime-web build of the wasm backend (protocol.ts, InitRequest.wasmBuild; default plain) */
+  wasmBuild?: OrtBuild;
   /** shared simulation (several views on one page use one worker) */
   client?: SimClient;
   /** test hook: let the worker honour `fault` requests (protocol.ts, FaultRequest) */
@@ -191,7 +194,7 @@ export class OneRigView {
         modelsUrl,
         reply: this.client.request({
           type: 'init', modelsUrl, ortUrl: this.options.ortUrl, backend: this.options.backend ?? 'auto', threads,
-          faults: this.options.faults ?? false,
+          faults: this.options.faults ?? false, ...(this.options.wasmBuild ? { wasmBuild: this.options.wasmBuild } : {}),
         }),
       };
       inits.set(this.client, (init = mine));

@@ -8,6 +8,7 @@
  * frame. Positions and targets are in each character's root space (the page owns placement).
  */
 import type { Manifest } from '../core/manifest';
+import type { OrtBuild } from './ort';
 
 export type Backend = 'webgpu' | 'wasm';
 export type BackendChoice = Backend | 'auto';
@@ -22,6 +23,11 @@ export interface InitRequest {
   backend: BackendChoice;
   /** wasm threads (1 unless the page is cross-origin isolated) */
   threads: number;
+  /**
+   * the onnxruntime-web build of the wasm backend: plain (the default: the wasm-only build) or
+   * jsep (the WebGPU-capable build; the benchmark compares them). WebGPU always runs on jsep.
+   */
+  wasmBuild?: OrtBuild;
   /** test hook: honour FaultRequest (the demo page's ?faults=1); off otherwise */
   faults?: boolean;
 }
@@ -61,6 +67,8 @@ export type RequestOf<T extends RequestType> = Extract<RequestBody, { type: T }>
 
 export interface Stats {
   backend: Backend | null;
+  /** the onnxruntime-web build the sessions run on (ort.ts) */
+  build: OrtBuild | null;
   /** ms per simulation frame (all groups), over the last few seconds */
   msPerStep: { p50: number; p95: number };
   framesStepped: number;
@@ -158,6 +166,7 @@ export function checkRequest(r: unknown): string | null {
   if (typeof m.id !== 'number') return 'request has no numeric id';
   switch (m.type) {
     case 'init':
+      if (m.wasmBuild !== undefined && m.wasmBuild !== 'plain' && m.wasmBuild !== 'jsep') return 'init: wasmBuild must be plain|jsep';
       return typeof m.modelsUrl === 'string' && typeof m.ortUrl === 'string' ? null : 'init needs modelsUrl and ortUrl (may be "")';
     case 'addGroup':
       return typeof m.group === 'string' && typeof m.model === 'string' && Number.isInteger(m.count) && (m.count as number) > 0

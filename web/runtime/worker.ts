@@ -13,13 +13,15 @@
  * draws (DrawnHands), not of the joint positions in the model's pose row.
  *
  * Backend: WebGPU when the browser offers an adapter (or when asked), wasm otherwise; a WebGPU
- * failure at load or run falls back to wasm and says so with a notice.
+ * failure at load or run falls back to wasm and says so with a notice. Each backend runs on its
+ * own onnxruntime-web build, loaded when first needed (ort.ts): wasm on the plain wasm build,
+ * WebGPU on the JSEP build.
  *
  * Faults stay with the characters they hit: a model file that is missing, corrupt, or not the
  * bytes the manifest's sha256 names fails the addGroup of that model alone; a group whose run
  * throws is stopped and named in an Error message, and every other group runs on.
  */
-import * as ort from 'onnxruntime-web';
+import type * as Ort from 'onnxruntime-web';
 import { Autoplay, inContact, type Spawn } from '../core/autoplay';
 import { parseManifest, parseManifestText, USER_DIR, withUserManifest, type Catalog, type ModelEntry } from '../core/manifest';
 import { DrawnHands } from '../core/pose';
@@ -28,6 +30,7 @@ import {
   checkRequest, frameLayout, HANDS, type Backend, type BackendChoice, type ContactEvent, type GroupFrame,
   type FrameMessage, type InitRequest, type Replies, type Request, type RequestOf, type RequestType, type Stats, type WorkerMessage,
 } from './protocol';
+import { loadOrt, type OrtBuild } from './ort';
 import { SessionError, stepRunner } from './session';
 
 interface Group {
@@ -59,7 +62,8 @@ const post = (m: WorkerMessage, transfer: Transferable[] = []) => (self as unkno
 let catalog: Catalog | null = null;
 let init: InitRequest | null = null;
 let backend: Backend | null = null;
-const sessions = new Map<string, Promise<{ session: ort.InferenceSession; run: RunStep }>>();
+let build: OrtBuild | null = null; // the build the last session was made on
+const sessions = new Map<string, Promise<{ session: Ort.InferenceSession; run: RunStep }>>();
 const groups = new Map<string, Group>();
 /** the groups in insertion order, as an array (the per-frame loops index it: no iterators) */
 let groupList: Group[] = [];
@@ -131,19 +135,33 @@ async function checkBytes(bytes: Uint8Array, model: ModelEntry): Promise<void> {
   }
 }
 
+/** The build a backend runs on: WebGPU the JSEP build; wasm the plain one (unless init asked for JSEP). */
+function buildOf(b: Backend): OrtBuild {
+  return b === 'webgpu' ? 'jsep' : init?.wasmBuild ?? 'plain';
+}
+
+/** onnxruntime-web for a backend (its build loaded on first use) */
+async function runtime(b: Backend) {
+  const ort = await loadOrt(buildOf(b), { wasmPaths: init!.ortUrl, numThreads: init!.threads });
+  build = buildOf(b);
+  return ort;
+}
+
 function session(model: ModelEntry) {
   let s = sessions.get(model.id);
   if (!s) {
     s = (async () => {
       const bytes = await fetchBytes(new URL(model.file, init!.modelsUrl).href, model.file);
       await checkBytes(bytes, model);
-      let sess: ort.InferenceSession;
+      let ort = await runtime(backend!);
+      let sess: Ort.InferenceSession;
       try {
         sess = await ort.InferenceSession.create(bytes, { executionProviders: [backend!] });
       } catch (e) {
         if (backend !== 'webgpu') throw new SessionError(`${model.file}: session failed: ${(e as Error).message}`);
         post({ type: 'notice', message: `WebGPU failed for ${model.file} (${(e as Error).message}): falling back to wasm` });
         backend = 'wasm';
+        ort = await runtime('wasm');
         sess = await ort.InferenceSession.create(bytes, { executionProviders: ['wasm'] });
       }
       return { session: sess, run: stepRunner(ort, sess, model) };
@@ -186,11 +204,7 @@ async function withUserRigs(bundled: Catalog, modelsUrl: string): Promise<Catalo
 
 async function doInit(r: InitRequest): Promise<Replies['init']> {
   init = r;
-  // onnxruntime-web finds its .wasm next to its bundle (an asset Vite emits with the app);
-  // ortUrl relocates it (e.g. a widget host that serves the files elsewhere)
-  if (r.ortUrl) ort.env.wasm.wasmPaths = r.ortUrl;
-  ort.env.wasm.numThreads = Math.max(1, r.threads);
-  ort.env.logLevel = 'error';
+  // onnxruntime-web's builds find their .mjs/.wasm at ortUrl (ort.ts), loaded with the first session
   const url = new URL('manifest.json', r.modelsUrl).href;
   const res = await fetch(url);
   if (!res.ok) throw new Error(`${url}: HTTP ${res.status}`);
@@ -262,7 +276,7 @@ const sortScratch = new Float64Array(stepMs.length);
 let sortedAt = -1; // stepCount when frameStats' percentiles were last computed
 /** the stats that go out with frames: one object, updated in place (postMessage copies it) */
 const frameStats: Stats = {
-  backend: null, msPerStep: { p50: 0, p95: 0 }, framesStepped: 0, contactAccuracy: null, groups: 0, characters: 0, sessions: 0,
+  backend: null, build: null, msPerStep: { p50: 0, p95: 0 }, framesStepped: 0, contactAccuracy: null, groups: 0, characters: 0, sessions: 0,
 };
 
 /** p50 and p95 of the last stepMs.length step times, into out. */
@@ -280,6 +294,7 @@ function counters(out: Stats): Stats {
   let chars = 0;
   for (let k = 0; k < groupList.length; k++) chars += groupList[k].rollout.batch;
   out.backend = backend;
+  out.build = build;
   out.framesStepped = frame;
   out.contactAccuracy = events > 0 ? hits / events : null;
   out.groups = groups.size;
