@@ -15,6 +15,7 @@ import { fileURLToPath } from 'node:url';
 import * as ort from 'onnxruntime-web';
 import { parseManifest } from '../web/core/manifest';
 import { Rollout } from '../web/core/rollout';
+import { ADD_ONE } from '../web/runtime/ort';
 import { stepRunner } from '../web/runtime/session';
 
 const ROOT = fileURLToPath(new URL('..', import.meta.url));
@@ -47,8 +48,7 @@ async function timeSteps(run: (r: Rollout) => Promise<void>, roll: Rollout, n: n
   return { p50: pct(ms, 0.5), p95: pct(ms, 0.95) };
 }
 
-// the fixed cost of one session run: a graph that only adds 1 to a [1, 1] tensor
-const ADD_ONE = 'CAg6UgoQCgF4CgNvbmUSAXkiA0FkZBIDYWRkKg8IARABIgQAAIA/QgNvbmVaEwoBeBIOCgwIARIICgIIAQoCCAFiEwoBeRIOCgwIARIICgIIAQoCCAFCBAoAEBE='; // y = x + 1, opset 17 (made with onnx.helper)
+// the fixed cost of one session run: a graph that only adds 1 to a [1, 1] tensor (ADD_ONE)
 
 async function runOverhead(): Promise<number | null> {
   try {

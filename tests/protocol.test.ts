@@ -24,6 +24,9 @@ describe('checkRequest', () => {
     expect(checkRequest({ id: 1, type: 'backend', backend: 'webgl' })).toMatch(/backend/);
     expect(checkRequest({ id: 1, type: 'init', modelsUrl: '', ortUrl: '', backend: 'wasm', threads: 1, wasmBuild: 'webgl' })).toBe('init: wasmBuild must be plain|jsep');
     expect(checkRequest({ id: 1, type: 'init', modelsUrl: '', ortUrl: '', backend: 'wasm', threads: 1, wasmBuild: 'jsep' })).toBeNull();
+    expect(checkRequest({ id: 1, type: 'preload', models: ['R1-fe-moe-E1', 'R2-fe-moe-E3'] })).toBeNull();
+    expect(checkRequest({ id: 1, type: 'preload', models: 'R1-fe-moe-E1' })).toBe('preload needs models: an array of model ids');
+    expect(checkRequest({ id: 1, type: 'preload', models: [1] })).toBe('preload needs models: an array of model ids');
   });
 
   it('bounds what would freeze the worker or blow up a pose: steps, targets, seeds', () => {

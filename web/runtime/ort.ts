@@ -9,6 +9,9 @@
  *          (when the browser offers an adapter), or for wasm when asked (InitRequest.wasmBuild:
  *          the benchmark's comparison with the build the page used to load for everything).
  * Both read their .mjs/.wasm from `wasmPaths` (the app serves them at ort/, vite.config.ts).
+ *
+ * A build's wasm is fetched, compiled and its threads started by its first session; warmUp()
+ * makes that session a trivial one, so it happens while the models are still downloading.
  */
 import type { OrtModule } from './session';
 
@@ -36,4 +39,14 @@ export function loadOrt(build: OrtBuild, config: OrtConfig): Promise<OrtModule> 
     m.catch(() => loaded.delete(build)); // a failed load (e.g. offline) is tried again next time
   }
   return m;
+}
+
+/** y = x + 1 on a [1, 1] float tensor, opset 17 (made with onnx.helper): the cheapest session there is. */
+export const ADD_ONE = 'CAg6UgoQCgF4CgNvbmUSAXkiA0FkZBIDYWRkKg8IARABIgQAAIA/QgNvbmVaEwoBeBIOCgwIARIICgIIAQoCCAFiEwoBeRIOCgwIARIICgIIAQoCCAFCBAoAEBE=';
+
+/** Start the build's runtime (wasm, threads; the GPU device for webgpu) with a trivial session. */
+export async function warmUp(ort: OrtModule, executionProvider: string): Promise<void> {
+  const bytes = Uint8Array.from(atob(ADD_ONE), (c) => c.charCodeAt(0));
+  const s = await ort.InferenceSession.create(bytes, { executionProviders: [executionProvider] });
+  await s.release();
 }

@@ -32,6 +32,12 @@ export interface InitRequest {
   faults?: boolean;
 }
 export interface AddGroupRequest { type: 'addGroup'; group: string; model: string; count: number }
+/**
+ * Start fetching and loading these models now, all at once (the page sends it before its
+ * addGroups, which then find them loaded or loading): the files come in parallel, not one
+ * after another. A model that fails here fails at its addGroup, which says why.
+ */
+export interface PreloadRequest { type: 'preload'; models: string[] }
 export interface RemoveGroupRequest { type: 'removeGroup'; group: string }
 export interface SetTargetRequest {
   type: 'setTarget'; group: string; index: number; hand: HandName;
@@ -58,7 +64,7 @@ export interface FaultRequest { type: 'fault'; model: string; after: number }
 
 /** A request as the page writes it; the client adds the id. */
 export type RequestBody =
-  | InitRequest | AddGroupRequest | RemoveGroupRequest | SetTargetRequest | ResetRequest | PlayRequest
+  | InitRequest | AddGroupRequest | PreloadRequest | RemoveGroupRequest | SetTargetRequest | ResetRequest | PlayRequest
   | StepRequest | SpeedRequest | AutoplayRequest | BackendRequest | StatsRequest | HoldRequest | FaultRequest;
 export type Request = RequestBody & { id: number };
 export type RequestType = RequestBody['type'];
@@ -84,6 +90,7 @@ export interface Stats {
 export interface Replies {
   init: { backend: Backend; manifest: Manifest };
   addGroup: { group: string; model: string; rig: string; count: number };
+  preload: null;
   removeGroup: { groups: number; sessions: number };
   setTarget: null;
   reset: null;
@@ -171,6 +178,8 @@ export function checkRequest(r: unknown): string | null {
     case 'addGroup':
       return typeof m.group === 'string' && typeof m.model === 'string' && Number.isInteger(m.count) && (m.count as number) > 0
         ? null : 'addGroup needs group, model and a positive integer count';
+    case 'preload':
+      return Array.isArray(m.models) && m.models.every((x) => typeof x === 'string') ? null : 'preload needs models: an array of model ids';
     case 'removeGroup':
       return typeof m.group === 'string' ? null : 'removeGroup needs group';
     case 'setTarget': {

@@ -30,7 +30,7 @@ import {
   checkRequest, frameLayout, HANDS, type Backend, type BackendChoice, type ContactEvent, type GroupFrame,
   type FrameMessage, type InitRequest, type Replies, type Request, type RequestOf, type RequestType, type Stats, type WorkerMessage,
 } from './protocol';
-import { loadOrt, type OrtBuild } from './ort';
+import { loadOrt, warmUp, type OrtBuild } from './ort';
 import { SessionError, stepRunner } from './session';
 
 interface Group {
@@ -211,6 +211,9 @@ async function doInit(r: InitRequest): Promise<Replies['init']> {
   catalog = parseManifestText(await res.text(), 'manifest.json');
   catalog = await withUserRigs(catalog, r.modelsUrl);
   backend = await chooseBackend(r.backend);
+  // the runtime starts now, while the page asks for its models (a failure here shows at the first model)
+  const b = backend;
+  void runtime(b).then((ort) => warmUp(ort, b)).catch(() => undefined);
   return { backend, manifest: catalog.manifest };
 }
 
@@ -463,6 +466,14 @@ function restartClock() {
 const handlers: { [T in RequestType]: (r: RequestOf<T>) => Promise<Replies[T]> | Replies[T] } = {
   init: doInit,
   addGroup: (r) => addGroup(r.group, r.model, r.count),
+  preload: (r) => {
+    if (!catalog) throw new Error('not initialised');
+    for (const id of r.models) {
+      const model = catalog.models.get(id);
+      if (model) void session(model).catch(() => undefined); // unknown or failing: its addGroup says why
+    }
+    return null;
+  },
   removeGroup: async (r) => {
     setGroup(null, r.group);
     // sessions no group uses any more are released
