@@ -28,7 +28,7 @@ vi.mock('../web/render/scene', async (importActual) => {
         stage.renders.push(fn);
         return () => stage.renders.splice(stage.renders.indexOf(fn), 1);
       },
-      start() {}, stop() {}, dispose() {}, frame() {}, invalidate() {}, willRender: true,
+      start() {}, stop() {}, dispose() {}, frame() {}, invalidate() {}, willRender: true, sun: { castShadow: true },
     }),
   };
 });

@@ -5,12 +5,13 @@
  */
 import { readFileSync } from 'node:fs';
 import { fileURLToPath } from 'node:url';
-import { Matrix4, Mesh, Vector3 } from 'three';
+import { type InstancedMesh, Matrix4, Mesh, Vector3 } from 'three';
 import { describe, expect, it } from 'vitest';
 import { parseRig, type Rig } from '../web/rig';
 import { Mannequin } from '../web/render/mannequin';
 import { nearestCharacter, pickTarget, type Reach } from '../web/render/picking';
-import { placements } from '../web/render/scene';
+import { CrowdMannequins } from '../web/render/crowd';
+import { gridPlacements, placements } from '../web/render/scene';
 import { TargetGizmos, TRAIL_LENGTH } from '../web/render/targets';
 
 const RIG_DIR = fileURLToPath(new URL('../training/onerig/rigs/', import.meta.url));
@@ -350,5 +351,47 @@ describe('placements', () => {
     expectClose(placements(2, 1.6), [-0.8, 0.8]);
     expect(placements(1)).toEqual([0]);
     expect(placements(0)).toEqual([]);
+  });
+});
+
+describe('gridPlacements', () => {
+  it('puts n characters on a centred grid of ceil(sqrt(n)) columns, spacing apart', () => {
+    // 5 -> 3 columns, 2 rows: x in {-1.6, 0, 1.6}, z in {-0.8, 0.8}
+    const g = gridPlacements(5, 1.6);
+    expectClose(g.flat(), [-1.6, -0.8, 0, -0.8, 1.6, -0.8, -1.6, 0.8, 0, 0.8]);
+    expect(gridPlacements(1)).toEqual([[0, 0]]);
+    const big = gridPlacements(256, 1);
+    expect(big.length).toBe(256);
+    expect(new Set(big.map((p) => p.join())).size).toBe(256); // no two on one spot
+    expect(Math.max(...big.map((p) => Math.abs(p[0])))).toBeCloseTo(7.5, 9); // 16 columns
+  });
+});
+
+describe('CrowdMannequins', () => {
+  const rig = loadRig('R1');
+  const J = rig.numJoints;
+  const rest = restFromJson('R1');
+  const head = raw('R1').joints.findIndex((j: Json) => j.name === 'mixamorig:Head');
+  const at = (inst: InstancedMesh, k: number) => v(0, 0, 0).applyMatrix4(inst.getMatrixAt(k, new Matrix4())).toArray();
+
+  it('places each character\'s pieces by its root matrix, one draw call per piece whatever the count', () => {
+    const crowd = new CrowdMannequins(rig, 3);
+    const pieces = new Mannequin(rig).group.children.length;
+    expect(crowd.drawCalls).toBe(pieces + 1); // + the target balls
+    const meshes = crowd.group.children as InstancedMesh[];
+    expect(meshes.every((m) => m.count === (m.name.endsWith(':targets') ? 6 : 3))).toBe(true);
+    const root = new Matrix4().makeTranslation(2, 0, -1.6);
+    crowd.setPose(1, rest, identityRot(J), root);
+    crowd.setTarget(1, 0, [9, 0.3, 1.2, 0.4], 1, root, false);
+    crowd.commit();
+    // the head piece's origin is the head joint (rest position from the JSON), moved by the root
+    const headMesh = meshes.find((m) => m.name === 'crowd:R1:head')!;
+    expectClose(at(headMesh, 1), [2 + rest[3 * head], rest[3 * head + 1], -1.6 + rest[3 * head + 2]], 5);
+    const targets = meshes.find((m) => m.name.endsWith(':targets'))!;
+    expectClose(at(targets, 2), [2.3, 1.2, -1.2], 6); // character 1's left target
+    // hidden: its pieces shrink to nothing
+    crowd.hide(1);
+    expect(headMesh.getMatrixAt(1, new Matrix4()).determinant()).toBe(0);
+    crowd.dispose();
   });
 });

@@ -20,6 +20,7 @@ vi.mock('../web/render/scene', async (importActual) => {
     ...actual,
     createStage: () => ({
       scene: new Scene(), onFrame: () => () => undefined, start() {}, stop() {}, dispose() {}, frame() {}, invalidate() {},
+      sun: { castShadow: true },
     }),
   };
 });

@@ -3,7 +3,8 @@
  * ms per step, frame rate, contact accuracy), per-hand distance curves (uPlot) and the MoE
  * gating weights. Exposes the view's API as window.oneRig (see README).
  *
- * URL parameters (all optional): view=all|single, rig=R2, technique=fe|fc-cat|fs, mogen=moe|lstm,
+ * URL parameters (all optional): view=all|single|crowd, n=N (the crowd's size: N characters of
+ * the default view's five models on a grid, drawn instanced, autoplay on; 1..MAX_CROWD), rig=R2, technique=fe|fc-cat|fs, mogen=moe|lstm,
  * start=reference|cold|warm-frozen|warm-tuned, compare=none|cold|warm-frozen|warm-tuned|reference,
  * backend=auto|wasm|webgpu, threads=N (wasm threads; default: up to 4 when cross-origin isolated),
  * wasmbuild=plain|jsep (the onnxruntime-web build of the wasm backend; benchmarks compare them),
@@ -64,8 +65,21 @@ view.on('progress', (p) => {
 });
 
 // ---- panel --------------------------------------------------------------------------------
+/** The largest crowd the panel and ?n= offer (the worker takes any batch; this bounds the page). */
+const MAX_CROWD = 512;
+function crowdSize(): number {
+  const raw = params.get('n');
+  if (raw === null) return 32;
+  const n = Number(raw);
+  if (Number.isInteger(n) && n >= 1 && n <= MAX_CROWD) return n;
+  toast(`n must be an integer number of characters in 1..${MAX_CROWD}, not ${JSON.stringify(raw)}: showing 32`, 'error');
+  return 32;
+}
+
+const VIEWS = ['all', 'single', 'crowd'];
 const state = {
-  view: params.get('view') === 'single' ? 'single' : 'all',
+  view: VIEWS.includes(params.get('view') ?? '') ? params.get('view')! : 'all',
+  n: crowdSize(),
   rig: params.get('rig') ?? 'R2',
   technique: params.get('technique') ?? 'fe',
   mogen: params.get('mogen') ?? 'moe',
@@ -111,6 +125,7 @@ function refreshOptions() {
   if (!cmp.includes(state.compare)) state.compare = cmp.includes('cold') ? 'cold' : 'none';
   ctl.compare.options(Object.fromEntries(cmp.map((s) => [s === 'none' ? 'none' : `FE-MoE ${STARTS[s] ?? s}`, s]))).setValue(state.compare);
   for (const k of ['rig', 'technique', 'mogen', 'start', 'compare']) ctl[k].enable(state.view === 'single');
+  ctl.n.enable(state.view === 'crowd');
 }
 
 let applying = Promise.resolve();
@@ -118,8 +133,16 @@ function apply() {
   applying = applying.then(async () => {
     refreshOptions();
     let ids: string[];
+    const crowd = state.view === 'crowd';
     if (state.view === 'all') {
       ids = view.catalog!.manifest.default_view;
+    } else if (crowd) { // the five rigs in turn, each with its own autoplay targets
+      const five = view.catalog!.manifest.default_view;
+      ids = Array.from({ length: state.n }, (_, k) => five[k % five.length]);
+      if (!state.autoplay) {
+        state.autoplay = true;
+        gui.controllersRecursive().forEach((c) => c.updateDisplay());
+      }
     } else {
       const main = chosenModel();
       ids = main ? [main.id] : [];
@@ -128,11 +151,13 @@ function apply() {
         if (other && other.id !== main?.id) ids = [other.id, ...ids];
       }
     }
-    await view.setModels(ids);
+    await view.setModels(ids, { layout: crowd ? 'grid' : 'row' });
+    if (crowd) await view.autoplay(true);
     view.linkTargets = state.view === 'single'; // a cold and a warm model reach for the same targets
-    buildCaptions();
+    buildCaptions(crowd);
     resetPlots();
-    const q = new URLSearchParams({ view: state.view, ...(state.view === 'single' ? { rig: state.rig, technique: state.technique, mogen: state.mogen, start: state.start, compare: state.compare } : {}) });
+    const q = new URLSearchParams({ view: state.view, ...(state.view === 'single' ? { rig: state.rig, technique: state.technique, mogen: state.mogen, start: state.start, compare: state.compare } : {}),
+      ...(crowd ? { n: String(state.n) } : {}) });
     history.replaceState(null, '', `?${q}`);
   }).catch((e) => toast(String(e.message ?? e), 'error'));
   return applying;
@@ -152,9 +177,11 @@ view.on('render', () => { // frames drawn (the stage draws on demand: none while
   }
 });
 
-function buildCaptions() {
+/** One caption per character (name, start, MoE gating bars); none for a crowd. */
+function buildCaptions(crowd = false) {
   const caps = $('#captions');
   caps.replaceChildren();
+  if (crowd) return;
   for (const c of view.characters()) {
     const m = view.catalog!.models.get(c.model)!;
     const el = document.createElement('div');
@@ -274,7 +301,8 @@ const api = {
     models = [...view.catalog!.models.values()];
     const rigs = [...view.catalog!.rigs.keys()];
     if (!rigs.includes(state.rig)) state.rig = rigs[0];
-    ctl.view = gui.add(state, 'view', { 'all rigs': 'all', 'single rig': 'single' }).onChange(apply);
+    ctl.view = gui.add(state, 'view', { 'all rigs': 'all', 'single rig': 'single', crowd: 'crowd' }).onChange(apply);
+    ctl.n = gui.add(state, 'n', 1, MAX_CROWD, 1).name('crowd size').onFinishChange(apply);
     ctl.rig = gui.add(state, 'rig', rigs).onChange(apply);
     ctl.technique = gui.add(state, 'technique', []).onChange(apply);
     ctl.mogen = gui.add(state, 'mogen', []).name('MoGen').onChange(apply);

@@ -13,7 +13,7 @@
  * Bad values (a target that is not 3 finite numbers within MAX_TARGET_M of the character, an
  * unknown id or hand, a step outside 0..MAX_STEP frames) are refused with an Error saying so.
  */
-import { Raycaster, Vector2, Vector3, Group as ThreeGroup } from 'three';
+import { Box3, Fog, Raycaster, Vector2, Vector3, Group as ThreeGroup } from 'three';
 import { inContact } from '../core/autoplay';
 import { unpackBlocks } from '../core/features';
 import type { Catalog, Layout, ModelEntry, RigEntry } from '../core/manifest';
@@ -21,9 +21,10 @@ import { parseManifest } from '../core/manifest';
 import { fromRootSpace, toRootSpace } from '../core/kinematics';
 import { PoseToBones } from '../core/pose';
 import type { Rig } from '../rig';
+import { CrowdMannequins } from '../render/crowd';
 import { Mannequin } from '../render/mannequin';
 import { nearestCharacter, pickTarget } from '../render/picking';
-import { createStage, placements, type Stage } from '../render/scene';
+import { createStage, gridPlacements, placements, type Stage } from '../render/scene';
 import { TargetGizmos } from '../render/targets';
 import { SimClient } from '../runtime/client';
 import type { OrtBuild } from '../runtime/ort';
@@ -54,8 +55,10 @@ interface Slot {
   rootPos: Float64Array; // [3] the placement as a root frame, for toRootSpace / fromRootSpace
   rootRot: Float64Array; // [9] its yaw
   root: ThreeGroup;
-  mannequin: Mannequin;
-  gizmos: TargetGizmos;
+  /** its own mannequin and target gizmos (row layout), or its slot k of its rig's crowd (grid) */
+  mannequin: Mannequin | null;
+  gizmos: TargetGizmos | null;
+  crowd: { body: CrowdMannequins; k: number } | null;
   bones: PoseToBones;
   pos: Float32Array; // [J*3] drawn joint positions, root space (bonesOf)
   rot: Float32Array; // [J*9]
@@ -115,6 +118,11 @@ function copyRow(src: Float32Array, from: number, dst: Float32Array, n: number):
   for (let i = 0; i < n; i++) dst[i] = src[from + i];
 }
 
+/** The stage's fog range (m, scene.ts); a crowd pushes it out to its camera distance. */
+const FOG: readonly [number, number] = [9, 34];
+/** Body colours of the crowd's rigs, in the catalogue's rig order. */
+const CROWD_COLORS = ['#c9ced6', '#d8cbb8', '#b9cbd9', '#c6d6bd', '#d7bfcb'];
+
 /** after the last frame from the worker, how long the view keeps animating (ms) */
 const LIVE_MS = 250;
 
@@ -149,9 +157,13 @@ export class OneRigView {
   private disposed = false;
   private frameWaiters: { frame: number; resolve: () => void }[] = [];
   /** per worker group: its characters by index in the group, and the layout of its frame data */
+  /** the crowd view's instanced mannequins, one per rig (grid layout; empty otherwise) */
+  private readonly crowds = new Map<string, { body: CrowdMannequins; next: number }>();
   private byGroup = new Map<string, { slots: (Slot | undefined)[]; layout: ReturnType<typeof frameLayout> | null }>();
   private lastFrame = 0;
   private lastFrameAt = -Infinity; // performance.now() of the last frame from the worker
+  /** performance.now() when a pose from the worker was first drawn: ms since the page's navigation started */
+  firstPoseAt: number | null = null;
   private lastStats: Stats | null = null;
 
   constructor(readonly container: HTMLElement, readonly options: ViewOptions) {
@@ -174,8 +186,10 @@ export class OneRigView {
           s.dirty = false;
           drew = true;
         }
-        if (live) s.gizmos.update(time);
+        if (live) s.gizmos?.update(time);
       }
+      if (drew) for (const c of this.crowds.values()) c.body.commit();
+      if (drew && this.firstPoseAt === null && this.lastFrameAt > -Infinity) this.firstPoseAt = performance.now();
       if (live || drew) this.stage.invalidate();
       if (this.stage.willRender) this.emit('render', { time });
     }));
@@ -219,33 +233,56 @@ export class OneRigView {
   }
 
   // ---- characters -----------------------------------------------------------------------
-  /** Replace the characters: one per model id, side by side. */
-  async setModels(modelIds: string[]): Promise<Character[]> {
+  /**
+   * Replace the characters: one per model id, side by side (layout "row"), or on a grid drawn
+   * instanced (layout "grid": the crowd view; CrowdMannequins, one per rig, target balls
+   * instead of the gizmos, no trails or drag handles).
+   */
+  async setModels(modelIds: string[], options: { layout?: 'row' | 'grid' } = {}): Promise<Character[]> {
     await this.ready;
     const cat = this.catalog!;
     for (const id of modelIds) if (!cat.models.has(id)) throw new Error(`unknown model ${id}`);
     await this.clear();
     const gen = ++this.generation;
-    const xs = placements(modelIds.length, this.options.spacing ?? 1.6);
+    const grid = options.layout === 'grid', spacing = this.options.spacing ?? 1.6;
+    const spots = grid ? gridPlacements(modelIds.length, spacing) : placements(modelIds.length, spacing).map((x): [number, number] => [x, 0]);
     const byModel = new Map<string, number>();
+    if (grid) { // one instanced crowd per rig, sized to its characters
+      const perRig = new Map<string, number>();
+      for (const mid of modelIds) perRig.set(cat.models.get(mid)!.rig, (perRig.get(cat.models.get(mid)!.rig) ?? 0) + 1);
+      const rigs = [...cat.rigs.keys()];
+      for (const [name, count] of perRig) {
+        const body = new CrowdMannequins(cat.rigs.get(name)!.rig, count, { color: CROWD_COLORS[rigs.indexOf(name) % CROWD_COLORS.length] });
+        this.stage.scene.add(body.group);
+        this.crowds.set(name, { body, next: 0 });
+      }
+    }
     const slots: Slot[] = modelIds.map((mid, i) => {
       const model = cat.models.get(mid)!, layout = cat.layouts.get(mid)!;
       const { rig, entry } = cat.rigs.get(model.rig)!;
       const index = byModel.get(mid) ?? 0;
       byModel.set(mid, index + 1);
+      const [x, z] = spots[i];
       const root = new ThreeGroup();
-      root.position.set(xs[i], 0, 0);
-      const mannequin = new Mannequin(rig);
-      const gizmos = new TargetGizmos({ radius: 0.035, contactRadius: entry.reach.contact_radius });
-      gizmos.setTrailVisible(this.trails);
-      root.add(mannequin.group, gizmos.group);
-      this.stage.scene.add(root);
+      root.position.set(x, 0, z);
+      let mannequin: Mannequin | null = null, gizmos: TargetGizmos | null = null, crowd: Slot['crowd'] = null;
+      if (grid) {
+        const c = this.crowds.get(model.rig)!;
+        crowd = { body: c.body, k: c.next++ };
+        root.updateMatrix(); // never in the scene: its matrix places the crowd's instances
+      } else {
+        mannequin = new Mannequin(rig);
+        gizmos = new TargetGizmos({ radius: 0.035, contactRadius: entry.reach.contact_radius });
+        gizmos.setTrailVisible(this.trails);
+        root.add(mannequin.group, gizmos.group);
+        this.stage.scene.add(root);
+      }
       const j = rig.numJoints;
       const pose = new Float32Array(layout.pose.width), home = new Float32Array(layout.control.width);
       unpackBlocks(layout.order.pose, entry.start.pose, 0, pose, 0);
       unpackBlocks(layout.order.targets, entry.home.targets, 0, home, 0);
       return {
-        id: `c${i}`, model, layout, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, rootPos: Float64Array.of(xs[i], 0, 0), rootRot: yawMatrix(0), root, mannequin, gizmos,
+        id: `c${i}`, model, layout, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, rootPos: Float64Array.of(x, 0, z), rootRot: yawMatrix(0), root, mannequin, gizmos, crowd,
         bones: new PoseToBones(rig, layout.pose), pos: new Float32Array(3 * j), rot: new Float32Array(9 * j),
         pose, control: home.slice(), home,
         gating: new Float32Array(Math.max(1, model.experts)), dist: new Float32Array(2), dirty: true, stale: true, error: null,
@@ -253,6 +290,7 @@ export class OneRigView {
     });
     this.slots = slots;
     this.indexGroups();
+    await this.client.request({ type: 'preload', models: [...byModel.keys()] }); // fetched in parallel
     for (const [mid, count] of byModel) {
       const group = `${this.prefix}-${gen}-${mid}`;
       try {
@@ -266,8 +304,33 @@ export class OneRigView {
       }
     }
     if (this.autoplayOn) await this.autoplay(true);
-    if (this.slots.length) this.stage.frame(this.slots.map((s) => s.root), this.slots.length === 1 ? 1.7 : 1.3); // room for the reach and the panels
+    // a crowd casts no shadows (CrowdMannequins): the ground then skips its shadow lookups too
+    this.stage.sun.castShadow = !grid;
+    if (grid && spots.length) this.frameGrid(spots);
+    else if (this.slots.length) this.stage.frame(this.slots.map((s) => s.root), this.slots.length === 1 ? 1.7 : 1.3); // room for the reach and the panels
+    this.fitFog(grid);
     return this.characters();
+  }
+
+  /** The camera above and in front of a grid of characters, all of it in view. */
+  private frameGrid(spots: [number, number][]): void {
+    const box = new Box3();
+    for (const [x, z] of spots) box.expandByPoint(_v.set(x, 0, z));
+    box.expandByVector(_v.set(0.8, 0, 0.8)); // reach room
+    box.max.y = 1.9;
+    const { camera, controls } = this.stage;
+    box.getCenter(controls.target);
+    camera.position.copy(controls.target).add(_v.set(0, 0.55, 1)); // looking down about 30 degrees
+    this.stage.frame(box, 1.05);
+  }
+
+  /** Fog starts beyond what the camera frames (a crowd is framed from further away). */
+  private fitFog(grid: boolean): void {
+    const fog = this.stage.scene.fog;
+    if (!(fog instanceof Fog)) return;
+    const d = grid ? this.stage.camera.position.distanceTo(this.stage.controls.target) : 0;
+    fog.near = Math.max(FOG[0], 1.2 * d);
+    fog.far = Math.max(FOG[1], 3 * d);
   }
 
   /** A character off the stage and out of the list. */
@@ -278,8 +341,9 @@ export class OneRigView {
     }
     this.stage.scene.remove(s.root);
     this.stage.invalidate();
-    s.mannequin.dispose();
-    s.gizmos.dispose();
+    s.mannequin?.dispose();
+    s.gizmos?.dispose();
+    s.crowd?.body.hide(s.crowd.k);
     this.slots = this.slots.filter((x) => x !== s);
     this.indexGroups();
   }
@@ -310,6 +374,8 @@ export class OneRigView {
   private async clear(): Promise<void> {
     const groups = new Set(this.slots.map((s) => s.group));
     for (const s of [...this.slots]) this.remove(s);
+    for (const c of this.crowds.values()) c.body.dispose();
+    this.crowds.clear();
     for (const g of groups) await this.client.request({ type: 'removeGroup', group: g });
   }
 
@@ -352,7 +418,8 @@ export class OneRigView {
     // reflect it now (the worker's next frame brings the orientation too)
     const h = hand === 'left' ? 0 : 1, o = s.layout.control.targetPos.start + 3 * h;
     s.control.set(root ?? s.home.subarray(o, o + 3), o);
-    s.gizmos.setTarget(h, s.control, o);
+    s.gizmos?.setTarget(h, s.control, o);
+    s.dirty = true; // a crowd's target balls move with the next draw
     this.stage.invalidate();
   }
 
@@ -413,7 +480,7 @@ export class OneRigView {
   }
 
   async reset(): Promise<void> {
-    for (const s of this.slots) s.gizmos.clearTrail();
+    for (const s of this.slots) s.gizmos?.clearTrail();
     for (const g of new Set(this.slots.map((s) => s.group))) await this.client.request({ type: 'reset', group: g });
   }
 
@@ -441,8 +508,8 @@ export class OneRigView {
   setTrails(on: boolean): void {
     this.trails = on;
     for (const s of this.slots) {
-      s.gizmos.setTrailVisible(on);
-      if (!on) s.gizmos.clearTrail();
+      s.gizmos?.setTrailVisible(on);
+      if (!on) s.gizmos?.clearTrail();
     }
     this.stage.invalidate();
   }
@@ -507,19 +574,26 @@ export class OneRigView {
 
   private draw(s: Slot): void {
     this.bonesOf(s);
-    s.mannequin.update(s.pos, s.rot);
     const radius = s.entry.reach.contact_radius, o = s.layout.control.targetPos.start;
+    if (s.crowd) {
+      const { body, k } = s.crowd, root = s.root.matrix;
+      body.setPose(k, s.pos, s.rot, root);
+      for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) body.setTarget(k, h, s.control, o + 3 * h, root, inContact(s.dist[h], radius));
+      return;
+    }
+    s.mannequin!.update(s.pos, s.rot);
     for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) {
-      s.gizmos.setTarget(h, s.control, o + 3 * h);
-      s.gizmos.setContact(h, inContact(s.dist[h], radius));
+      s.gizmos!.setTarget(h, s.control, o + 3 * h);
+      s.gizmos!.setContact(h, inContact(s.dist[h], radius));
     }
   }
 
   /** Trails follow the drawn hands at every simulation frame, not every render. */
   private pushTrails(s: Slot): void {
     this.bonesOf(s);
-    const k = s.entry.key;
-    for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) s.gizmos.pushTrail(h, s.pos, 3 * k[h]);
+    const k = s.entry.key, g = s.gizmos;
+    if (!g) return; // a crowd draws no trails
+    for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) g.pushTrail(h, s.pos, 3 * k[h]);
   }
 
   // ---- click / tap to place a target ----------------------------------------------------------
@@ -534,7 +608,7 @@ export class OneRigView {
       const moved = Math.hypot(e.clientX - down.x, e.clientY - down.y);
       down = null;
       if (moved > 6) return; // a drag orbits the camera
-      if (this.slots.some((s) => s.gizmos.busy)) return; // or moves a target's handles
+      if (this.slots.some((s) => s.gizmos?.busy)) return; // or moves a target's handles
       void this.placeAt(e.clientX, e.clientY).catch((err) => this.emit('error', { message: String(err.message ?? err) }));
     };
     // a pointer over the canvas may light a drag handle or move a target: draw (on demand)
@@ -573,16 +647,18 @@ export class OneRigView {
 
   /** TransformControls on the target just placed, so it can be dragged (one character at a time). */
   private dragHandles(s: Slot, hand: HandName): void {
+    const gizmos = s.gizmos;
+    if (!gizmos) return; // a crowd's targets have no handles
     if (this.dragSlot !== s) {
       this.dragDetach?.();
       this.dragSlot = s;
-      this.dragDetach = s.gizmos.attachDrag(this.stage.camera, this.stage.renderer.domElement, this.stage.controls,
+      this.dragDetach = gizmos.attachDrag(this.stage.camera, this.stage.renderer.domElement, this.stage.controls,
         (h, p) => {
           void this.setTarget(s.id, h === 0 ? 'left' : 'right', this.toWorld(s, [p.x, p.y, p.z]))
             .catch((err) => this.emit('error', { message: String(err.message ?? err) }));
         });
     }
-    s.gizmos.select(hand === 'left' ? 0 : 1);
+    gizmos.select(hand === 'left' ? 0 : 1);
   }
 
   /** Client (x, y) of a world point: for tests and tutorials. */

@@ -73,6 +73,18 @@ export function placements(n: number, spacing = 1.6): number[] {
   return Array.from({ length: n }, (_, i) => (i - (n - 1) / 2) * spacing);
 }
 
+/**
+ * [x, z] of n characters on a grid `spacing` apart, centred on the origin: ceil(sqrt(n))
+ * columns along X, rows along Z, filled row by row from the back (-Z) to the front.
+ */
+export function gridPlacements(n: number, spacing = 1.6): [number, number][] {
+  const cols = Math.max(1, Math.ceil(Math.sqrt(n))), rows = Math.ceil(n / cols);
+  return Array.from({ length: n }, (_, i) => {
+    const r = Math.floor(i / cols), c = i % cols;
+    return [(c - (cols - 1) / 2) * spacing, (r - (rows - 1) / 2) * spacing] as [number, number];
+  });
+}
+
 const SKY_VERTEX = /* glsl */ `
   varying vec3 vDir;
   void main() {
