@@ -99,6 +99,16 @@ describe.each([...catalog.rigs.keys()])('features of %s', (rigName) => {
     const p3 = new Float64Array(3 * j);
     bones.run(moved, 0, p3, r);
     expect(Array.from(p3), 'drawn positions, second call').toEqual(Array.from(p));
+    // asked for the hands alone (DrawnHands): the same hands, the same numbers, from a third of the work
+    const hands = [rig.role('left_hand'), rig.role('right_hand')];
+    const p4 = new Float64Array(3 * j).fill(NaN), r4 = new Float64Array(9 * j).fill(NaN);
+    new PoseToBones(rig, data.pose, true, hands).run(moved, 0, p4, r4);
+    for (const h of hands) {
+      expect(Array.from(p4.subarray(3 * h, 3 * h + 3)), `joint ${h}`).toEqual(Array.from(p.subarray(3 * h, 3 * h + 3)));
+      expect(Array.from(r4.subarray(9 * h, 9 * h + 9)), `joint ${h}`).toEqual(Array.from(r.subarray(9 * h, 9 * h + 9)));
+    }
+    const feet = [rig.role('left_foot'), rig.role('right_foot')];
+    expect(feet.every((f) => Number.isNaN(p4[3 * f])), 'the feet were not computed').toBe(true);
   });
 
   it('root frame and world <-> root space', () => {

@@ -34,13 +34,19 @@ export class PoseToBones {
   /** [4 limbs * 18]: q1 then q2 q1 of each limb */
   private readonly q: Float64Array;
   private readonly tmp = new Float64Array(9);
+  /** the joints computed (ascending: parents first) when only some are asked for; null: all */
+  private readonly sub: Int32Array | null;
+  /** the limbs bent (indices into LIMB_ROLES' order) */
+  private readonly limbs: Int32Array;
 
   /**
    * pose: where pos and rot sit in a pose row (the model's Layout). reach: bend the limbs so
    * the hands and feet are the pose's own (two-bone IK, Limbs in Python); false draws plain
-   * forward kinematics of the decoded rotations.
+   * forward kinematics of the decoded rotations. only: compute just these joints (and their
+   * ancestors, the limbs among them): the same numbers for them, the rest of run()'s outputs
+   * left as they were (DrawnHands asks for the hands: about a third of the work on R1).
    */
-  constructor(rig: Rig, private readonly pose: Layout['pose'], readonly reach = true) {
+  constructor(rig: Rig, private readonly pose: Layout['pose'], readonly reach = true, only?: readonly number[]) {
     const j = rig.numJoints;
     this.joints = j;
     this.parents = rig.parents;
@@ -58,10 +64,27 @@ export class PoseToBones {
     this.fkPos = new Float64Array(3 * j);
     this.fkRot = new Float64Array(9 * j);
     this.q = new Float64Array(18 * LIMB_ROLES.length);
+    let limbs = LIMB_ROLES.map((_, k) => k);
+    this.sub = null;
+    if (only) {
+      const keep = new Set<number>();
+      for (const o of only) for (let i = o; i >= 0 && !keep.has(i); i = rig.parents[i]) keep.add(i);
+      this.sub = Int32Array.from([...keep].sort((a, b) => a - b));
+      limbs = limbs.filter((k) => keep.has(this.abc[3 * k + 2])); // a limb whose end is not needed moves nothing needed
+      for (const k of limbs) {
+        this.upper[k] = this.upper[k].filter((i) => keep.has(i));
+        this.lower[k] = this.lower[k].filter((i) => keep.has(i));
+      }
+    }
+    this.limbs = Int32Array.from(limbs);
   }
 
   /** A pose row at po -> joint positions outPos [J*3] and rotations outRot [J*9], root space. */
   run(pose: ArrayLike<number>, po: number, outPos: Float32Array | Float64Array, outRot: Float32Array | Float64Array): void {
+    if (this.sub) {
+      this.runSome(this.sub, pose, po, outPos, outRot);
+      return;
+    }
     const rot = po + this.pose.rot.start, pos = po + this.pose.pos.start;
     for (let i = 0; i < this.joints; i++) sixdToMatrix(pose, rot + 6 * i, this.global, 9 * i);
     localFromGlobal(this.parents, this.global, this.local);
@@ -79,6 +102,58 @@ export class PoseToBones {
       localFromGlobal(this.parents, this.global, this.local);
     }
     forwardKinematics(this.parents, this.offsets, this.local, pose, pos, outPos, outRot);
+  }
+
+  /** run() for the joints of sub only (ascending, closed under parents): the same steps, joint by joint. */
+  private runSome(sub: Int32Array, pose: ArrayLike<number>, po: number, outPos: Float32Array | Float64Array, outRot: Float32Array | Float64Array): void {
+    const rot = po + this.pose.rot.start, pos = po + this.pose.pos.start;
+    for (let n = 0; n < sub.length; n++) sixdToMatrix(pose, rot + 6 * sub[n], this.global, 9 * sub[n]);
+    this.localOf(sub);
+    if (this.reach) {
+      this.fkOf(sub, pose, pos, this.fkPos, this.fkRot);
+      const q = this.q, tmp = this.tmp;
+      for (let n = 0; n < this.limbs.length; n++) {
+        const k = this.limbs[n];
+        const a = this.abc[3 * k], b = this.abc[3 * k + 1], c = this.abc[3 * k + 2], o = 18 * k;
+        twoBoneIk(this.fkPos, 3 * a, 3 * b, 3 * c, pose, pos + 3 * c, this.poles, 3 * k, q, o, q, o + 9);
+        matMul(q, o + 9, q, o, tmp); // q2 q1
+        for (let i = 0; i < 9; i++) q[o + 9 + i] = tmp[i];
+        this.turn(this.upper[k], o);
+        this.turn(this.lower[k], o + 9);
+      }
+      this.localOf(sub);
+    }
+    this.fkOf(sub, pose, pos, outPos, outRot);
+  }
+
+  /** localFromGlobal for the joints of sub. */
+  private localOf(sub: Int32Array): void {
+    const g = this.global, l = this.local, parents = this.parents;
+    for (let n = 0; n < sub.length; n++) {
+      const j = sub[n];
+      if (j === 0) for (let i = 0; i < 9; i++) l[i] = g[i];
+      else matMul(g, 9 * parents[j], g, 9 * j, l, 9 * j, true);
+    }
+  }
+
+  /** forwardKinematics for the joints of sub (the root's position from the pose row at rp). */
+  private fkOf(sub: Int32Array, rootPos: ArrayLike<number>, rp: number, outPos: Float32Array | Float64Array,
+    outRot: Float32Array | Float64Array): void {
+    const local = this.local, offsets = this.offsets;
+    for (let n = 0; n < sub.length; n++) {
+      const j = sub[n];
+      if (j === 0) {
+        for (let i = 0; i < 9; i++) outRot[i] = local[i];
+        outPos[0] = rootPos[rp]; outPos[1] = rootPos[rp + 1]; outPos[2] = rootPos[rp + 2];
+        continue;
+      }
+      const p = this.parents[j], o = 3 * j, po = 9 * p;
+      const x = offsets[o], y = offsets[o + 1], z = offsets[o + 2];
+      outPos[o] = outPos[3 * p] + outRot[po] * x + outRot[po + 1] * y + outRot[po + 2] * z;
+      outPos[o + 1] = outPos[3 * p + 1] + outRot[po + 3] * x + outRot[po + 4] * y + outRot[po + 5] * z;
+      outPos[o + 2] = outPos[3 * p + 2] + outRot[po + 6] * x + outRot[po + 7] * y + outRot[po + 8] * z;
+      matMul(outRot, po, local, 9 * j, outRot, 9 * j);
+    }
   }
 
   /** global[j] = q[qo..qo+9] global[j] for the joints of one segment. */
@@ -109,7 +184,7 @@ export class DrawnHands {
 
   /** key: the rig's key joints (left hand, right hand first), as RigEntry.key */
   constructor(rig: Rig, layout: Layout, private readonly key: ArrayLike<number>, readonly batch: number) {
-    this.bones = new PoseToBones(rig, layout.pose);
+    this.bones = new PoseToBones(rig, layout.pose, true, [key[0], key[1]]); // the hands alone
     this.pos = new Float32Array(3 * rig.numJoints);
     this.rot = new Float32Array(9 * rig.numJoints);
     this.hands = new Float32Array(6 * batch);
