@@ -15,7 +15,7 @@
 //    the machine's load hits all three. The ratio is of the medians over the rounds.
 // 2. The batched step of N characters of the model (one session run per frame) for each
 //    --batches N and --threads T (the page's ?threads=), and the largest N whose step fits
-//    8 ms (half a 60 Hz frame) with the most threads: the line `N characters at 60 Hz`.
+//    8 ms (half a 60 Hz frame), per thread count and at best: the line `N characters at 60 Hz`.
 //    --variant: the same curve with another graph of the model (e.g. its int8 version from
 //    benchmarks/quantize_int8.py), served in its place (the manifest routed to its size and sha256).
 // 3. The crowd page (?view=crowd&n=N, drawing on, five models) for each --crowds N: frames
@@ -165,18 +165,24 @@ for (const t of threadsList) {
   }
 }
 if (variant) console.log(`  "var": ${variantFile} in place of ${model}.onnx`);
-const most = Math.max(...threadsList), best = curve[most];
-const fits = best.filter((c) => c.p50 <= BUDGET_MS);
-const largest = fits.length ? fits[fits.length - 1] : null;
-const above = best.find((c) => c.p50 > BUDGET_MS);
-// between the last point that fits and the first that does not, step time ~ linear in N
-const between = largest && above ? Math.floor(largest.n + ((BUDGET_MS - largest.p50) * (above.n - largest.n)) / (above.p50 - largest.p50)) : null;
+const most = Math.max(...threadsList);
+/** The largest measured N whose p50 fits the budget, the first that does not, and a linear interpolation between them. */
+function fit(pts) {
+  const fits = pts.filter((c) => c.p50 <= BUDGET_MS);
+  const largest = fits.length ? fits[fits.length - 1] : null;
+  const above = pts.find((c) => c.p50 > BUDGET_MS) ?? null;
+  const between = largest && above ? Math.floor(largest.n + ((BUDGET_MS - largest.p50) * (above.n - largest.n)) / (above.p50 - largest.p50)) : null;
+  return { largest, above, between };
+}
+const fitLine = (f) => `${f.largest ? f.largest.n : 'none'} (${f.largest ? `${f.largest.p50.toFixed(2)} ms` : ''}`
+  + `${f.above ? `${f.largest ? '; ' : ''}N=${f.above.n} takes ${f.above.p50.toFixed(2)} ms` : ''}${f.between ? `; ~${f.between} by linear interpolation` : ''})`;
+const fitsBy = Object.fromEntries(threadsList.map((t) => [t, fit(curve[t])]));
+const bestThreads = threadsList.reduce((a, t) => ((fitsBy[t].largest?.n ?? 0) > (fitsBy[a].largest?.n ?? 0) ? t : a), most);
 for (const t of threadsList) {
   const per = curve[t].at(-1), v = variantCurve[t]?.at(-1);
   console.log(`  ${t} thread(s): ${(per.p50 / per.n).toFixed(4)} ms per character at N=${per.n}${v ? `; variant ${(v.p50 / v.n).toFixed(4)}` : ''}`);
 }
-const fitting = (pts) => pts.filter((c) => c.p50 <= BUDGET_MS).at(-1) ?? null;
-const variantFits = variant ? fitting(variantCurve[most]) : null;
+
 
 // ---- 3. the crowd page, drawing ------------------------------------------------------------------
 const drawn = [];
@@ -213,7 +219,7 @@ d = json.load(open(sys.argv[1]))
 from matplotlib.ticker import ScalarFormatter
 fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
 for t, pts in d["curve"].items():
-    ax.plot([p["n"] for p in pts], [p["p50"] for p in pts], marker="o", label=f"fp32, {t} thread{'s' if t != '1' else ''}")
+    ax.plot([p["n"] for p in pts], [p["p50"] for p in pts], marker="o", label=f"float32, {t} thread{'s' if t != '1' else ''}")
 for t, pts in d["variant"].items():
     ax.plot([p["n"] for p in pts], [p["p50"] for p in pts], marker="s", ls=":", label=f"{d['variantName']}, {t} thread{'s' if t != '1' else ''}")
 ax.axhline(d["budget"], color="grey", ls="--", lw=1)
@@ -224,7 +230,7 @@ ax.set_xscale("log", base=2); ax.set_yscale("log")
 ns = [p["n"] for p in next(iter(d["curve"].values()))]
 ax.set_xticks(ns); ax.xaxis.set_major_formatter(ScalarFormatter()); ax.yaxis.set_major_formatter(ScalarFormatter())
 ax.set_xlabel("characters N (one batched session run)"); ax.set_ylabel("ms per step")
-ax.set_title(f"{d['model']} in Chromium, wasm (plain build); load {d['load']}", fontsize=9)
+ax.set_title(f"{d['model']} in Chromium, wasm (plain build); load average at the end {d['load']}", fontsize=9)
 ax.grid(True, which="both", alpha=0.3); ax.legend()
 fig.tight_layout(); fig.savefig(sys.argv[2])
 `;
@@ -236,8 +242,9 @@ try {
 }
 
 console.log(`load average (1, 5, 15 min) at end: ${load()}`);
-console.log(`N characters at 60 Hz: ${largest ? largest.n : 'none'} (the largest N measured whose step fits ${BUDGET_MS} ms with ${most} thread(s)`
-  + `${largest ? `: ${largest.p50.toFixed(2)} ms` : ''}${above ? `; N=${above.n} takes ${above.p50.toFixed(2)} ms` : ''}`
-  + `${between ? `; ~${between} by linear interpolation` : ''})`);
-if (variant) console.log(`N characters at 60 Hz with ${variantFile.replace(/.*\//, '')}: ${variantFits ? `${variantFits.n} (${variantFits.p50.toFixed(2)} ms)` : 'none'}`);
+for (const t of threadsList) {
+  console.log(`  step within ${BUDGET_MS} ms, ${t} thread(s): N = ${fitLine(fitsBy[t])}`);
+  if (variant) console.log(`  step within ${BUDGET_MS} ms, ${t} thread(s), ${variantFile.replace(/.*\//, '')}: N = ${fitLine(fit(variantCurve[t]))}`);
+}
+console.log(`N characters at 60 Hz: ${fitsBy[bestThreads].largest?.n ?? 0} (the largest N measured whose step fits ${BUDGET_MS} ms; ${bestThreads} thread(s))`);
 console.log(`browser / node = ${(med.plain / med.node).toFixed(2)}x`);

@@ -181,7 +181,7 @@ async function workerSession(page: Page): Promise<(method: string) => Promise<an
 
 describe('JS heap', () => {
   it('10,000 frames of the default view grow neither the page\'s nor the worker\'s heap by 1 MB (after GC)', async () => {
-    await withPage({ width: 640, height: 400 }, async (page) => {
+    await withPage({ width: 320, height: 200 }, async (page) => { // small: software drawing takes less of the CPU the worker needs
     const problems = watch(page);
     await openDemo(page, `${site.url}?backend=wasm&paused=1&autoplay=1`);
     const pageCdp = await page.context().newCDPSession(page);
