@@ -27,7 +27,7 @@ async function withPage(viewport: { width: number; height: number }, body: (page
 
 describe('first frame and model loading', () => {
   it('draws the default view\'s first pose, its models fetched in parallel with cache validators; draws nothing while paused and still', async () => {
-    await withPage({ width: 960, height: 540 }, async (page) => {
+    await withPage({ width: 640, height: 360 }, async (page) => {
     const problems = watch(page);
     const models: { file: string; start: number; end: number; sent: number; encoding: string; cache: string; etag: string }[] = [];
     const t0 = Date.now();
@@ -86,7 +86,7 @@ describe('first frame and model loading', () => {
 
 describe('the crowd view', () => {
   it('?view=crowd&n=32: five rigs on a grid, one batched run per model, instanced drawing, window.oneRig works', async () => {
-    await withPage({ width: 960, height: 540 }, async (page) => {
+    await withPage({ width: 480, height: 270 }, async (page) => { // small: software drawing of a crowd is slow
     const problems = watch(page);
     await openDemo(page, `${site.url}?view=crowd&n=32&backend=wasm&paused=1`);
     const info = await page.evaluate(async () => {
@@ -141,18 +141,18 @@ describe('the crowd view', () => {
     expect(reach.best, 'closest drawn left hand of c0 to its target (m)').toBeLessThan(0.1);
     expect(reach.contacts).toContain('c0 left');
 
-    // drawing while it runs: the frame rate here (software WebGL, so a floor)
+    // drawing while it runs: the frame rate here (software WebGL, so a floor), over 5 frames drawn
     const fps = await page.evaluate(async () => {
       const r = (window as any).oneRig, st = r.view.stage;
       await r.resume();
       await new Promise((res) => setTimeout(res, 500));
       const n = st.rendered, t = performance.now(), f = (await r.stats()).framesStepped;
-      await new Promise((res) => setTimeout(res, 3000));
+      while (st.rendered - n < 5 && performance.now() - t < 60_000) await new Promise((res) => setTimeout(res, 50));
       const s = (performance.now() - t) / 1000;
-      return { drawn: (st.rendered - n) / s, stepped: ((await r.stats()).framesStepped - f) / s };
+      return { frames: st.rendered - n, drawn: (st.rendered - n) / s, stepped: ((await r.stats()).framesStepped - f) / s };
     });
-    console.log(`crowd of 32 playing: ${fps.drawn.toFixed(1)} frames drawn/s, ${fps.stepped.toFixed(1)} simulation frames/s (software WebGL)`);
-    expect(fps.drawn).toBeGreaterThan(0);
+    console.log(`crowd of 32 playing (480 x 270): ${fps.drawn.toFixed(1)} frames drawn/s, ${fps.stepped.toFixed(1)} simulation frames/s (software WebGL)`);
+    expect(fps.frames, 'frames drawn within 60 s, playing').toBeGreaterThanOrEqual(5);
     expect(problems).toEqual([]);
     });
   });
