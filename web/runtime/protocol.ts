@@ -8,6 +8,7 @@
  * frame. Positions and targets are in each character's root space (the page owns placement).
  */
 import type { Manifest } from '../core/manifest';
+import type { OrtBuild } from './ort';
 
 export type Backend = 'webgpu' | 'wasm';
 export type BackendChoice = Backend | 'auto';
@@ -22,10 +23,21 @@ export interface InitRequest {
   backend: BackendChoice;
   /** wasm threads (1 unless the page is cross-origin isolated) */
   threads: number;
+  /**
+   * the onnxruntime-web build of the wasm backend: plain (the default: the wasm-only build) or
+   * jsep (the WebGPU-capable build; the benchmark compares them). WebGPU always runs on jsep.
+   */
+  wasmBuild?: OrtBuild;
   /** test hook: honour FaultRequest (the demo page's ?faults=1); off otherwise */
   faults?: boolean;
 }
 export interface AddGroupRequest { type: 'addGroup'; group: string; model: string; count: number }
+/**
+ * Start fetching and loading these models now, all at once (the page sends it before its
+ * addGroups, which then find them loaded or loading): the files come in parallel, not one
+ * after another. A model that fails here fails at its addGroup, which says why.
+ */
+export interface PreloadRequest { type: 'preload'; models: string[] }
 export interface RemoveGroupRequest { type: 'removeGroup'; group: string }
 export interface SetTargetRequest {
   type: 'setTarget'; group: string; index: number; hand: HandName;
@@ -52,7 +64,7 @@ export interface FaultRequest { type: 'fault'; model: string; after: number }
 
 /** A request as the page writes it; the client adds the id. */
 export type RequestBody =
-  | InitRequest | AddGroupRequest | RemoveGroupRequest | SetTargetRequest | ResetRequest | PlayRequest
+  | InitRequest | AddGroupRequest | PreloadRequest | RemoveGroupRequest | SetTargetRequest | ResetRequest | PlayRequest
   | StepRequest | SpeedRequest | AutoplayRequest | BackendRequest | StatsRequest | HoldRequest | FaultRequest;
 export type Request = RequestBody & { id: number };
 export type RequestType = RequestBody['type'];
@@ -61,6 +73,8 @@ export type RequestOf<T extends RequestType> = Extract<RequestBody, { type: T }>
 
 export interface Stats {
   backend: Backend | null;
+  /** the onnxruntime-web build the sessions run on (ort.ts) */
+  build: OrtBuild | null;
   /** ms per simulation frame (all groups), over the last few seconds */
   msPerStep: { p50: number; p95: number };
   framesStepped: number;
@@ -76,6 +90,7 @@ export interface Stats {
 export interface Replies {
   init: { backend: Backend; manifest: Manifest };
   addGroup: { group: string; model: string; rig: string; count: number };
+  preload: null;
   removeGroup: { groups: number; sessions: number };
   setTarget: null;
   reset: null;
@@ -158,10 +173,13 @@ export function checkRequest(r: unknown): string | null {
   if (typeof m.id !== 'number') return 'request has no numeric id';
   switch (m.type) {
     case 'init':
+      if (m.wasmBuild !== undefined && m.wasmBuild !== 'plain' && m.wasmBuild !== 'jsep') return 'init: wasmBuild must be plain|jsep';
       return typeof m.modelsUrl === 'string' && typeof m.ortUrl === 'string' ? null : 'init needs modelsUrl and ortUrl (may be "")';
     case 'addGroup':
       return typeof m.group === 'string' && typeof m.model === 'string' && Number.isInteger(m.count) && (m.count as number) > 0
         ? null : 'addGroup needs group, model and a positive integer count';
+    case 'preload':
+      return Array.isArray(m.models) && m.models.every((x) => typeof x === 'string') ? null : 'preload needs models: an array of model ids';
     case 'removeGroup':
       return typeof m.group === 'string' ? null : 'removeGroup needs group';
     case 'setTarget': {
