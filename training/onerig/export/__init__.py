@@ -41,10 +41,9 @@ MANIFEST_FORMAT = "onerig.manifest"
 MANIFEST_VERSION = 1
 SCHEMA = Path(__file__).resolve().parents[3] / "schemas" / "manifest.schema.json"
 STARTS = {"E1": "reference", "E2": "cold", "E3": "warm-frozen", "E4": "warm-tuned"}
-# the default demo view: all five rigs on R1's FE-MoE core, R1 itself and each other rig on its
-# best warm method measured (docs/training.md, "Reaching with the hand you see"): E4 (the core
-# tuned from R1's) where its 1,000-step run is trained, else E3 (R1's core frozen)
-DEFAULT_VIEW = ["R1-fe-moe-E1", "R2-fe-moe-E4", "R3-fe-moe-E4", "R4-fe-moe-E3", "R5-fe-moe-E3"]
+# the default demo view: all five rigs on R1's FE-MoE core, R1 itself and R2-R5 on the best warm
+# method measured, E4 (the core tuned from R1's; docs/training.md, "Reaching with the hand you see")
+DEFAULT_VIEW = ["R1-fe-moe-E1"] + [f"R{i}-fe-moe-E4" for i in range(2, 6)]
 ROLLOUT_FRAMES = 300
 STEP_BATCH = 4
 
