@@ -126,10 +126,9 @@ describe('demo page', () => {
     }, plan);
     console.log('off-grid targets reached by the drawn hand:', JSON.stringify(res));
     expect(Object.keys(res).sort()).toEqual(['R1', 'R2', 'R3', 'R4', 'R5']);
-    // 80 % on every character is the aim; R2 (E3, the smallest rig) reached 10 of 16 when this
-    // was written, so its bound guards that level instead (docs/training.md, "Reaching with the
-    // hand you see")
-    const floor: Record<string, number> = { R1: 0.8, R2: 0.5, R3: 0.8, R4: 0.8, R5: 0.8 };
+    // 80 % on every character (docs/training.md, "Reaching with the hand you see"); the E4
+    // default view reached 15-16 of 16 on each when this was written
+    const floor: Record<string, number> = { R1: 0.8, R2: 0.8, R3: 0.8, R4: 0.8, R5: 0.8 };
     for (const [rig, v] of Object.entries(res)) {
       expect(v.hits / v.targets, `${rig} (${v.model}): ${v.hits} of ${v.targets} off-grid targets`).toBeGreaterThanOrEqual(floor[rig]);
     }
