@@ -195,6 +195,8 @@ describe(`fuzzed loaders (${RUNS} inputs each${SEED === undefined ? '' : `, seed
   const found: [string, () => unknown, RegExp][] = [
     ['a value holding itself in a rig', () => parseRig(cyclic, rigWhere), /^R\.json: joint 'mixamorig:HeadTop_End' has invalid parent \{'name': /],
     ['a long name in a message', () => parseRig({ ...rig(), version: 'v'.repeat(5000) }, rigWhere), /^R\.json: unsupported version 'v+\.\.\. \(expected 1\)$/],
+    // the JSON engine quotes the text near its error: a carriage return there stays on one line
+    ['a carriage return near a JSON error', () => parseRigText('{"format":\ronerig.rig"}', rigWhere), /^R\.json: not readable JSON \([^\r\n]*\\r[^\r\n]*\)$/],
     ['deep nesting in a rig', () => parseRig({ ...rig(), version: JSON.parse('['.repeat(1e5) + ']'.repeat(1e5)) }, rigWhere),
       /^R\.json: unsupported version \[{9}\.\.\.\]{9} \(expected 1\)$/],
     ['an offset too large to add up', () => {

@@ -421,7 +421,8 @@ export function parseRigText(text: string, where = '<rig>'): Rig {
   try {
     data = JSON.parse(text);
   } catch (e) {
-    const msg = e instanceof Error ? e.message.split('\n')[0] : String(e);
+    // the engine quotes the text near the error, which may hold a carriage return: one line
+    const msg = brief(e instanceof Error ? e.message.split('\n')[0] : String(e), 200);
     throw new RigError(`${where}: not readable JSON (${msg})`);
   }
   return parseRig(data, where);

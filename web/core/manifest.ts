@@ -324,7 +324,7 @@ export function parseManifestText(text: string, where = 'manifest.json'): Catalo
   try {
     data = JSON.parse(text);
   } catch (e) {
-    throw new ManifestError(`${where}: not readable JSON (${e instanceof Error ? e.message.split('\n')[0] : String(e)})`);
+    throw new ManifestError(`${where}: not readable JSON (${brief(e instanceof Error ? e.message.split('\n')[0] : String(e), 200)})`);
   }
   return parseManifest(data, where);
 }
