@@ -90,15 +90,7 @@ export class PoseToBones {
     localFromGlobal(this.parents, this.global, this.local);
     if (this.reach) {
       forwardKinematics(this.parents, this.offsets, this.local, pose, pos, this.fkPos, this.fkRot);
-      const q = this.q, tmp = this.tmp;
-      for (let k = 0; k < this.upper.length; k++) {
-        const a = this.abc[3 * k], b = this.abc[3 * k + 1], c = this.abc[3 * k + 2], o = 18 * k;
-        twoBoneIk(this.fkPos, 3 * a, 3 * b, 3 * c, pose, pos + 3 * c, this.poles, 3 * k, q, o, q, o + 9);
-        matMul(q, o + 9, q, o, tmp); // q2 q1
-        for (let i = 0; i < 9; i++) q[o + 9 + i] = tmp[i];
-        this.turn(this.upper[k], o);
-        this.turn(this.lower[k], o + 9);
-      }
+      this.bendLimbs(pose, pos);
       localFromGlobal(this.parents, this.global, this.local);
     }
     forwardKinematics(this.parents, this.offsets, this.local, pose, pos, outPos, outRot);
@@ -111,19 +103,25 @@ export class PoseToBones {
     this.localOf(sub);
     if (this.reach) {
       this.fkOf(sub, pose, pos, this.fkPos, this.fkRot);
-      const q = this.q, tmp = this.tmp;
-      for (let n = 0; n < this.limbs.length; n++) {
-        const k = this.limbs[n];
-        const a = this.abc[3 * k], b = this.abc[3 * k + 1], c = this.abc[3 * k + 2], o = 18 * k;
-        twoBoneIk(this.fkPos, 3 * a, 3 * b, 3 * c, pose, pos + 3 * c, this.poles, 3 * k, q, o, q, o + 9);
-        matMul(q, o + 9, q, o, tmp); // q2 q1
-        for (let i = 0; i < 9; i++) q[o + 9 + i] = tmp[i];
-        this.turn(this.upper[k], o);
-        this.turn(this.lower[k], o + 9);
-      }
+      this.bendLimbs(pose, pos);
       this.localOf(sub);
     }
     this.fkOf(sub, pose, pos, outPos, outRot);
+  }
+
+  /** Bend each limb of this.limbs so its end meets the pose row's own position of it (pos: the
+   * row's offset of the positions): two-bone IK on fkPos, the turns applied to global. */
+  private bendLimbs(pose: ArrayLike<number>, pos: number): void {
+    const q = this.q, tmp = this.tmp;
+    for (let n = 0; n < this.limbs.length; n++) {
+      const k = this.limbs[n];
+      const a = this.abc[3 * k], b = this.abc[3 * k + 1], c = this.abc[3 * k + 2], o = 18 * k;
+      twoBoneIk(this.fkPos, 3 * a, 3 * b, 3 * c, pose, pos + 3 * c, this.poles, 3 * k, q, o, q, o + 9);
+      matMul(q, o + 9, q, o, tmp); // q2 q1
+      for (let i = 0; i < 9; i++) q[o + 9 + i] = tmp[i];
+      this.turn(this.upper[k], o);
+      this.turn(this.lower[k], o + 9);
+    }
   }
 
   /** localFromGlobal for the joints of sub. */
