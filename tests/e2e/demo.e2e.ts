@@ -126,10 +126,9 @@ describe('demo page', () => {
     }, plan);
     console.log('off-grid targets reached by the drawn hand:', JSON.stringify(res));
     expect(Object.keys(res).sort()).toEqual(['R1', 'R2', 'R3', 'R4', 'R5']);
-    // 80 % on every character is the aim; R2 (E3, the smallest rig) reached 10 of 16 when this
-    // was written, so its bound guards that level instead (docs/training.md, "Reaching with the
-    // hand you see")
-    const floor: Record<string, number> = { R1: 0.8, R2: 0.5, R3: 0.8, R4: 0.8, R5: 0.8 };
+    // 80 % on every character (docs/training.md, "Reaching with the hand you see"); the E4
+    // default view reached 15-16 of 16 on each when this was written
+    const floor: Record<string, number> = { R1: 0.8, R2: 0.8, R3: 0.8, R4: 0.8, R5: 0.8 };
     for (const [rig, v] of Object.entries(res)) {
       expect(v.hits / v.targets, `${rig} (${v.model}): ${v.hits} of ${v.targets} off-grid targets`).toBeGreaterThanOrEqual(floor[rig]);
     }
@@ -143,6 +142,7 @@ describe('demo page', () => {
     await openDemo(page, `${site.url}?view=single&rig=R1&start=reference&compare=none&backend=webgpu&paused=1`);
     const stats = await page.evaluate(() => (window as any).oneRig.stats());
     expect(stats.backend).toBe('wasm');
+    expect(stats.build).toBe('plain');
     expect((await page.evaluate(() => (window as any).oneRig.notices())).join(' ')).toContain('WebGPU is not available');
     expect(problems).toEqual([]);
     await page.close();
@@ -160,7 +160,7 @@ describe('WebGPU (software adapter)', () => {
     const run = async (b: Browser, backend: string) => {
       const page = await b.newPage({ viewport: { width: 640, height: 400 } });
       await openDemo(page, `${site.url}?view=single&rig=R1&start=reference&compare=none&backend=${backend}&paused=1`);
-      const used = (await page.evaluate(() => (window as any).oneRig.stats())).backend;
+      const { backend: used, build } = await page.evaluate(() => (window as any).oneRig.stats());
       const poses = await page.evaluate(async () => {
         const r = (window as any).oneRig;
         await r.reset();
@@ -173,12 +173,14 @@ describe('WebGPU (software adapter)', () => {
         return out;
       });
       await page.close();
-      return { used, poses };
+      return { used, build, poses };
     };
     const a = await run(gpu, 'webgpu');
     const b = await run(site.browser, 'wasm');
     expect(a.used).toBe('webgpu');
     expect(b.used).toBe('wasm');
+    // each on its own onnxruntime-web build: WebGPU on the JSEP one, wasm on the plain wasm one
+    expect([a.build, b.build]).toEqual(['jsep', 'plain']);
     let worst = 0;
     a.poses.forEach((frame, f) => frame.forEach((p, j) => {
       const q = b.poses[f][j];
