@@ -114,6 +114,60 @@ def test_axes_normalised(tmp_path, turn):
     assert back.roles == rig.roles
 
 
+@pytest.mark.parametrize("turn", ["z_up", "facing_minus_z"])
+def test_source_maps_rig_rest_back_to_the_file(tmp_path, turn):
+    """source.axes, metres_per_unit and lift take every file position to the rig's rest position
+    (what the page places a file's own bones by), and source.nodes names each joint's node."""
+    from onerig.rigs.importers import read_gltf
+    m = {"z_up": [[1, 0, 0], [0, 0, -1], [0, 1, 0]], "facing_minus_z": [[-1, 0, 0], [0, 1, 0], [0, 0, -1]]}[turn]
+    rig = load_rig("R2")
+    moved = _moved(rig, m, scale=100.0)  # a centimetre glTF, below the floor once turned
+    moved.offsets[0] -= 30.0 * np.array(m) @ [0.0, 1.0, 0.0]  # 30 cm down the file's up axis
+    export_gltf(moved, tmp_path / "r2.glb")
+    back = import_rig(tmp_path / "r2.glb", scale=0.01)
+    src = back.source
+    assert src["lift"] > 0.25  # stood on the floor
+    skel = read_gltf(tmp_path / "r2.glb")
+    gltf_names = {n: j for j, n in enumerate(skel.names)}
+    doc = json.loads((tmp_path / "r2.glb").read_bytes()[20:20 + int.from_bytes((tmp_path / "r2.glb").read_bytes()[12:16], "little")])
+    axes = np.array(src["axes"]).reshape(3, 3)
+    rest = back.rest_positions()
+    for j, name in enumerate(back.joint_names):
+        node = src["nodes"][j]
+        assert doc["nodes"][node]["name"] == name
+        mapped = src["metres_per_unit"] * axes @ skel.pos[gltf_names[name]] + [0.0, src["lift"], 0.0]
+        np.testing.assert_allclose(mapped, rest[j], atol=1e-5, err_msg=name)
+
+
+def test_bvh_source_has_no_nodes(tmp_path):
+    export_bvh(load_rig("R3"), tmp_path / "r3.bvh")
+    back = import_rig(tmp_path / "r3.bvh")
+    assert "nodes" not in back.source and back.source["axes"] == [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("axes", [1, 0, 0, 0, 1, 0, 0, 0], "9 numbers"),
+    ("axes", [1, 0, 0, 0, 1, 0, 0, 0, -1], "not a rotation"),
+    ("axes", [1, 1, 0, 0, 1, 0, 0, 0, 1], "not a rotation"),
+    ("lift", "up", "source.lift"),
+    ("lift", float("nan"), "source.lift"),
+    ("nodes", [0, 1], "for each of the"),
+    ("nodes", "all", "for each of the"),
+    ("nodes", "dup", "twice"),
+    ("nodes", "neg", "for each of the"),
+])
+def test_bad_source_fields_one_line(field, value, words):
+    from onerig.rigs import parse_rig
+    data = load_rig("R1").to_json()
+    j = len(data["joints"])
+    value = {"all": list(range(j - 1)) + [True], "dup": [0] * j, "neg": [-1] + list(range(1, j))}.get(value, value) \
+        if isinstance(value, str) and value in ("all", "dup", "neg") else value
+    data["source"] = {"file": "x.glb", field: value}
+    with pytest.raises(RigError) as e:
+        parse_rig(data, "bad.json")
+    assert words in str(e.value) and "\n" not in str(e.value) and str(e.value).startswith("bad.json: ")
+
+
 def test_sides_named_from_viewer(tmp_path):
     """Left/right names swapped (toes then point backwards once 'left' is +X): the character is
     turned to face +Z and the roles follow its body, not its names."""

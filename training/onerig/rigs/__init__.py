@@ -26,6 +26,9 @@ FORMAT = "onerig.rig"
 VERSION = 1
 RIG_DIR = Path(__file__).resolve().parent
 BUILTIN = ("R1", "R2", "R3", "R4", "R5")
+# characters imported from a file (rigs.importers) and shipped with the demo, beside the five
+# training rigs: their rig files live here too, and load_rig finds them by name
+IMPORTED = ("robot",)
 
 SIDES = ("left", "right")
 # Single-joint roles per side; "shoulder" (clavicle) and "toe" are optional.
@@ -271,8 +274,7 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
         if p >= j:
             raise _fail(where, f"joint {names[j]!r} listed before its parent {names[p]!r}")
 
-    if not isinstance(data.get("source", {}), dict):
-        raise _fail(where, '"source" must be an object')
+    _check_source(data.get("source", {}), len(names), where)
     rig = Rig(name=name, joint_names=names, parents=np.array(parents, dtype=np.int64),
               offsets=np.array(offsets, dtype=np.float64), dofs=dofs,
               roles={}, description=str(data.get("description", "")),
@@ -289,6 +291,32 @@ def parse_rig(data: object, where: str = "<rig>") -> Rig:
         if length < 1e-4:
             raise _fail(where, f"zero-length chain from {a} to {b}")
     return rig
+
+
+def _check_source(source: object, joints: int, where: str) -> None:
+    """The importer's record of the file (importers.py, "source"): free-form, except the fields
+    the page drives a file's own mesh by: axes (9 numbers, a row-major rotation), lift (metres)
+    and nodes (per joint a glTF node index, or null)."""
+    if not isinstance(source, dict):
+        raise _fail(where, '"source" must be an object')
+    axes = source.get("axes")
+    if axes is not None:
+        if not (isinstance(axes, list) and len(axes) == 9 and all(_is_num(v) and abs(v) <= 1.0 + 1e-6 for v in axes)):
+            raise _fail(where, "source.axes must be 9 numbers (a row-major 3x3 rotation)")
+        a = np.array(axes, dtype=np.float64).reshape(3, 3)
+        if not np.allclose(a @ a.T, np.eye(3), atol=1e-5) or np.linalg.det(a) < 0:
+            raise _fail(where, "source.axes is not a rotation (orthonormal, determinant 1)")
+    if "lift" in source and not (_is_num(source["lift"]) and abs(source["lift"]) <= MAX_ABS):
+        raise _fail(where, f"source.lift must be a number of metres within +-{MAX_ABS:g}")
+    nodes = source.get("nodes")
+    if nodes is not None:
+        ok = isinstance(nodes, list) and len(nodes) == joints and all(
+            v is None or (type(v) is int and 0 <= v < 2 ** 31) for v in nodes)
+        if not ok:
+            raise _fail(where, f"source.nodes must list a glTF node index (or null) for each of the {joints} joints")
+        given = [v for v in nodes if v is not None]
+        if len(set(given)) != len(given):
+            raise _fail(where, "source.nodes names a glTF node twice")
 
 
 def _check_roles(rig: Rig, roles: object, where: str) -> dict:
@@ -321,12 +349,12 @@ def _check_roles(rig: Rig, roles: object, where: str) -> dict:
 
 
 def load_rig(name_or_path: str | Path) -> Rig:
-    """A built-in rig by name (R1..R5) or a rig JSON file path."""
+    """A built-in or bundled imported rig by name (R1..R5, IMPORTED) or a rig JSON file path."""
     p = Path(name_or_path)
-    if str(name_or_path) in BUILTIN:
+    if str(name_or_path) in BUILTIN + IMPORTED:
         p = RIG_DIR / f"{name_or_path}.json"
     elif not p.exists():
-        raise RigError(f"{name_or_path}: no such rig file or built-in rig (built-ins: {', '.join(BUILTIN)})")
+        raise RigError(f"{name_or_path}: no such rig file or built-in rig (built-ins: {', '.join(BUILTIN + IMPORTED)})")
     try:
         data = json.loads(p.read_text())
     except (OSError, ValueError, RecursionError) as e:  # ValueError: bad UTF-8, bad JSON, a 5000-digit int

@@ -15,6 +15,11 @@ axes). `skeleton_to_rig` then does the same for every format:
    lifted so its lowest joint stands on y = 0.
 6. rest rotations become identity: offsets are differences of world rest positions.
 7. DOF come from roles (default_dofs), and parse_rig() validates the result.
+
+The rig's "source" records how to get back to the file (what the page needs to drive a glTF's
+own skinned mesh): rig rest position = metres_per_unit * axes @ file position + [0, lift, 0]
+(axes: the row-major rotation of step 3; lift: step 5), and for glTF, "nodes": each joint's
+node index in the file (null for a mesh tip, which no node holds).
 """
 from __future__ import annotations
 
@@ -53,6 +58,8 @@ class Skeleton:
     pos: np.ndarray  # [J, 3] world rest positions, file units and axes
     end: list[bool]  # [J] end sites: BVH "End Site", glTF "*_end" leaf nodes, mesh tips
     fmt: str  # "bvh" | "gltf"
+    # [J] glTF: the node index of each joint (None: a mesh tip, which no node holds); BVH: None
+    nodes: list | None = None
 
 
 def import_rig(path, roles_file=None, name=None, scale: float | None = None) -> Rig:
@@ -107,6 +114,7 @@ def skeleton_to_rig(skel: Skeleton, where: str, override: dict, name: str,
     names = [skel.names[j] for j in keep]
     parents = [new.get(skel.parents[j], -1) for j in keep]
     end = [skel.end[j] for j in keep]
+    nodes = [skel.nodes[j] for j in keep] if skel.nodes is not None else None
     pos = skel.pos[keep]
     at = {n: k for k, n in enumerate(names)}
     R, mirrored = _orientation(pos, parents, {r: at[v] for r, v in roles.items() if r != "spine"})
@@ -116,8 +124,10 @@ def skeleton_to_rig(skel: Skeleton, where: str, override: dict, name: str,
     extent = float(np.ptp(pos[:, 1]))
     unit = scale if scale is not None else guess_unit(extent, skel.fmt)
     pos = pos * unit
+    lift = 0.0
     if pos[:, 1].min() < -1e-3:  # below the floor: stand the skeleton on y = 0
-        pos[:, 1] -= pos[:, 1].min()
+        lift = -float(pos[:, 1].min())
+        pos[:, 1] += lift
     offs = pos - np.array([pos[p] if p >= 0 else np.zeros(3) for p in parents])
     children = [0] * len(names)
     for p in parents:
@@ -133,7 +143,10 @@ def skeleton_to_rig(skel: Skeleton, where: str, override: dict, name: str,
     data = {"format": FORMAT, "version": VERSION, "name": name,
             "description": f"imported from {source_file or skel.fmt}", "joints": joints,
             "roles": roles,
-            "source": {"file": source_file, "format": skel.fmt, "metres_per_unit": unit}}
+            "source": {"file": source_file, "format": skel.fmt, "metres_per_unit": unit,
+                       "axes": [round(float(v), 9) + 0.0 for v in R.reshape(-1)], "lift": round(lift, 6)}}
+    if nodes is not None:
+        data["source"]["nodes"] = nodes
     if mirrored:
         data["source"]["side_names_mirrored"] = True
     return parse_rig(data, where)
@@ -596,10 +609,10 @@ def read_gltf(path: Path) -> Skeleton:
         for c in nodes[j].get("children", []):
             if c not in jset and not nodes[c].get("children") and not {"mesh", "camera", "skin"} & nodes[c].keys():
                 ends.setdefault(j, []).append(c)
-    names, parents, mats, is_end, used = [], [], [], [], set()
+    names, parents, mats, is_end, used, node_of = [], [], [], [], set(), []
     at = {}
 
-    def add(name, par, mat, end):
+    def add(name, par, mat, end, node):
         base, k = name, 2
         while name in used:
             name, k = f"{base}.{k}", k + 1
@@ -608,15 +621,16 @@ def read_gltf(path: Path) -> Skeleton:
         parents.append(par)
         mats.append(mat)
         is_end.append(end)
+        node_of.append(node)
         return len(names) - 1
 
     for j in order:
         p = joint_parent(j)
-        at[j] = add(str(nodes[j].get("name") or f"node{j}"), at[p] if p is not None else -1, bind[j], False)
+        at[j] = add(str(nodes[j].get("name") or f"node{j}"), at[p] if p is not None else -1, bind[j], False, j)
         for c in ends.get(j, []):
-            add(str(nodes[c].get("name") or f"{names[at[j]]}_end"), at[j], bind[j] @ _local(nodes[c]), True)
+            add(str(nodes[c].get("name") or f"{names[at[j]]}_end"), at[j], bind[j] @ _local(nodes[c]), True, c)
     pos = np.array([m[:3, 3] for m in mats])
-    skel = Skeleton(names, parents, pos, is_end, "gltf")
+    skel = Skeleton(names, parents, pos, is_end, "gltf", node_of)
     if skin is not None:
         _add_mesh_tips(g, skin, skel, {j: at[j] for j in order}, bind.get("_mesh"))
     return skel
@@ -727,6 +741,7 @@ def _add_mesh_tips(g: _Gltf, skin: dict, skel: Skeleton, index: dict, mesh_to_wo
             skel.parents.append(j)
             skel.pos = np.vstack([skel.pos, skel.pos[j] + u * length])
             skel.end.append(True)
+            skel.nodes.append(None)
 
 
 def _unique(name: str, taken: set[str]) -> str:
