@@ -3,6 +3,7 @@ roles files, one-line errors for bad files, and the real public rigs in ../share
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -166,6 +167,52 @@ def test_bad_source_fields_one_line(field, value, words):
     with pytest.raises(RigError) as e:
         parse_rig(data, "bad.json")
     assert words in str(e.value) and "\n" not in str(e.value) and str(e.value).startswith("bad.json: ")
+
+
+def _arm_out(rig):
+    """R1 with its arms turned out sideways (a T-pose), each about the forward axis at its shoulder."""
+    out = load_rig("R1")
+    pos = rig.rest_positions()
+    for s, turn in (("left", [[0, -1, 0], [1, 0, 0], [0, 0, 1]]), ("right", [[0, 1, 0], [-1, 0, 0], [0, 0, 1]])):
+        top = rig.role(f"{s}_upper_arm")
+        arm = [j for j in range(rig.num_joints) if rig.is_ancestor(top, j)]
+        pos[arm] = (pos[arm] - pos[top]) @ np.array(turn, dtype=float).T + pos[top]
+    out.offsets = pos - np.array([pos[p] if p >= 0 else np.zeros(3) for p in rig.parents])
+    return out
+
+
+def test_arms_out_at_rest_bend_forward(tmp_path):
+    """A T-pose rig's elbows hinge about the vertical (flexion takes the hand forward, not a
+    twist of the forearm), and the IK's home pose lowers its arms to its sides."""
+    import torch
+
+    from onerig.data.ik import IKConfig, ReachIK
+    from onerig.kinematics import Kinematics
+    export_gltf(_arm_out(load_rig("R1")), tmp_path / "t.glb")
+    rig = import_rig(tmp_path / "t.glb", name="t")
+    hanging = import_rig(_gltf_of(tmp_path, load_rig("R1")), name="r1")
+    kin = Kinematics(rig)
+    for s in ("left", "right"):
+        elbow = [d for d in rig.dofs if d.joint == rig.role(f"{s}_forearm")]
+        assert [d.axis for d in elbow] == ["y"]
+        assert [d.axis for d in hanging.dofs if d.joint == hanging.role(f"{s}_forearm")] == ["x"]  # as R1
+        q = kin.rest_dofs().clone()
+        i = rig.dofs.index(elbow[0])
+        q[i] = -math.pi / 2 if s == "left" else math.pi / 2  # flexed 90 degrees, within the hinge's range
+        assert elbow[0].lo <= q[i] <= elbow[0].hi
+        pos, _ = kin.forward(q)
+        rest, _ = kin.forward(kin.rest_dofs())
+        h, e = rig.role(f"{s}_hand"), rig.role(f"{s}_forearm")
+        assert float(pos[h, 2] - rest[h, 2]) > 0.9 * float(torch.linalg.norm(rest[h] - rest[e])), s  # forward
+    ik = ReachIK(rig, IKConfig())
+    home, _ = ik.kin.forward(ik.q_pref)
+    for s in ("left", "right"):
+        assert float(home[rig.role(f"{s}_hand"), 1]) < float(home[rig.role(f"{s}_upper_arm"), 1]) - 0.3  # by its side
+
+
+def _gltf_of(tmp_path, rig):
+    export_gltf(rig, tmp_path / "hanging.glb")
+    return tmp_path / "hanging.glb"
 
 
 def test_sides_named_from_viewer(tmp_path):

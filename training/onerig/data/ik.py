@@ -23,6 +23,9 @@ from onerig.kinematics import Kinematics, matrix_to_axis_angle
 from onerig.rigs import Rig
 
 
+ARM_LOWER_DEG = 75.0  # how far the preferred pose lowers an arm held out sideways at rest
+
+
 @dataclass
 class IKConfig:
     iterations: int = 3  # Gauss-Newton steps per frame (warm-started from the previous frame)
@@ -90,8 +93,21 @@ class ReachIK:
     def _preferred_pose(self) -> torch.Tensor:
         """[D] the pose the prior pulls toward and clips start from: rest, with the elbows
         (each forearm's first rotation DOF) bent by elbow_bend_deg within their limits.
-        A straight arm is a singular IK pose; a slightly bent one is also how people stand."""
+        A straight arm is a singular IK pose; a slightly bent one is also how people stand.
+        An arm held out sideways at rest (a T-pose rig) is lowered by arm_lower_deg first (its
+        upper arm's z, as importers.ROLE_DOF_ARM_OUT), so its hands rest by its sides too (a
+        constant, not a config field: rigs with hanging arms, the bundled five, are unchanged)."""
+        from onerig.rigs.importers import arms_out_at_rest
+
         q = self.kin.rest_dofs()
+        rest = self.rig.rest_positions()
+        roles = {f"{s}_{r}": self.rig.role(f"{s}_{r}") for s in ("left", "right") for r in ("upper_arm", "forearm")}
+        for s in arms_out_at_rest(rest, roles):
+            j = self.rig.role(f"{s}_upper_arm")
+            z = [i for i, d in enumerate(self.rig.dofs) if d.joint == j and d.axis == "z"]
+            if z:  # left arm along +X: negative z lowers it; the right one mirrors
+                d, a = self.rig.dofs[z[0]], math.radians(ARM_LOWER_DEG) * (-1 if s == "left" else 1)
+                q[z[0]] = min(max(a, d.lo), d.hi)
         for s in ("left", "right"):
             j = self.rig.role(f"{s}_forearm")
             rot = [i for i, d in enumerate(self.rig.dofs) if d.joint == j and d.is_rotation]

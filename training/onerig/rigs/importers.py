@@ -134,10 +134,11 @@ def skeleton_to_rig(skel: Skeleton, where: str, override: dict, name: str,
         if p >= 0:
             children[p] += 1
     joints = []
+    arms_out = arms_out_at_rest(pos, {r: at[v] for r, v in roles.items() if r != "spine"})
     for k, n in enumerate(names):
         dof = default_dofs(n, roles, leaf=children[k] == 0, end=end[k],
                            zero=bool(np.linalg.norm(offs[k]) < 1e-9), root=parents[k] < 0,
-                           swap_sides=mirrored)
+                           swap_sides=mirrored, arms_out=arms_out)
         joints.append({"name": n, "parent": parents[k], "offset": [round(float(v), 6) for v in offs[k]],
                        "dof": [{"axis": a, "min": lo, "max": hi} for a, lo, hi in dof]})
     data = {"format": FORMAT, "version": VERSION, "name": name,
@@ -150,6 +151,17 @@ def skeleton_to_rig(skel: Skeleton, where: str, override: dict, name: str,
     if mirrored:
         data["source"]["side_names_mirrored"] = True
     return parse_rig(data, where)
+
+
+def arms_out_at_rest(pos: np.ndarray, role: dict) -> frozenset:
+    """The sides whose upper arm points more sideways than down at rest (a T-pose), from rest
+    positions pos [J, 3] (the rig's axes) and role -> joint index."""
+    out = set()
+    for s in ("left", "right"):
+        d = pos[role[f"{s}_forearm"]] - pos[role[f"{s}_upper_arm"]]
+        if abs(d[0]) > abs(d[1]):
+            out.add(s)
+    return frozenset(out)
 
 
 def _below(parents: list[int], top: int) -> list[int]:
@@ -286,6 +298,15 @@ ROLE_DOF = {
     "foot": (("x", -45, 30), ("z", -20, 20), ("y", -20, 20)),
     "toe": (("x", -30, 60), ("z", -10, 10)),
 }
+# Arms held out sideways at rest (a T-pose: the usual glTF and Mixamo bind pose) take the same
+# motion about other axes, since rest rotations are identity: for the left arm along +X,
+# flexion forward is negative y (the elbow's hinge), abduction is z measured from the
+# horizontal (170 up from hanging is 80 up from level, 35 across is 125 down), twist is x.
+ROLE_DOF_ARM_OUT = {
+    "upper_arm": (("y", -130, 45), ("z", -125, 80), ("x", -80, 80)),
+    "forearm": (("y", -150, 0),),  # elbow hinge: flexion is negative y
+    "hand": (("y", -70, 70), ("z", -30, 30), ("x", -20, 20)),
+}
 SPINE_TOTAL = (("x", -30, 100), ("z", -40, 40), ("y", -60, 60))  # shared evenly by the spine
 ROOT_TRANSLATION = (("tx", -1.0, 1.0), ("ty", -1.0, 1.0), ("tz", -1.0, 1.0))
 TWIST = (("y", -90, 90),)
@@ -295,12 +316,14 @@ OTHER = (("x", -30, 30), ("z", -20, 20))  # jaws, props and other joints without
 
 
 def default_dofs(name: str, roles: dict, leaf: bool, end: bool, zero: bool, root: bool,
-                 swap_sides: bool = False) -> list:
+                 swap_sides: bool = False, arms_out: frozenset = frozenset()) -> list:
     """[(axis, min, max)] for one joint: by role, else by what its name says it is.
 
     End sites (leaves named *_End/*End/*_end, BVH End Sites, mesh tips) and zero-length helpers
     in the middle of a chain (CMU LHipJoint: its pivot is its parent's) get no DOF. Right-side
     joints mirror; swap_sides flips a name's side (files named from the viewer's side).
+    arms_out: the sides whose arm is held out sideways at rest (arms_out_at_rest): their arm
+    joints take ROLE_DOF_ARM_OUT.
     """
     side, kind = classify(name)
     if swap_sides and side:
@@ -314,7 +337,7 @@ def default_dofs(name: str, roles: dict, leaf: bool, end: bool, zero: bool, root
     if role == "spine":
         dof = tuple((a, round(lo / len(spine), 4), round(hi / len(spine), 4)) for a, lo, hi in SPINE_TOTAL)
     elif role is not None:
-        dof = ROLE_DOF[role]
+        dof = ROLE_DOF_ARM_OUT[role] if role in ROLE_DOF_ARM_OUT and side in arms_out else ROLE_DOF[role]
     elif kind == "twist":
         dof = TWIST
     elif leaf and (end or kind == "end"):
