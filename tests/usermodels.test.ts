@@ -34,6 +34,25 @@ describe('withUserManifest', () => {
     expect(manifest.rigs.R2).toBe(bundled.rigs.R2);
   });
 
+  it('carries an adapted glTF rig\'s own mesh, its file under user/ too', () => {
+    const u = userManifest('mine'), entry = structuredClone(u.rigs.mine);
+    const rig = entry.rig as { joints: unknown[]; source?: unknown };
+    rig.source = { file: 'mine.glb', format: 'gltf', metres_per_unit: 1, axes: [1, 0, 0, 0, 1, 0, 0, 0, 1], lift: 0, nodes: rig.joints.map((_, j) => j) };
+    entry.mesh = { file: 'mine.glb', bytes: 1000, sha256: 'a'.repeat(64) };
+    u.rigs.mine = entry;
+    const { manifest } = withUserManifest(bundled, u);
+    expect(manifest.rigs.mine.mesh).toEqual({ ...entry.mesh, file: `${USER_DIR}mine.glb` });
+    expect(parseManifest(manifest).rigs.get('mine')!.entry.mesh!.file).toBe('user/mine.glb');
+
+    const where = 'user/manifest.json: rigs.mine: ';
+    const noNodes = structuredClone(u);
+    delete (noNodes.rigs.mine.rig as { source?: { nodes?: unknown } }).source!.nodes;
+    expect(() => withUserManifest(bundled, noNodes)).toThrow(`${where}mesh given, but the rig file has no glTF node mapping (source.nodes)`);
+    const outside = structuredClone(u);
+    outside.rigs.mine.mesh!.file = '../mine.glb';
+    expect(() => withUserManifest(bundled, outside)).toThrow(`${where}mesh.file must be a plain .glb file name`);
+  });
+
   it('rejects a malformed user manifest with an error naming it', () => {
     const bad = userManifest('mine');
     bad.models[0].inputs = bad.models[0].inputs.slice(1);

@@ -4,10 +4,12 @@
  * gating weights. Exposes the view's API as window.oneRig (see README).
  *
  * URL parameters (all optional): view=all|single|crowd, n=N (the crowd's size: N characters of
- * the default view's five models on a grid, drawn instanced, autoplay on; 1..MAX_CROWD), rig=R2, technique=fe|fc-cat|fs, mogen=moe|lstm,
+ * the default view's models on a grid, drawn instanced, autoplay on; 1..MAX_CROWD), rig=R2, technique=fe|fc-cat|fs, mogen=moe|lstm,
  * start=reference|cold|warm-frozen|warm-tuned, compare=none|cold|warm-frozen|warm-tuned|reference,
  * backend=auto|wasm|webgpu, threads=N (wasm threads; default: up to 4 when cross-origin isolated),
  * wasmbuild=plain|jsep (the onnxruntime-web build of the wasm backend; benchmarks compare them),
+ * body=mesh|mannequin (a rig imported with its own skinned mesh, e.g. the robot, is drawn as that
+ * mesh or as a capsule mannequin; default mesh),
  * autoplay=1, paused=1, render=0 (no drawing: for benchmarks), faults=1 (the worker honours the
  * e2e suite's fault requests: a test hook, see protocol.ts FaultRequest).
  *
@@ -18,7 +20,7 @@ import GUI from 'lil-gui';
 import uPlot from 'uplot';
 import 'uplot/dist/uPlot.min.css';
 import type { ModelEntry, Start } from './core/manifest';
-import { OneRigView, type Vec3 } from './app/view';
+import { BODIES, type Body, OneRigView, type Vec3 } from './app/view';
 import type { BackendChoice, HandName } from './runtime/protocol';
 import { HAND_COLORS } from './render/targets';
 
@@ -37,7 +39,10 @@ function toast(message: string, kind: 'error' | 'notice' = 'notice') {
 }
 
 const base = new URL('./', document.baseURI);
+const body: Body = BODIES.includes(params.get('body') as Body) ? (params.get('body') as Body) : 'mesh';
+if (params.has('body') && params.get('body') !== body) toast(`body must be mesh or mannequin, not ${JSON.stringify(params.get('body'))}: showing the mesh`, 'error');
 const view = new OneRigView(stageEl, {
+  body,
   modelsUrl: new URL('models/', base).href,
   ortUrl: new URL('ort/', base).href,
   backend: (params.get('backend') as BackendChoice) || 'auto',
@@ -91,6 +96,7 @@ const state = {
   paused: params.get('paused') === '1',
   speed: 1,
   trails: false,
+  body,
   reset: () => void view.reset(),
   step: () => void view.step(1),
 };
@@ -136,9 +142,9 @@ function apply() {
     const crowd = state.view === 'crowd';
     if (state.view === 'all') {
       ids = view.catalog!.manifest.default_view;
-    } else if (crowd) { // the five rigs in turn, each with its own autoplay targets
-      const five = view.catalog!.manifest.default_view;
-      ids = Array.from({ length: state.n }, (_, k) => five[k % five.length]);
+    } else if (crowd) { // the default view's rigs in turn, each with its own autoplay targets
+      const all = view.catalog!.manifest.default_view;
+      ids = Array.from({ length: state.n }, (_, k) => all[k % all.length]);
       if (!state.autoplay) {
         state.autoplay = true;
         gui.controllersRecursive().forEach((c) => c.updateDisplay());
@@ -156,11 +162,17 @@ function apply() {
     view.linkTargets = state.view === 'single'; // a cold and a warm model reach for the same targets
     buildCaptions(crowd);
     resetPlots();
-    const q = new URLSearchParams({ view: state.view, ...(state.view === 'single' ? { rig: state.rig, technique: state.technique, mogen: state.mogen, start: state.start, compare: state.compare } : {}),
-      ...(crowd ? { n: String(state.n) } : {}) });
-    history.replaceState(null, '', `?${q}`);
+    writeQuery();
   }).catch((e) => toast(String(e.message ?? e), 'error'));
   return applying;
+}
+
+/** The page's options in its URL (what a reload or a shared link shows again). */
+function writeQuery() {
+  const crowd = state.view === 'crowd';
+  const q = new URLSearchParams({ view: state.view, ...(state.view === 'single' ? { rig: state.rig, technique: state.technique, mogen: state.mogen, start: state.start, compare: state.compare } : {}),
+    ...(crowd ? { n: String(state.n) } : {}), ...(state.body !== 'mesh' ? { body: state.body } : {}) });
+  history.replaceState(null, '', `?${q}`);
 }
 
 // ---- readouts ------------------------------------------------------------------------------
@@ -315,6 +327,10 @@ const api = {
     gui.add(state, 'paused').onChange((v: boolean) => (v ? view.pause() : view.resume()));
     gui.add(state, 'speed', 0.25, 2, 0.25).onChange((v: number) => view.speed(v));
     gui.add(state, 'trails').name('hand trails').onChange((v: boolean) => view.setTrails(v));
+    gui.add(state, 'body', { 'its own mesh': 'mesh', mannequin: 'mannequin' }).name('imported character').onChange((b: Body) => {
+      view.setBody(b);
+      writeQuery();
+    });
     gui.add(state, 'step').name('step one frame (N)');
     gui.add(state, 'reset').name('reset (⇧R)');
     if (window.innerWidth < 700) gui.close();
@@ -332,6 +348,14 @@ const api = {
   characters: () => view.characters(),
   setTarget: (id: string, hand: HandName, p: Vec3) => view.setTarget(id, hand, p),
   handPositions: (id: string) => view.handPositions(id),
+  /** the hand bones of a character's own mesh, world [left, right]; null when it draws no mesh */
+  meshHands: (id: string) => view.meshHands(id),
+  setBody: (b: Body) => {
+    view.setBody(b);
+    state.body = b;
+    gui.controllersRecursive().forEach((c) => c.updateDisplay());
+    writeQuery();
+  },
   targets: (id: string) => view.targets(id),
   pose: (id: string) => view.pose(id),
   stats: () => view.stats(),

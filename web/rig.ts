@@ -365,7 +365,7 @@ export function parseRig(data: unknown, where = '<rig>'): Rig {
   }
 
   const source = data.source === undefined ? {} : data.source;
-  if (!isObject(source)) throw fail(where, '"source" must be an object');
+  checkSource(source, names.length, where);
   const description = data.description === undefined ? '' : pyStr(data.description);
   const rig = new Rig(name, names, Int32Array.from(parents), Float64Array.from(offsets), dofs,
     { spine: [] }, description, { ...source });
@@ -383,6 +383,66 @@ export function parseRig(data: unknown, where = '<rig>'): Rig {
     if (length < 1e-4) throw fail(where, `zero-length chain from ${a} to ${b}`);
   }
   return rig;
+}
+
+/**
+ * The importer's record of the file it read (rigs/importers.py, "source"): free-form, except
+ * the fields the page drives a file's own mesh by (FileSource), checked as in Python.
+ */
+function checkSource(source: unknown, joints: number, where: string): asserts source is Obj {
+  if (!isObject(source)) throw fail(where, '"source" must be an object');
+  const axes = source.axes;
+  if (axes !== undefined) {
+    if (!Array.isArray(axes) || axes.length !== 9 || !axes.every((v) => isFiniteNumber(v) && Math.abs(v) <= 1 + 1e-6)) {
+      throw fail(where, 'source.axes must be 9 numbers (a row-major 3x3 rotation)');
+    }
+    const a = axes as number[];
+    let ok = true;
+    for (let r = 0; r < 3; r++) {
+      for (let c = 0; c < 3; c++) {
+        const dot = a[3 * r] * a[3 * c] + a[3 * r + 1] * a[3 * c + 1] + a[3 * r + 2] * a[3 * c + 2];
+        if (Math.abs(dot - (r === c ? 1 : 0)) > 1e-5) ok = false;
+      }
+    }
+    const det = a[0] * (a[4] * a[8] - a[5] * a[7]) - a[1] * (a[3] * a[8] - a[5] * a[6]) + a[2] * (a[3] * a[7] - a[4] * a[6]);
+    if (!ok || det < 0) throw fail(where, 'source.axes is not a rotation (orthonormal, determinant 1)');
+  }
+  if (Object.hasOwn(source, 'lift') && !(isFiniteNumber(source.lift) && Math.abs(source.lift) <= 1e6)) {
+    throw fail(where, 'source.lift must be a finite number of metres');
+  }
+  const nodes = source.nodes;
+  if (nodes !== undefined && nodes !== null) {
+    if (!Array.isArray(nodes) || nodes.length !== joints
+      || !nodes.every((v) => v === null || (Number.isInteger(v) && v >= 0 && v < 2 ** 31))) {
+      throw fail(where, `source.nodes must list a glTF node index (or null) for each of the ${joints} joints`);
+    }
+    const given = nodes.filter((v) => v !== null);
+    if (new Set(given).size !== given.length) throw fail(where, 'source.nodes names a glTF node twice');
+  }
+}
+
+/**
+ * How a rig imported from a glTF maps back onto the file (FileSource), or null (a BVH, a rig
+ * written by hand, an import that predates these fields): rig rest position = unit * axes @
+ * file position + (0, lift, 0); nodes[j] is joint j's glTF node index (null: no node holds it).
+ */
+export interface FileSource {
+  readonly file: string;
+  /** [9] row-major rotation from the file's axes to the rig's */
+  readonly axes: readonly number[];
+  readonly unit: number;
+  readonly lift: number;
+  readonly nodes: readonly (number | null)[];
+}
+
+export function fileSource(rig: Rig): FileSource | null {
+  const s = rig.source;
+  if (s.format !== 'gltf' || !Array.isArray(s.nodes) || typeof s.file !== 'string') return null;
+  const unit = typeof s.metres_per_unit === 'number' && s.metres_per_unit > 0 ? s.metres_per_unit : 1;
+  return {
+    file: s.file, unit, lift: typeof s.lift === 'number' ? s.lift : 0, nodes: s.nodes as (number | null)[],
+    axes: Array.isArray(s.axes) ? (s.axes as number[]) : [1, 0, 0, 0, 1, 0, 0, 0, 1],
+  };
 }
 
 function checkRoles(rig: Rig, roles: unknown, where: string): Roles {

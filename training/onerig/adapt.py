@@ -1,6 +1,6 @@
 """`python -m onerig adapt FILE`: bring your own character onto R1's shipped motion core.
 
-    python -m onerig adapt FILE.(bvh|gltf|glb) [--roles ROLES.json] [--name NAME] [--minutes 5]
+    python -m onerig adapt FILE.(bvh|gltf|glb) [--roles ROLES.json] [--name NAME] [--scale M] [--minutes 5]
                            [--clips 480] [--out public/models/user] [--work adapt] [--core CHECKPOINT]
 
 The thesis's claim as one command: a core trained once on R1 drives a rig it has never seen
@@ -53,6 +53,7 @@ class Adapt:
     file: Path
     roles: Path | None = None
     name: str | None = None
+    scale: float | None = None  # metres per file unit (None: the importer's guess; glTF is metres)
     minutes: float = 5.0
     clips: int = 480
     out: Path = Path("public/models/user")
@@ -60,6 +61,7 @@ class Adapt:
     core: Path = CORE
     profile: str = "cpu"
     frames: int = 300  # frames per generated clip (the bundled rigs'; tests use fewer)
+    experiment: str = "E3"  # the transfer method: E3 (the core frozen) or E4 (the core tuned too)
 
 
 def _digest(path: Path) -> str:
@@ -113,14 +115,16 @@ def adapt(a: Adapt) -> dict:
     if a.minutes <= 0 or a.clips < 10 or a.frames < 40:
         raise AdaptError(f"--minutes must be positive, --clips at least 10 and --frames at least 40 "
                          f"(got {a.minutes}, {a.clips}, {a.frames})")
+    if a.scale is not None and not 0 < a.scale < float("inf"):
+        raise AdaptError(f"--scale must be a positive number of metres per file unit (got {a.scale})")
     if not a.core.is_file():
         raise AdaptError(f"{a.core}: the core to adapt to is missing")
 
     # 1 import: the one-line importer errors (RigError) propagate to the CLI's exit 2
-    rig = import_rig(a.file, roles_file=a.roles, name=a.name)
+    rig = import_rig(a.file, roles_file=a.roles, name=a.name, scale=a.scale)
     work = a.work / rig.name
     work.mkdir(parents=True, exist_ok=True)
-    stages = _Stages(work, _digest(a.file) + (_digest(a.roles) if a.roles else ""))
+    stages = _Stages(work, _digest(a.file) + (_digest(a.roles) if a.roles else "") + (f"x{a.scale!r}" if a.scale else ""))
     rig.save(work / "rig.json")
     stages.finish("import", {"joints": rig.num_joints})
     _say(1, "import", f"{a.file} -> {rig.name}, {rig.num_joints} joints, {rig.num_dof} DOF, "
@@ -157,7 +161,7 @@ def adapt(a: Adapt) -> dict:
     # the bf16 step pays for its compile (seconds with a warm cache, minutes cold) only with
     # minutes to spend; a short budget trains in float32, which starts at once
     precision = None if left >= BF16_MIN_S else "fp32"
-    e3 = TrainConfig(model="fe-moe", rig=rig.name, experiment="E3", profile=a.profile, data=str(data),
+    e3 = TrainConfig(model="fe-moe", rig=rig.name, experiment=a.experiment, profile=a.profile, data=str(data),
                      runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run), precision=precision)
     was = stages.done.get("transfer")
     # a rerun with a larger budget goes on training a transfer that its budget stopped early
@@ -190,7 +194,8 @@ def adapt(a: Adapt) -> dict:
     core_cfg = json.loads(torch.load(a.core, map_location="cpu", weights_only=True)["model_config"])
     pack_run(e3_run, packed, position_blend=core_cfg.get("position_blend", 0.0))
     stage = work / "export"
-    exported = export_all(packed, data, stage, None, only=[mid], workers=1)
+    # a .glb's own skinned mesh goes along (export.mesh_entry): the page can draw it posed
+    exported = export_all(packed, data, stage, None, only=[mid], workers=1, meshes=a.file.resolve().parent)
     res = exported["models"][0]["metrics"]
     _say(5, "evaluate", f"{mid}: test clips, the drawn pose")
     _table(rig.name, res)
@@ -224,7 +229,7 @@ def _user_models(out: Path) -> set:
 
 def merge_user_manifest(out: Path, stage: Path, exported: dict) -> None:
     """Add (or replace) the exported rigs and models in out/manifest.json, moving their ONNX
-    files in first and the manifest last, so a reader never sees an entry without its file."""
+    (and mesh) files in first and the manifest last, so a reader never sees an entry without its file."""
     from onerig.export import validate_manifest
 
     out.mkdir(parents=True, exist_ok=True)
@@ -239,6 +244,9 @@ def merge_user_manifest(out: Path, stage: Path, exported: dict) -> None:
         manifest = dict(exported, rigs={}, models=[], default_view=[])
     for m in exported["models"]:
         os.replace(stage / m["file"], out / m["file"])
+    for r in exported["rigs"].values():  # the rig's own mesh (export.mesh_entry), when it has one
+        if "mesh" in r:
+            os.replace(stage / r["mesh"]["file"], out / r["mesh"]["file"])
     manifest["rigs"].update(exported["rigs"])
     ids = {m["id"] for m in exported["models"]}
     manifest["models"] = [m for m in manifest["models"] if m["id"] not in ids] + exported["models"]
@@ -248,7 +256,7 @@ def merge_user_manifest(out: Path, stage: Path, exported: dict) -> None:
 
 
 def adapt_cli(args) -> int:
-    adapt(Adapt(file=Path(args.file), roles=Path(args.roles) if args.roles else None, name=args.name,
+    adapt(Adapt(file=Path(args.file), roles=Path(args.roles) if args.roles else None, name=args.name, scale=args.scale,
                 minutes=args.minutes, clips=args.clips, out=Path(args.out), work=Path(args.work),
                 core=Path(args.core), profile=args.profile, frames=args.frames))
     return 0

@@ -26,7 +26,7 @@ def cmd_rigs(args: argparse.Namespace) -> int:
 def cmd_import_rig(args: argparse.Namespace) -> int:
     from onerig.rigs.importers import import_rig
 
-    rig = import_rig(args.file, roles_file=args.roles, name=args.name)
+    rig = import_rig(args.file, roles_file=args.roles, name=args.name, scale=args.scale)
     rig.save(args.out)
     print(f"{args.out}: {rig.name}, {rig.num_joints} joints, {rig.num_dof} DOF, "
           f"avg bone {rig.avg_bone_length:.3f} m")
@@ -108,6 +108,12 @@ def add_precision(s: argparse.ArgumentParser) -> None:
                         "CPU has no bf16 support) or fp32 (default: the profile's; an interrupted run resumes in its own)")
 
 
+def add_scale(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--scale", type=float, metavar="M",
+                   help="metres per file unit (default: guessed from the height for BVH; glTF is metres), "
+                        "e.g. to bring a 4 m glTF robot to a person's height")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m onerig", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -121,6 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="rig JSON to write")
     s.add_argument("--roles", help="JSON file mapping role names to joint names (overrides detection)")
     s.add_argument("--name", help="rig name (default: the file's stem)")
+    add_scale(s)
     s.set_defaults(func=cmd_import_rig)
 
     s = sub.add_parser("adapt", help="your own BVH/glTF rig onto R1's shipped core: data, training, "
@@ -128,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("file", help="a BVH, .gltf or .glb file with a humanoid skeleton")
     s.add_argument("--roles", help="JSON file mapping role names to joint names (when detection fails)")
     s.add_argument("--name", help="rig name (default: the file's stem)")
+    add_scale(s)
     s.add_argument("--minutes", type=float, default=5.0, help="time budget of the whole command (default 5)")
     s.add_argument("--clips", type=int, default=480, help="reaching clips to generate (default 480)")
     s.add_argument("--frames", type=int, default=300, help="frames per clip (default 300, the bundled rigs')")

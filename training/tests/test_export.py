@@ -205,3 +205,22 @@ def test_manifest_rig_entry_follows_the_datasets_generator_settings(data_dir, tm
     assert reach["contact_radius"] == 0.07
     assert reach["radii"] == pytest.approx([0.6 * scale, 0.3 * scale])
     assert reach["height"][1] - reach["height"][0] == pytest.approx(0.5 * scale)
+
+
+def test_mesh_entry_copies_the_rigs_own_glb(tmp_path):
+    """A glTF binary rig's own mesh goes beside the models as RIG.glb (the bundled robot's is
+    found with its rig file); a BVH rig, or a .glb that is not there, has none."""
+    import hashlib
+
+    from onerig.export import mesh_entry
+    from onerig.rigs import RIG_DIR, load_rig
+    robot = load_rig("robot")
+    stage = tmp_path / "stage"
+    stage.mkdir()
+    m = mesh_entry(robot, RIG_DIR, stage)
+    data = (RIG_DIR / "robot-expressive.glb").read_bytes()
+    assert m == {"file": "robot.glb", "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+    assert (stage / "robot.glb").read_bytes() == data
+    assert mesh_entry(robot, tmp_path / "elsewhere", stage) is None
+    assert mesh_entry(robot, None, stage) is None
+    assert mesh_entry(load_rig("R1"), RIG_DIR, stage) is None  # built by hand: no file mapping

@@ -20,9 +20,10 @@ import type { Catalog, Layout, ModelEntry, RigEntry } from '../core/manifest';
 import { parseManifest } from '../core/manifest';
 import { fromRootSpace, toRootSpace } from '../core/kinematics';
 import { PoseToBones } from '../core/pose';
-import type { Rig } from '../rig';
+import { fileSource, type Rig } from '../rig';
 import { CrowdMannequins } from '../render/crowd';
 import { Mannequin } from '../render/mannequin';
+import { loadSkin, SkinnedCharacter } from '../render/skinned';
 import { nearestCharacter, pickTarget } from '../render/picking';
 import { createStage, gridPlacements, placements, type Stage } from '../render/scene';
 import { TargetGizmos } from '../render/targets';
@@ -57,6 +58,8 @@ interface Slot {
   root: ThreeGroup;
   /** its own mannequin and target gizmos (row layout), or its slot k of its rig's crowd (grid) */
   mannequin: Mannequin | null;
+  /** its rig's own skinned mesh (row layout, a rig with a mesh, once loaded) */
+  skin: SkinnedCharacter | null;
   gizmos: TargetGizmos | null;
   crowd: { body: CrowdMannequins; k: number } | null;
   bones: PoseToBones;
@@ -71,6 +74,10 @@ interface Slot {
   stale: boolean; // new pose since pos/rot were computed
   error: string | null; // its group's run failed (the worker no longer steps it)
 }
+
+/** What draws a character whose rig has its own mesh: that mesh, or the capsule mannequin. */
+export type Body = 'mesh' | 'mannequin';
+export const BODIES: readonly Body[] = ['mesh', 'mannequin'];
 
 export interface ViewOptions {
   modelsUrl: string;
@@ -87,6 +94,8 @@ export interface ViewOptions {
   interactive?: boolean;
   spacing?: number;
   preserveDrawingBuffer?: boolean;
+  /** what draws a rig that has its own skinned mesh (default 'mesh'); setBody changes it */
+  body?: Body;
 }
 
 type Events = {
@@ -149,6 +158,7 @@ export class OneRigView {
   private dragDetach: (() => void) | null = null;
   private dragSlot: Slot | null = null;
   trails = false;
+  private bodyKind: Body;
   private slots: Slot[] = [];
   private readonly prefix = `v${++viewCounter}`;
   private generation = 0;
@@ -167,6 +177,7 @@ export class OneRigView {
   private lastStats: Stats | null = null;
 
   constructor(readonly container: HTMLElement, readonly options: ViewOptions) {
+    this.bodyKind = options.body ?? 'mesh';
     this.client = options.client ?? workerClient();
     this.stage = createStage(container, { preserveDrawingBuffer: options.preserveDrawingBuffer, renderOnDemand: true });
     this.offs.push(this.client.on('frame', (m) => this.onFrame(m)));
@@ -282,7 +293,7 @@ export class OneRigView {
       unpackBlocks(layout.order.pose, entry.start.pose, 0, pose, 0);
       unpackBlocks(layout.order.targets, entry.home.targets, 0, home, 0);
       return {
-        id: `c${i}`, model, layout, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, rootPos: Float64Array.of(x, 0, z), rootRot: yawMatrix(0), root, mannequin, gizmos, crowd,
+        id: `c${i}`, model, layout, rig, entry, group: `${this.prefix}-${gen}-${mid}`, index, yaw: 0, rootPos: Float64Array.of(x, 0, z), rootRot: yawMatrix(0), root, mannequin, skin: null, gizmos, crowd,
         bones: new PoseToBones(rig, layout.pose), pos: new Float32Array(3 * j), rot: new Float32Array(9 * j),
         pose, control: home.slice(), home,
         gating: new Float32Array(Math.max(1, model.experts)), dist: new Float32Array(2), dirty: true, stale: true, error: null,
@@ -290,6 +301,7 @@ export class OneRigView {
     });
     this.slots = slots;
     this.indexGroups();
+    const skins = grid ? [] : slots.filter((s) => s.entry.mesh && fileSource(s.rig)).map((s) => this.loadSkin(s, gen));
     await this.client.request({ type: 'preload', models: [...byModel.keys()] }); // fetched in parallel
     for (const [mid, count] of byModel) {
       const group = `${this.prefix}-${gen}-${mid}`;
@@ -303,6 +315,7 @@ export class OneRigView {
         }
       }
     }
+    await Promise.all(skins);
     if (this.autoplayOn) await this.autoplay(true);
     // a crowd casts no shadows (CrowdMannequins): the ground then skips its shadow lookups too
     this.stage.sun.castShadow = !grid;
@@ -310,6 +323,61 @@ export class OneRigView {
     else if (this.slots.length) this.stage.frame(this.slots.map((s) => s.root), this.slots.length === 1 ? 1.7 : 1.3); // room for the reach and the panels
     this.fitFog(grid);
     return this.characters();
+  }
+
+  /**
+   * Load a character's own skinned mesh (its rig entry's mesh, beside the models) and put it
+   * on the stage in place of its mannequin (per body). A mesh that fails to load leaves the
+   * mannequin, with a notice; the character runs on either way.
+   */
+  private async loadSkin(s: Slot, gen: number): Promise<void> {
+    const url = new URL(s.entry.mesh!.file, this.options.modelsUrl).href;
+    try {
+      const loaded = await loadSkin(url);
+      if (gen !== this.generation || !this.slots.includes(s)) return; // replaced meanwhile
+      s.skin = new SkinnedCharacter(s.rig, loaded);
+      s.root.add(s.skin.group);
+      this.showBody(s);
+    } catch (e) {
+      this.emit('notice', { message: `${s.model.rig}: its mesh did not load, drawing its mannequin (${String((e as Error).message ?? e)})` });
+    }
+  }
+
+  private showBody(s: Slot): void {
+    const mesh = this.bodyKind === 'mesh' && s.skin !== null;
+    if (s.skin) s.skin.visible = mesh;
+    if (s.mannequin) s.mannequin.visible = !mesh;
+    s.dirty = true;
+    this.stage.invalidate();
+  }
+
+  /** What draws the characters whose rig has its own mesh: that mesh or the mannequin. */
+  get body(): Body {
+    return this.bodyKind;
+  }
+
+  setBody(body: Body): void {
+    if (!BODIES.includes(body)) throw new Error(`body must be one of ${BODIES.join(', ')}, not ${JSON.stringify(body)}`);
+    this.bodyKind = body;
+    for (const s of this.slots) this.showBody(s);
+  }
+
+  /**
+   * World positions of the bones of a character's own mesh that its hand joints hold, [left,
+   * right] (the file's bones as drawn), or null when it draws no mesh.
+   */
+  meshHands(id: string): [Vec3, Vec3] | null {
+    const s = this.bonesOf(this.slot(id));
+    if (!s.skin || !s.skin.visible) return null;
+    if (s.dirty) { // drawn at the next frame: pose the bones now, as that frame will
+      s.skin.update(s.pos, s.rot);
+    }
+    const out: Vec3[] = [];
+    for (const j of s.entry.key.slice(0, 2)) {
+      if (!s.skin.jointWorld(j, _v)) return null;
+      out.push([_v.x, _v.y, _v.z]);
+    }
+    return [out[0], out[1]];
   }
 
   /** The camera above and in front of a grid of characters, all of it in view. */
@@ -342,6 +410,7 @@ export class OneRigView {
     this.stage.scene.remove(s.root);
     this.stage.invalidate();
     s.mannequin?.dispose();
+    s.skin?.dispose();
     s.gizmos?.dispose();
     s.crowd?.body.hide(s.crowd.k);
     this.slots = this.slots.filter((x) => x !== s);
@@ -581,7 +650,8 @@ export class OneRigView {
       for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) body.setTarget(k, h, s.control, o + 3 * h, root, inContact(s.dist[h], radius));
       return;
     }
-    s.mannequin!.update(s.pos, s.rot);
+    if (s.skin?.visible) s.skin.update(s.pos, s.rot);
+    else s.mannequin!.update(s.pos, s.rot);
     for (let h = 0 as 0 | 1; h < 2; h = (h + 1) as 0 | 1) {
       s.gizmos!.setTarget(h, s.control, o + 3 * h);
       s.gizmos!.setContact(h, inContact(s.dist[h], radius));

@@ -6,7 +6,7 @@
  * relies on and turns each rig's file into a Rig (web/rig.ts), so the app never reads a
  * field the manifest does not carry. Errors are one line: "WHERE: problem".
  */
-import { brief, MAX_METRES, parseRig, type Rig } from '../rig';
+import { brief, fileSource, MAX_METRES, parseRig, type Rig } from '../rig';
 import { BLOCKS, blockWidth, COST_BLOCKS, INPUTS, inputLayout, K, TARGET_BLOCKS } from './features';
 
 export const MANIFEST_FORMAT = 'onerig.manifest';
@@ -61,7 +61,11 @@ export interface RigEntry {
   };
   start: { phase: number[]; pose: number[] };
   fps: number;
+  /** the rig's own skinned mesh (a .glb in the models folder; its rig file's source maps it): web/render/skinned.ts */
+  mesh?: MeshFile;
 }
+
+export interface MeshFile { file: string; bytes: number; sha256: string }
 
 export type Start = 'reference' | 'cold' | 'warm-frozen' | 'warm-tuned';
 export type Technique = 'fe' | 'fc-in' | 'fc-cat' | 'fs';
@@ -250,6 +254,13 @@ function checkRigEntry(e: Obj, rig: Rig, w: string): void {
   need(isValue(cr) && cr > 0, w, 'reach.contact_radius must be a positive value');
   need(values(rt, 2) && rt[0] >= 0 && rt[1] >= 0, w, 'reach.reach_time must be 2 values >= 0 (s)');
   need(isValue(e.fps) && e.fps > 0 && e.fps <= MAX_FPS, w, `fps must be in (0, ${MAX_FPS}]`);
+  if (e.mesh === undefined) return;
+  const mesh = e.mesh as Obj;
+  // a plain name in the models folder, or in its user/ folder (adapted rigs: withUserManifest)
+  need(isObj(mesh) && typeof mesh.file === 'string' && /^(user\/)?[A-Za-z0-9_.-]+\.glb$/.test(mesh.file), w, 'mesh.file must be a plain .glb file name');
+  need(typeof mesh.sha256 === 'string' && /^[0-9a-f]{64}$/.test(mesh.sha256) && Number.isInteger(mesh.bytes) && (mesh.bytes as number) > 0, w,
+    'mesh needs sha256 (64 lowercase hex digits) and bytes (a positive integer)');
+  need(fileSource(rig) !== null, w, 'mesh given, but the rig file has no glTF node mapping (source.nodes)');
 }
 
 /** A tensor list: each {name: string, shape: list}. */
@@ -346,7 +357,7 @@ export function withUserManifest(bundled: Manifest, user: unknown): { manifest: 
   const rigs = { ...bundled.rigs };
   for (const [name, entry] of Object.entries(u.rigs)) {
     if (name in bundled.rigs) skipped.push(`rig ${name}`);
-    else rigs[name] = entry;
+    else rigs[name] = entry.mesh ? { ...entry, mesh: { ...entry.mesh, file: USER_DIR + entry.mesh.file } } : entry;
   }
   const ids = new Set(bundled.models.map((m) => m.id));
   const models = [...bundled.models];

@@ -8,7 +8,9 @@
  * cold | warm-frozen | warm-tuned; default: the start of the rig's model in the manifest's
  * default view, else reference on R1 and warm-frozen elsewhere), models (base URL of manifest.json and the .onnx files;
  * default: models/ next to this module), autoplay, interactive ("false" turns click-to-place
- * off), camera (front | three-quarter | side), background (a CSS colour or "transparent").
+ * off), camera (front | three-quarter | side), background (a CSS colour or "transparent"), body
+ * (mesh | mannequin: a rig imported with its own skinned mesh, e.g. rig="robot", is drawn as that
+ * mesh or as a capsule mannequin; default mesh).
  * Methods: setTarget(hand, [x, y, z]), handPositions(), pose(), stats(); property `ready`. The hands
  * and pose are the ones drawn (the rig's skeleton under the predicted rotations).
  * Events: ready (once per load of the element, as <model-viewer>'s load: the first character is
@@ -25,11 +27,11 @@
  * (nothing leaks in or out, and a strict CSP without 'unsafe-inline' allows it).
  */
 import type { Start } from '../core/manifest';
-import { OneRigView, workerClient, type Vec3 } from '../app/view';
+import { BODIES, type Body, OneRigView, workerClient, type Vec3 } from '../app/view';
 import type { HandName } from '../runtime/protocol';
 
 const BASE = import.meta.env.DEV ? new URL('./', document.baseURI) : new URL('./', import.meta.url);
-const ATTRS = ['rig', 'technique', 'mogen', 'start', 'models', 'autoplay', 'interactive', 'camera', 'background'] as const;
+const ATTRS = ['rig', 'technique', 'mogen', 'start', 'models', 'autoplay', 'interactive', 'camera', 'background', 'body'] as const;
 const STARTS: readonly Start[] = ['reference', 'cold', 'warm-frozen', 'warm-tuned'];
 const CAMERAS: Record<string, number> = { front: 0, 'three-quarter': Math.PI / 5, side: Math.PI / 2 };
 
@@ -176,6 +178,9 @@ export class OneRigReach extends HTMLElement {
     if (!STARTS.includes(start as Start)) throw new Error(`start must be one of ${STARTS.join(', ')}, not "${start}"`);
     const camera = this.getAttribute('camera') || 'three-quarter';
     if (!(camera in CAMERAS)) throw new Error(`camera must be one of ${Object.keys(CAMERAS).join(', ')}, not "${camera}"`);
+    const body = this.getAttribute('body') || 'mesh';
+    if (!BODIES.includes(body as Body)) throw new Error(`body must be one of ${BODIES.join(', ')}, not "${body}"`);
+    view.setBody(body as Body);
     const model = [...cat.models.values()].find((m) => m.rig === rig && m.technique === technique && m.mogen === mogen && m.start === start);
     if (!model) {
       const have = [...cat.models.values()].filter((m) => m.rig === rig).map((m) => `${m.technique}/${m.mogen}/${m.start}`);

@@ -34,7 +34,7 @@ from onerig.eval import EVAL_VERSION, evaluate
 from onerig.kinematics import root_frame, to_root_space
 from onerig.export.step_graph import TOLERANCE, ExportError, export_step, io_names
 from onerig.models.omg import OMG, OMGConfig
-from onerig.rigs import Rig, parse_rig
+from onerig.rigs import RIG_DIR, Rig, parse_rig
 from onerig.train.checkpoint import read_packed, unpack_state
 
 MANIFEST_FORMAT = "onerig.manifest"
@@ -102,6 +102,23 @@ def rig_entry(rig: Rig, x_test: np.ndarray, schema: dict) -> dict:
     }
 
 
+def mesh_entry(rig: Rig, meshes: Path | None, stage: Path) -> dict | None:
+    """The rig's own skinned mesh for the page: the .glb it was imported from (found in meshes,
+    e.g. the bundled rigs' folder), copied beside the models as RIG.glb. None for a rig with no file
+    mapping (BVH, built by hand) or whose .glb is not there (a .gltf's external files are not
+    carried)."""
+    src = rig.source
+    name = src.get("file", "")
+    if meshes is None or src.get("format") != "gltf" or not src.get("nodes") or not name.endswith(".glb"):
+        return None
+    path = meshes / name
+    if not path.is_file():
+        return None
+    data = path.read_bytes()
+    (stage / f"{rig.name}.glb").write_bytes(data)  # named as the rig (its model files are too)
+    return {"file": f"{rig.name}.glb", "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
 def io_spec(model: OMG) -> tuple[list[dict], list[dict]]:
     c = model.cfg
     widths = {name: max(b for _, b in blocks.values()) for name, blocks in input_layout(c.joints).items()}
@@ -153,12 +170,13 @@ def validate_manifest(manifest: dict, where: str) -> None:
 
 
 def export_all(checkpoints: Path, data: Path, out: Path, fixtures: Path | None, only: list[str] | None = None,
-               workers: int = 2) -> dict:
-    """fixtures None: no parity fixtures (an adapted user rig: `adapt`)."""
+               workers: int = 2, meshes: Path | None = RIG_DIR) -> dict:
+    """fixtures None: no parity fixtures (an adapted user rig: `adapt`). meshes: where the rigs'
+    glTF files are (mesh_entry); None: no meshes."""
     stage_models = out.with_name(out.name + ".tmp")
     stage_fix = fixtures.with_name(fixtures.name + ".tmp") if fixtures is not None else stage_models / "fixtures"
     try:
-        return _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix)
+        return _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix, meshes)
     finally:  # nothing half-written: the staging folders go, whatever happened
         for d in (stage_models, stage_fix):
             shutil.rmtree(d, ignore_errors=True)
@@ -181,7 +199,7 @@ def _evaluate_packed(job) -> dict:
     return headline(evaluate(load_model(checkpoint), data_file, "test", drawn=True))
 
 
-def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix) -> dict:
+def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix, meshes) -> dict:
     import multiprocessing as mp
 
     from onerig.export.fixtures import feature_fixture, rollout_fixture, step_fixture
@@ -218,6 +236,9 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
         ins, outs = io_spec(model)
         if rig_name not in rigs:
             rigs[rig_name] = rig_entry(rig, x_test, schema)
+            mesh = mesh_entry(rig, meshes, stage_models)
+            if mesh:
+                rigs[rig_name]["mesh"] = mesh
             if fixtures is not None:
                 (stage_fix / f"features-{rig_name}.json").write_text(
                     json.dumps(feature_fixture(rig, x_test, rigs[rig_name]["home"])))
