@@ -307,7 +307,7 @@ def _check_source(source: object, joints: int, where: str) -> None:
         if not np.allclose(a @ a.T, np.eye(3), atol=1e-5) or np.linalg.det(a) < 0:
             raise _fail(where, "source.axes is not a rotation (orthonormal, determinant 1)")
     if "lift" in source and not (_is_num(source["lift"]) and abs(source["lift"]) <= MAX_ABS):
-        raise _fail(where, f"source.lift must be a number of metres within +-{MAX_ABS:g}")
+        raise _fail(where, "source.lift must be a finite number of metres")
     nodes = source.get("nodes")
     if nodes is not None:
         ok = isinstance(nodes, list) and len(nodes) == joints and all(
