@@ -49,7 +49,7 @@ describe('an adapted rig', () => {
     const chars = await page.evaluate(() => (window as any).oneRig.characters()) as { id: string; rig: string; model: string }[];
     expect(chars.map((c) => c.rig)).toEqual(['R1', 'R2', 'R3', 'R4', 'R5', 'mine']);
     const me = chars.find((c) => c.rig === 'mine')!;
-    expect(me.model).toBe('mine-fe-moe-E3');
+    expect(me.model).toBe('mine-fe-moe-E4');
     const res = await page.evaluate(async (id) => {
       const r = (window as any).oneRig;
       const [left] = r.handPositions(id) as Vec3[];

@@ -4,14 +4,16 @@
                            [--clips 480] [--out public/models/user] [--work adapt] [--core CHECKPOINT]
 
 The thesis's claim as one command: a core trained once on R1 drives a rig it has never seen
-after a short, cheap training of that rig's own autoencoder (E3: the core frozen). Six stages,
+after a short, cheap training: the rig's own autoencoder, then E4 (warm from R1's shipped core,
+the core tuned too: the best warm method measured, ahead of E3's frozen core on every bundled
+rig and on the robot, docs/characters.md). Six stages,
 each writing into the work folder WORK/NAME and skipped on a rerun when its output is there,
 so an interrupted adapt resumes where it stopped (a training stage mid-way resumes its run):
 
   1 import    the rig file (rigs.importers; its one-line errors, exit 2)     -> rig.json
   2 data      its IK reaching data (the bundled rigs' generator, --clips)   -> data/NAME.npz + report
   3 ae        its autoencoder on the 16 % subset (E0, the cpu profile)      -> runs/NAME-fe-moe-E0-sub16-...
-  4 transfer  E3 against the frozen core, the default view's budget, stopped at the time budget
+  4 transfer  E4 from R1's core, the default view's budget, stopped at the time budget
   5 evaluate  its ONNX step graph (checked against PyTorch as `export` does) and the drawn pose
               on held-out test clips against the data's own contact: one table
   6 export    the graph and its manifest entries (rig and model) merged into OUT/manifest.json
@@ -61,7 +63,7 @@ class Adapt:
     core: Path = CORE
     profile: str = "cpu"
     frames: int = 300  # frames per generated clip (the bundled rigs'; tests use fewer)
-    experiment: str = "E3"  # the transfer method: E3 (the core frozen) or E4 (the core tuned too)
+    experiment: str = "E4"  # the transfer method: E4 (the core tuned too) or E3 (the core frozen)
 
 
 def _digest(path: Path) -> str:
@@ -150,7 +152,7 @@ def adapt(a: Adapt) -> dict:
                     f"{'n/a' if rate is None else f'{rate:.1%}'} of the reachable targets "
                     f"({tg.get('unreachable', 0)} of {tg.get('spawned', 0)} unreachable)")
 
-    # 3-4 training: the autoencoder on the subset, then E3 on the frozen core
+    # 3-4 training: the autoencoder on the subset, then the transfer from R1's core (E4)
     runs = work / "runs"
     ae = TrainConfig(model="fe-moe", rig=rig.name, experiment="E0", subset=True, profile=a.profile,
                      data=str(data), runs=str(runs))
@@ -161,27 +163,27 @@ def adapt(a: Adapt) -> dict:
     # the bf16 step pays for its compile (seconds with a warm cache, minutes cold) only with
     # minutes to spend; a short budget trains in float32, which starts at once
     precision = None if left >= BF16_MIN_S else "fp32"
-    e3 = TrainConfig(model="fe-moe", rig=rig.name, experiment=a.experiment, profile=a.profile, data=str(data),
+    tr = TrainConfig(model="fe-moe", rig=rig.name, experiment=a.experiment, profile=a.profile, data=str(data),
                      runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run), precision=precision)
     was = stages.done.get("transfer")
     # a rerun with a larger budget goes on training a transfer that its budget stopped early
     if was is None or (was["epochs"] < was["of"] and a.minutes > was.get("minutes", 0)):
         stages.done.pop("export", None)
-        _say(4, "transfer", f"{max(0, left):.0f} s left for it ({precision or e3.resolved().precision})")
+        _say(4, "transfer", f"{max(0, left):.0f} s left for it ({precision or tr.resolved().precision})")
         try:
-            e3_run = train(e3, deadline=max(time.monotonic() + 1.0, deadline - RESERVE_S))
+            tr_run = train(tr, deadline=max(time.monotonic() + 1.0, deadline - RESERVE_S))
         except CheckpointError as e:
             raise AdaptError(f"{a.core}: {e}") from None
-        ck = torch.load(e3_run / "checkpoint.pt", map_location="cpu", weights_only=True)
-        stages.finish("transfer", {"run": e3_run.name, "epochs": int(ck["epoch"]),
-                                   "of": e3.resolved().epochs, "minutes": a.minutes})
+        ck = torch.load(tr_run / "checkpoint.pt", map_location="cpu", weights_only=True)
+        stages.finish("transfer", {"run": tr_run.name, "epochs": int(ck["epoch"]),
+                                   "of": tr.resolved().epochs, "minutes": a.minutes})
     info = stages.done["transfer"]
-    e3_run = runs / info["run"]
-    _say(4, "transfer", f"{e3_run.name}: {info['epochs']} of {info['of']} epochs in the budget")
+    tr_run = runs / info["run"]
+    _say(4, "transfer", f"{tr_run.name}: {info['epochs']} of {info['of']} epochs in the budget")
 
     # 5 evaluate: export the packed model (as the page runs it) into a staging folder, which
     # checks its ONNX graph against PyTorch and scores its drawn pose on the test clips
-    mid = model_id(dataclasses.asdict(e3))
+    mid = model_id(dataclasses.asdict(tr))
     done = stages.done.get("export")
     if done and (a.out / f"{mid}.onnx").is_file() and mid in _user_models(a.out):
         _table(rig.name, done["metrics"])
@@ -189,10 +191,10 @@ def adapt(a: Adapt) -> dict:
         return {"rig": rig.name, "model": mid, "metrics": done["metrics"], "seconds": time.monotonic() - t0}
     packed = work / "checkpoints"
     packed.mkdir(exist_ok=True)
-    shutil.copy2(a.core, packed / a.core.name)  # the frozen core the packed E3 file refers to
+    shutil.copy2(a.core, packed / a.core.name)  # the core a packed E3 file refers to (E4 carries its own)
     # the core's step settings (the position blend that smooths the shipped models' motion)
     core_cfg = json.loads(torch.load(a.core, map_location="cpu", weights_only=True)["model_config"])
-    pack_run(e3_run, packed, position_blend=core_cfg.get("position_blend", 0.0))
+    pack_run(tr_run, packed, position_blend=core_cfg.get("position_blend", 0.0))
     stage = work / "export"
     # a .glb's own skinned mesh goes along (export.mesh_entry): the page can draw it posed
     exported = export_all(packed, data, stage, None, only=[mid], workers=1, meshes=a.file.resolve().parent)

@@ -29,10 +29,13 @@ def test_adapt_writes_a_model_the_page_loads(adapted):
     manifest = json.loads((a.out / "manifest.json").read_text())
     validate_manifest(manifest, "user manifest")
     (m,) = manifest["models"]
-    assert m["id"] == res["model"] == "r4-fe-moe-E3" and m["rig"] == "r4" and manifest["default_view"] == ["r4-fe-moe-E3"]
+    assert m["id"] == res["model"] == "r4-fe-moe-E4" and m["rig"] == "r4" and manifest["default_view"] == ["r4-fe-moe-E4"]
     onnx = (a.out / m["file"]).read_bytes()
     assert hashlib.sha256(onnx).hexdigest() == m["sha256"] and len(onnx) == m["bytes"]
-    assert m["training"]["core_from"] == ad.CORE.stem  # R1's shipped core drives it
+    # E4: warm from R1's shipped core, which it tunes (so the packed model carries its own core)
+    assert (m["experiment"], m["start"], m["training"]["core_from"]) == ("E4", "warm-tuned", None)
+    run = json.loads((a.work / "r4" / "runs" / m["training"]["run"] / "config.json").read_text())["train"]
+    assert run["warm_from"] == str(ad.CORE) and run["experiment"] == "E4"
     assert manifest["rigs"]["r4"]["rig"]["roles"]["chest"] == "Spine"  # the roles file was applied
     assert 0 <= m["metrics"]["reactive_contact_accuracy"] <= 1 and m["metrics"]["contact_accuracy_ground_truth"] > 0
     assert m["metrics_of"]["pose"] == "drawn"
@@ -43,10 +46,10 @@ def test_adapt_resumes_without_redoing_finished_stages(adapted, monkeypatch):
     a, _ = adapted
     run = a.work / "r4" / "runs"
     before = {p: p.stat().st_mtime_ns for p in run.rglob("checkpoint.pt")}
-    onnx = a.out / "r4-fe-moe-E3.onnx"
+    onnx = a.out / "r4-fe-moe-E4.onnx"
     t = onnx.stat().st_mtime_ns
     res = ad.adapt(a)  # everything is there: nothing trains or exports again
-    assert res["model"] == "r4-fe-moe-E3" and onnx.stat().st_mtime_ns == t
+    assert res["model"] == "r4-fe-moe-E4" and onnx.stat().st_mtime_ns == t
     assert {p: p.stat().st_mtime_ns for p in run.rglob("checkpoint.pt")} == before
 
     # interrupted during the export: the rerun exports without training again
@@ -64,7 +67,7 @@ def test_adapt_resumes_without_redoing_finished_stages(adapted, monkeypatch):
     ad.adapt(a)
     assert {p: p.stat().st_mtime_ns for p in run.rglob("checkpoint.pt")} == before
     assert onnx.stat().st_mtime_ns > t
-    assert [m["id"] for m in json.loads((a.out / "manifest.json").read_text())["models"]] == ["r4-fe-moe-E3"]
+    assert [m["id"] for m in json.loads((a.out / "manifest.json").read_text())["models"]] == ["r4-fe-moe-E4"]
 
 
 def test_a_second_rig_joins_the_user_manifest(adapted, tmp_path):
@@ -73,7 +76,7 @@ def test_a_second_rig_joins_the_user_manifest(adapted, tmp_path):
     b = ad.Adapt(file=tmp_path / "mine.bvh", out=a.out, work=tmp_path / "work", **FAST)
     ad.adapt(b)
     manifest = json.loads((a.out / "manifest.json").read_text())
-    assert sorted(m["id"] for m in manifest["models"]) == ["mine-fe-moe-E3", "r4-fe-moe-E3"]
+    assert sorted(m["id"] for m in manifest["models"]) == ["mine-fe-moe-E4", "r4-fe-moe-E4"]
     assert sorted(manifest["rigs"]) == ["mine", "r4"]
     assert all((a.out / m["file"]).is_file() for m in manifest["models"])
 
