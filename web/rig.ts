@@ -392,7 +392,7 @@ export function parseRig(data: unknown, where = '<rig>'): Rig {
 function checkSource(source: unknown, joints: number, where: string): asserts source is Obj {
   if (!isObject(source)) throw fail(where, '"source" must be an object');
   const axes = source.axes;
-  if (axes !== undefined) {
+  if (axes !== undefined && axes !== null) {
     if (!Array.isArray(axes) || axes.length !== 9 || !axes.every((v) => isFiniteNumber(v) && Math.abs(v) <= 1 + 1e-6)) {
       throw fail(where, 'source.axes must be 9 numbers (a row-major 3x3 rotation)');
     }
@@ -413,7 +413,7 @@ function checkSource(source: unknown, joints: number, where: string): asserts so
   const nodes = source.nodes;
   if (nodes !== undefined && nodes !== null) {
     if (!Array.isArray(nodes) || nodes.length !== joints
-      || !nodes.every((v) => v === null || (Number.isInteger(v) && v >= 0 && v < 2 ** 31))) {
+      || !nodes.every((v) => v === null || (Number.isInteger(v) && v >= 0 && v <= 1e6))) {
       throw fail(where, `source.nodes must list a glTF node index (or null) for each of the ${joints} joints`);
     }
     const given = nodes.filter((v) => v !== null);

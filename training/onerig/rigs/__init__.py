@@ -310,11 +310,12 @@ def _check_source(source: object, joints: int, where: str) -> None:
         raise _fail(where, "source.lift must be a finite number of metres")
     nodes = source.get("nodes")
     if nodes is not None:
+        # an integral number, as TypeScript reads JSON (1.0 is 1 there)
         ok = isinstance(nodes, list) and len(nodes) == joints and all(
-            v is None or (type(v) is int and 0 <= v < 2 ** 31) for v in nodes)
+            v is None or (_is_num(v) and float(v).is_integer() and v >= 0) for v in nodes)
         if not ok:
             raise _fail(where, f"source.nodes must list a glTF node index (or null) for each of the {joints} joints")
-        given = [v for v in nodes if v is not None]
+        given = [int(v) for v in nodes if v is not None]
         if len(set(given)) != len(given):
             raise _fail(where, "source.nodes names a glTF node twice")
 
