@@ -1,7 +1,7 @@
 /**
  * Bring your own character: `python -m onerig adapt` on a BVH file (R4's skeleton exported
  * under another name, tiny training budget) writes a user models folder; the preview server,
- * started after it and with no rebuild, lists the new rig next to the bundled five, and the
+ * started after it and with no rebuild, lists the new rig next to the bundled six, and the
  * character loads and is driven by its model (its pose finite, its hand moving) once a target is
  * placed through window.oneRig.
  */
@@ -47,7 +47,7 @@ describe('an adapted rig', () => {
     const problems = watch(page);
     await openDemo(page, `${url}?backend=wasm&paused=1`);
     const chars = await page.evaluate(() => (window as any).oneRig.characters()) as { id: string; rig: string; model: string }[];
-    expect(chars.map((c) => c.rig)).toEqual(['R1', 'R2', 'R3', 'R4', 'R5', 'mine']);
+    expect(chars.map((c) => c.rig)).toEqual(['R1', 'R2', 'R3', 'R4', 'R5', 'robot', 'mine']);
     const me = chars.find((c) => c.rig === 'mine')!;
     expect(me.model).toBe('mine-fe-moe-E4');
     const res = await page.evaluate(async (id) => {

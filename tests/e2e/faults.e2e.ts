@@ -64,11 +64,11 @@ describe('the demo page under faults', () => {
       (window as any).errors = [];
       (window as any).oneRig.on('error', (e: unknown) => (window as any).errors.push(e));
     });
-    await page.keyboard.press('v'); // the panel's "all rigs" view: R1 .. R5, as a visitor switches to it
+    await page.keyboard.press('v'); // the panel's "all rigs" view: R1 .. R5 and the robot, as a visitor switches to it
     await expect.poll(() => page.evaluate(() => (window as any).oneRig.characters().map((c: any) => c.model)), { timeout: 60_000 })
-      .toEqual(['R1-fe-moe-E1', DV.R5]);
+      .toEqual(['R1-fe-moe-E1', DV.R5, DV.robot]);
     const errors = await page.evaluate(() => (window as any).errors) as { id?: string; message: string }[];
-    console.log('errors of the five-rig view:', JSON.stringify(errors));
+    console.log('errors of the default view:', JSON.stringify(errors));
     expect(errors.map((e) => e.id)).toEqual(['c1', 'c2', 'c3']);
     expect(errors[0].message).toMatch(new RegExp(`^${DV.R2}\\.onnx: HTTP 404 from http://\\S+/models/${DV.R2}\\.onnx$`));
     expect(errors[1].message).toMatch(new RegExp(`^${DV.R3}\\.onnx: session failed: `));

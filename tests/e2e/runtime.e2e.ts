@@ -85,7 +85,7 @@ describe('first frame and model loading', () => {
 });
 
 describe('the crowd view', () => {
-  it('?view=crowd&n=32: five rigs on a grid, one batched run per model, instanced drawing, window.oneRig works', async () => {
+  it('?view=crowd&n=32: the default view\'s six rigs on a grid, one batched run per model, instanced drawing, window.oneRig works', async () => {
     await withPage({ width: 480, height: 270 }, async (page) => { // small: software drawing of a crowd is slow
     const problems = watch(page);
     await openDemo(page, `${site.url}?view=crowd&n=32&backend=wasm&paused=1`);
@@ -104,9 +104,9 @@ describe('the crowd view', () => {
     expect(chars.length).toBe(32);
     expect(info.search).toBe('?view=crowd&n=32');
     const rigs = [...new Set(chars.map((c: any) => c.rig))].sort();
-    expect(rigs).toEqual(['R1', 'R2', 'R3', 'R4', 'R5']);
+    expect(rigs).toEqual(['R1', 'R2', 'R3', 'R4', 'R5', 'robot']);
     // one group (one batched session run per frame) per model, all 32 stepped
-    expect([stats.groups, stats.sessions, stats.characters]).toEqual([5, 5, 32]);
+    expect([stats.groups, stats.sessions, stats.characters]).toEqual([6, 6, 32]);
     expect(new Set(info.roots.map((p: Vec3) => `${p[0].toFixed(2)},${p[2].toFixed(2)}`)).size, 'every character on its own spot').toBe(32);
     const dist = (a: Vec3, b: Vec3) => Math.hypot(a[0] - b[0], a[1] - b[1], a[2] - b[2]);
     const movedHands = info.after.filter((h: Vec3[], i: number) => Math.max(dist(h[0], info.before[i][0]), dist(h[1], info.before[i][1])) > 0.02).length;
@@ -117,7 +117,7 @@ describe('the crowd view', () => {
       for (const p of h) expect(Math.hypot(p[0] - info.roots[i][0], p[2] - info.roots[i][2]), chars[i].id).toBeLessThan(1.5);
     });
     expect(new Set(info.targets.map((t: Vec3[]) => t[0].map((v) => v.toFixed(3)).join())).size).toBeGreaterThan(16);
-    // instanced: the draw calls are those of the five rigs' pieces, not of 32 characters
+    // instanced: the draw calls are those of the six rigs' pieces, not of 32 characters
     expect(info.calls).toBeLessThan(200);
 
     // the API: a target for one character, which its drawn hand reaches; contacts are events

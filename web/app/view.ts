@@ -130,7 +130,7 @@ function copyRow(src: Float32Array, from: number, dst: Float32Array, n: number):
 /** The stage's fog range (m, scene.ts); a crowd pushes it out to its camera distance. */
 const FOG: readonly [number, number] = [9, 34];
 /** Body colours of the crowd's rigs, in the catalogue's rig order. */
-const CROWD_COLORS = ['#c9ced6', '#d8cbb8', '#b9cbd9', '#c6d6bd', '#d7bfcb'];
+const CROWD_COLORS = ['#c9ced6', '#d8cbb8', '#b9cbd9', '#c6d6bd', '#d7bfcb', '#d3c7a4'];
 
 /** after the last frame from the worker, how long the view keeps animating (ms) */
 const LIVE_MS = 250;

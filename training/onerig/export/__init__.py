@@ -42,8 +42,9 @@ MANIFEST_VERSION = 1
 SCHEMA = Path(__file__).resolve().parents[3] / "schemas" / "manifest.schema.json"
 STARTS = {"E1": "reference", "E2": "cold", "E3": "warm-frozen", "E4": "warm-tuned"}
 # the default demo view: all five rigs on R1's FE-MoE core, R1 itself and R2-R5 on the best warm
-# method measured, E4 (the core tuned from R1's; docs/training.md, "Reaching with the hand you see")
-DEFAULT_VIEW = ["R1-fe-moe-E1"] + [f"R{i}-fe-moe-E4" for i in range(2, 6)]
+# method measured, E4 (the core tuned from R1's; docs/training.md, "Reaching with the hand you see"),
+# and the robot imported from its glTF file, adapted the same way (docs/characters.md)
+DEFAULT_VIEW = ["R1-fe-moe-E1"] + [f"R{i}-fe-moe-E4" for i in range(2, 6)] + ["robot-fe-moe-E4"]
 ROLLOUT_FRAMES = 300
 STEP_BATCH = 4
 
