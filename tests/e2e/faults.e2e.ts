@@ -143,7 +143,7 @@ describe('the demo page under faults', () => {
     expect(out.nan.message).toMatch(/^target must be \[x, y, z\] in metres, within 10 m of character c0/);
     expect(out.infinity.message).toMatch(/^target must be/);
     expect(out.huge.message).toMatch(/^target must be/);
-    expect(out.id.message).toBe('unknown character "c7"; characters are c0, c4');
+    expect(out.id.message).toBe('unknown character "c7"; characters are c0, c4, c5');
     expect(out.hand.message).toBe('hand must be "left" or "right", not "middle"');
     expect(out.pose.message).toMatch(/^unknown character "nobody"/);
     expect(out.stepNegative.message).toBe('step(n): n must be an integer number of frames in 0..600 (10 s), not -1');
