@@ -3,6 +3,7 @@ roles files, one-line errors for bad files, and the real public rigs in ../share
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -112,6 +113,106 @@ def test_axes_normalised(tmp_path, turn):
     back = import_rig(tmp_path / "r5.glb")
     assert_same_skeleton(rig, back, same_order=True)
     assert back.roles == rig.roles
+
+
+@pytest.mark.parametrize("turn", ["z_up", "facing_minus_z"])
+def test_source_maps_rig_rest_back_to_the_file(tmp_path, turn):
+    """source.axes, metres_per_unit and lift take every file position to the rig's rest position
+    (what the page places a file's own bones by), and source.nodes names each joint's node."""
+    from onerig.rigs.importers import read_gltf
+    m = {"z_up": [[1, 0, 0], [0, 0, -1], [0, 1, 0]], "facing_minus_z": [[-1, 0, 0], [0, 1, 0], [0, 0, -1]]}[turn]
+    rig = load_rig("R2")
+    moved = _moved(rig, m, scale=100.0)  # a centimetre glTF, below the floor once turned
+    moved.offsets[0] -= 30.0 * np.array(m) @ [0.0, 1.0, 0.0]  # 30 cm down the file's up axis
+    export_gltf(moved, tmp_path / "r2.glb")
+    back = import_rig(tmp_path / "r2.glb", scale=0.01)
+    src = back.source
+    assert src["lift"] > 0.25  # stood on the floor
+    skel = read_gltf(tmp_path / "r2.glb")
+    gltf_names = {n: j for j, n in enumerate(skel.names)}
+    doc = json.loads((tmp_path / "r2.glb").read_bytes()[20:20 + int.from_bytes((tmp_path / "r2.glb").read_bytes()[12:16], "little")])
+    axes = np.array(src["axes"]).reshape(3, 3)
+    rest = back.rest_positions()
+    for j, name in enumerate(back.joint_names):
+        node = src["nodes"][j]
+        assert doc["nodes"][node]["name"] == name
+        mapped = src["metres_per_unit"] * axes @ skel.pos[gltf_names[name]] + [0.0, src["lift"], 0.0]
+        np.testing.assert_allclose(mapped, rest[j], atol=1e-5, err_msg=name)
+
+
+def test_bvh_source_has_no_nodes(tmp_path):
+    export_bvh(load_rig("R3"), tmp_path / "r3.bvh")
+    back = import_rig(tmp_path / "r3.bvh")
+    assert "nodes" not in back.source and back.source["axes"] == [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("axes", [1, 0, 0, 0, 1, 0, 0, 0], "9 numbers"),
+    ("axes", [1, 0, 0, 0, 1, 0, 0, 0, -1], "not a rotation"),
+    ("axes", [1, 1, 0, 0, 1, 0, 0, 0, 1], "not a rotation"),
+    ("lift", "up", "source.lift"),
+    ("lift", float("nan"), "source.lift"),
+    ("nodes", [0, 1], "for each of the"),
+    ("nodes", "all", "for each of the"),
+    ("nodes", "dup", "twice"),
+    ("nodes", "neg", "for each of the"),
+])
+def test_bad_source_fields_one_line(field, value, words):
+    from onerig.rigs import parse_rig
+    data = load_rig("R1").to_json()
+    j = len(data["joints"])
+    value = {"all": list(range(j - 1)) + [True], "dup": [0] * j, "neg": [-1] + list(range(1, j))}.get(value, value) \
+        if isinstance(value, str) and value in ("all", "dup", "neg") else value
+    data["source"] = {"file": "x.glb", field: value}
+    with pytest.raises(RigError) as e:
+        parse_rig(data, "bad.json")
+    assert words in str(e.value) and "\n" not in str(e.value) and str(e.value).startswith("bad.json: ")
+
+
+def _arm_out(rig):
+    """R1 with its arms turned out sideways (a T-pose), each about the forward axis at its shoulder."""
+    out = load_rig("R1")
+    pos = rig.rest_positions()
+    for s, turn in (("left", [[0, -1, 0], [1, 0, 0], [0, 0, 1]]), ("right", [[0, 1, 0], [-1, 0, 0], [0, 0, 1]])):
+        top = rig.role(f"{s}_upper_arm")
+        arm = [j for j in range(rig.num_joints) if rig.is_ancestor(top, j)]
+        pos[arm] = (pos[arm] - pos[top]) @ np.array(turn, dtype=float).T + pos[top]
+    out.offsets = pos - np.array([pos[p] if p >= 0 else np.zeros(3) for p in rig.parents])
+    return out
+
+
+def test_arms_out_at_rest_bend_forward(tmp_path):
+    """A T-pose rig's elbows hinge about the vertical (flexion takes the hand forward, not a
+    twist of the forearm), and the IK's home pose lowers its arms to its sides."""
+    import torch
+
+    from onerig.data.ik import IKConfig, ReachIK
+    from onerig.kinematics import Kinematics
+    export_gltf(_arm_out(load_rig("R1")), tmp_path / "t.glb")
+    rig = import_rig(tmp_path / "t.glb", name="t")
+    hanging = import_rig(_gltf_of(tmp_path, load_rig("R1")), name="r1")
+    kin = Kinematics(rig)
+    for s in ("left", "right"):
+        elbow = [d for d in rig.dofs if d.joint == rig.role(f"{s}_forearm")]
+        assert [d.axis for d in elbow] == ["y"]
+        assert [d.axis for d in hanging.dofs if d.joint == hanging.role(f"{s}_forearm")] == ["x"]  # as R1
+        q = kin.rest_dofs().clone()
+        i = rig.dofs.index(elbow[0])
+        q[i] = -math.pi / 2 if s == "left" else math.pi / 2  # flexed 90 degrees, within the hinge's range
+        assert elbow[0].lo <= q[i] <= elbow[0].hi
+        pos, _ = kin.forward(q)
+        rest, _ = kin.forward(kin.rest_dofs())
+        h, e = rig.role(f"{s}_hand"), rig.role(f"{s}_forearm")
+        assert float(pos[h, 2] - rest[h, 2]) > 0.9 * float(torch.linalg.norm(rest[h] - rest[e])), s  # forward
+    ik = ReachIK(rig, IKConfig())
+    home, _ = ik.kin.forward(ik.q_pref)
+    for s in ("left", "right"):
+        assert float(home[rig.role(f"{s}_hand"), 1]) < float(home[rig.role(f"{s}_upper_arm"), 1]) - 0.3  # by its side
+
+
+def _gltf_of(tmp_path, rig):
+    export_gltf(rig, tmp_path / "hanging.glb")
+    return tmp_path / "hanging.glb"
 
 
 def test_sides_named_from_viewer(tmp_path):
