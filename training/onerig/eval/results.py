@@ -28,20 +28,21 @@ COLUMNS = (("fe-moe", "E2"), ("fe-moe", "E3"), ("fe-moe", "E4"), ("fc-cat", "E3"
            ("fe-moe", "E3+align"))
 
 
-def run_metrics(run: Path, data: str) -> dict:
-    """The run's test metrics, cached as eval-test.json in its folder for its checkpoint's
-    content and the evaluation's version (a retrained run, or a changed metric, is evaluated
-    again)."""
+def run_metrics(run: Path, data: str, max_clips: int | None = None) -> dict:
+    """The run's test metrics (on its first max_clips test clips; None: all), cached as
+    eval-test.json in its folder for its checkpoint's content, the clips and the evaluation's
+    version (a retrained run, or a changed metric, is evaluated again)."""
     cached = run / "eval-test.json"
     digest = checkpoint_digest(run)
     if cached.exists():
         res = json.loads(cached.read_text())
-        if res.get("checkpoint_sha256") == digest and res.get("eval_version") == EVAL_VERSION:
+        if (res.get("checkpoint_sha256") == digest and res.get("eval_version") == EVAL_VERSION
+                and res.get("max_clips") == max_clips):
             return res
     cfg = run_config(run)
-    res = evaluate(load_model(run), dataset_path(data, cfg["rig"]), "test", drawn=True)
+    res = evaluate(load_model(run), dataset_path(data, cfg["rig"]), "test", max_clips=max_clips, drawn=True)
     res.update(run=run.name, train=cfg, final=run_summary(run)["final"],
-               checkpoint_sha256=digest)
+               checkpoint_sha256=digest, max_clips=max_clips)
     cached.write_text(json.dumps(res, indent=1) + "\n")
     return res
 
@@ -97,6 +98,9 @@ def packed_metrics(job: tuple[Path, dict], data: str, cache: Path) -> dict:
 
 def results_cli(args) -> int:
     out = Path(args.out)
+    if args.grid:
+        from onerig.eval.grid import grid_results_cli
+        return grid_results_cli(args)
     if args.packed:  # the shipped files themselves: one seed, no runs folder needed
         jobs = [(f, json.loads(torch.load(f, map_location="cpu", weights_only=True)["train_config"]))
                 for f in sorted(Path(args.packed).glob("*.pt"))]

@@ -11,7 +11,8 @@ Experiments:
   E4  like E3 with everything trainable
 Profiles scale epochs and data: `paper` is the thesis (E1 51 epochs, autoregression +0.5 at
 epochs 20 and 40; E2-E4 31 epochs, +0.5 at 10 and 20); `cpu` fits the demo set on 2 cores (an
-entry "E1:<model>" gives one model's reference run its own budget); `tiny` is for tests.
+entry "E1:<model>" gives one model's reference run its own budget); `grid` fits the whole
+E0-E5 grid (onerig.train.grid) in about 3 hours there; `tiny` is for tests.
 """
 from __future__ import annotations
 
@@ -60,12 +61,21 @@ PROFILES = {
             "E4:fe-moe": Budget(200, (1, 2), window_fraction=0.5, cost_weight=1.0),
             # the LSTM keeps every window (fewer cost it contact accuracy)
             "E1:fe-lstm": Budget(20, (1, 2))},
+    # grid: the whole E0-E5 grid (onerig.train.grid, 218 runs) in about 3 hours on 2 cores, no
+    # GPU; MoE and LSTM get the same budgets (RQ1 compares them at equal epochs and data, as the
+    # thesis does), small window fractions buy optimiser steps. Sizing: docs/training.md ("The
+    # experiment grid")
+    "grid": {"E0": Budget(10, (), precision="fp32"), "E1": Budget(12, (1, 2), window_fraction=0.125, precision="fp32"),
+             "E2": Budget(10, (1, 2), window_fraction=0.25, precision="fp32")},
     "tiny": {"E0": Budget(2, (), 4, precision="fp32"), "E1": Budget(2, (1,), 4, precision="fp32"),
              "E2": Budget(2, (1,), 4, precision="fp32")},
 }
 # learning rate per profile: the thesis's 1e-4, or 1e-3 where the step budget is small
 # (docs/training.md)
-PROFILE_LR = {"paper": 1e-4, "cpu": 1e-3, "tiny": 1e-3}
+PROFILE_LR = {"paper": 1e-4, "cpu": 1e-3, "grid": 1e-3, "tiny": 1e-3}
+# test clips a run of the profile is evaluated on (eval.results.run_metrics; absent: all of
+# them): the grid's 208 evaluations would cost as much as its training otherwise
+PROFILE_EVAL_CLIPS = {"grid": 48}
 
 
 @dataclass
