@@ -78,6 +78,12 @@ def cmd_train_set(args: argparse.Namespace) -> int:
     return train_set_cli(args)
 
 
+def cmd_grid(args: argparse.Namespace) -> int:
+    from onerig.train.grid import grid_cli
+
+    return grid_cli(args)
+
+
 def cmd_results(args: argparse.Namespace) -> int:
     from onerig.eval.results import results_cli
 
@@ -157,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", default="fe-moe", help="registry name, e.g. fe-moe, fc-cat-dec-moe, fs-moe")
     s.add_argument("--rig", default="R1")
     s.add_argument("--experiment", default="E1", choices=["E0", "E1", "E2", "E3", "E4"])
-    s.add_argument("--profile", default="cpu", choices=["paper", "cpu", "tiny"])
+    s.add_argument("--profile", default="cpu", choices=["paper", "cpu", "grid", "tiny"])
     s.add_argument("--warm-from", help="E3/E4: the source run folder (R1 E1 of the same model)")
     s.add_argument("--ae-from", help="E1-E4: this rig's E0 run folder to start the autoencoder from")
     s.add_argument("--data", default="data")
@@ -204,6 +210,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also train stage 2 (R2-R5) with these seeds, on the same R1 models (evaluated, not shipped)")
     add_precision(s)
     s.set_defaults(func=cmd_train_set)
+
+    s = sub.add_parser("grid", help="the thesis's experiments E0-E5 (every technique x MoGen x clustering layer, "
+                                    "218 runs a seed) on Ray, resumable; results/grid.md as runs land")
+    s.add_argument("--profile", default="grid", choices=["grid", "cpu", "paper", "tiny"],
+                   help="training budgets (grid: about 3 hours on 2 cores; paper: the thesis's, for a cluster)")
+    s.add_argument("--address", help="a running Ray cluster (e.g. ray://head:10001 or head:6379; default: an "
+                                     "embedded local instance); data, runs and this checkout at the same paths on every node")
+    s.add_argument("--only", nargs="+", metavar="PATTERN",
+                   help="only the runs whose name matches one of these shell patterns (e.g. 'R1-*-E1-*' "
+                        "'R2-fe-*'), with the runs they start from")
+    s.add_argument("--seeds", type=int, nargs="+", metavar="SEED", help="the whole grid once per seed (default 2021)")
+    s.add_argument("--cpus", type=int, help="CPUs of the local instance (default: the machine's)")
+    s.add_argument("--cpus-per-run", type=int, default=1, help="CPUs (torch threads) each run asks for (default 1)")
+    s.add_argument("--data", default="data")
+    s.add_argument("--runs", default="runs")
+    s.add_argument("--out", default="results", help="where results/grid.md goes as runs land ('' for nowhere)")
+    add_precision(s)
+    s.set_defaults(func=cmd_grid)
 
     s = sub.add_parser("eval", help="closed-loop evaluation of a run (or of the ground truth) to a metrics JSON")
     s.add_argument("run", nargs="?", help="run folder or checkpoint file")
@@ -258,6 +282,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--packed", metavar="DIR",
                    help="tabulate the packed checkpoints in DIR (e.g. training/checkpoints) instead of the runs: "
                         "writes OUT/transfer-shipped.md")
+    s.add_argument("--grid", action="store_true",
+                   help="tabulate the grid's evaluated runs in RUNS (python -m onerig grid): OUT/grid.md, OUT/grid.json "
+                        "and the RQ1/RQ2 plots in --img")
+    s.add_argument("--img", default="docs/img", help="with --grid: where the plots go (default docs/img)")
+    s.add_argument("--profile", default="grid", help="with --grid: the profile whose runs to tabulate (default grid)")
     s.set_defaults(func=cmd_results)
 
     s = sub.add_parser("figures", help="render the doc pictures (rigs at rest, a reaching strip) from the data")

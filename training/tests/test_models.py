@@ -208,7 +208,7 @@ def test_lr_decays_every_lr_step_optimiser_steps(data_dir, tmp_path):
     assert rows[80] == pytest.approx([1e-3, 1e-3])
 
 
-@pytest.mark.parametrize("model", ["fe-moe", "fs-moe", "fc-cat-rbf-moe"])
+@pytest.mark.parametrize("model", ["fe-moe", "fs-moe", "fc-cat-rbf-moe", "fe-lstm", "fc-in-dec-lstm"])
 def test_e3_freezes_the_core_and_e4_trains_it(data_dir, tmp_path, model):
     src = train(_cfg(data_dir, tmp_path, model=model), progress=False)
     source = load_model(src / CHECKPOINT)
