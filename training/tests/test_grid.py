@@ -93,3 +93,41 @@ def test_tiny_grid_with_a_killed_task_goes_on_and_a_rerun_completes_it(data, tmp
     assert "grid: 5 of 5 runs done" in r.stderr.strip().splitlines()[-1]
     grid = json.loads((out / "grid.json").read_text())
     assert {x["run"] for x in grid["runs"]} == {killed, "R2-fe-lstm-E3-tiny-s2021", "R2-fe-moe-E2-tiny-s2021"}
+    # results --grid: the same runs' tables again (from the cached evaluations) and the plots
+    r = subprocess.run([sys.executable, "-m", "onerig", "results", "--grid", "--profile", "tiny", "--runs", str(runs),
+                        "--data", str(data), "--out", str(tmp_path / "again"), "--img", str(tmp_path / "img")],
+                       env=ENV, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (tmp_path / "again" / "grid.md").read_text().startswith("# The experiment grid")
+    assert all((tmp_path / "img" / f"grid-{q}.png").stat().st_size > 1000 for q in ("rq1", "rq2"))
+
+
+def fake(model: str, rig: str, experiment: str, recon: list, contact: list) -> dict:
+    """An evaluation answer (run_metrics) with the fields the grid's tables read."""
+    loop = {"clips": len(recon), "reconstruction": sum(recon) / len(recon), "position_error_m": 0.1,
+            "rotation_error_rad": 0.1, "contact_accuracy": sum(contact) / len(contact),
+            "per_clip_reconstruction": recon}
+    return {"run": f"{rig}-{model}-{experiment}", "closed_loop": loop, "one_step": {"reconstruction": 0.01},
+            "reactive": {"contact_accuracy": loop["contact_accuracy"], "per_clip_contact_accuracy": contact},
+            "parameters": 10, "flops_per_step": 2e6, "final": {"adv": 0.25},
+            "train": {"rig": rig, "model": model, "experiment": experiment, "seed": 2021, "profile": "grid"}}
+
+
+def test_grid_tables_test_the_right_direction_and_label_fs_as_e5(tmp_path):
+    from onerig.eval.grid import write_grid
+    good, bad = [0.01 * i for i in range(1, 13)], [1 + 0.01 * i for i in range(1, 13)]
+    hit, miss = [1.0] * 12, [0.0] * 6 + [1.0] * 6
+    runs = [fake("fe-moe", "R1", "E1", good, hit), fake("fe-lstm", "R1", "E1", bad, miss),
+            fake("fs-moe", "R1", "E1", bad, miss), fake("fe-moe", "R2", "E2", bad, miss),
+            fake("fe-moe", "R2", "E3", good, hit), fake("fe-moe", "R2", "E4", bad, miss)]
+    write_grid(runs, tmp_path, plots=False)
+    md = (tmp_path / "grid.md").read_text()
+    # MoE's reconstruction is lower on every clip: one-sided p small, a win after Holm's correction
+    rq1 = next(x for x in md.splitlines() if x.startswith("| 2021 | R1 | E1 | fe |"))
+    assert rq1.count(" *") == 2, rq1
+    t = json.loads((tmp_path / "grid.json").read_text())
+    e3, e4 = (next(r for r in t["rq2"] if r["experiment"] == e) for e in ("E3", "E4"))
+    assert e3["p_recon_holm"] < 0.05 and e3["p_contact_holm"] < 0.05  # warm beats cold
+    assert e4["p_recon"] > 0.3  # the same clips as cold: no win
+    assert "| 2021 | R1 | E5/E1 | moe |" in md  # FS against FE, labelled E5
+    assert "MoE beats LSTM after Holm's correction on reconstruction in 1 and on contact in 1 of 1 pairs." in md

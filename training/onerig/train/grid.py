@@ -162,8 +162,13 @@ def start_ray(address: str | None, cpus: int | None) -> None:
     address; quiet, no dashboard."""
     import ray
     kw = {} if address else {"num_cpus": cpus or os.cpu_count(), "object_store_memory": OBJECT_STORE_BYTES}
-    ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
-             configure_logging=True, **kw)
+    try:
+        ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
+                 configure_logging=True, **kw)
+    except ConnectionError as e:
+        raise OneRigError(f"grid: no Ray cluster at {address} ({e}); one started with token authentication "
+                          "(Ray's default) also needs RAY_AUTH_MODE=token here and its token in ~/.ray/auth_token "
+                          "or RAY_AUTH_TOKEN") from None
 
 
 def run_grid(jobs: list[Job], finished: set, runs: str, data: str, results: str | None,
