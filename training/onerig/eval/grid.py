@@ -106,6 +106,7 @@ def rq1(rows: list[dict]) -> tuple[list[str], list[dict]]:
         out.append({"seed": k[0], "rig": k[1], "experiment": k[2], "technique": k[3], "p_recon": pr,
                     "p_recon_holm": adj[2 * i], "p_contact": pc, "p_contact_holm": adj[2 * i + 1]})
     wins = [sum(t[key] is not None and t[key] < ALPHA for t in out) for key in ("p_recon_holm", "p_contact_holm")]
+    lines = lines if out else lines[:-2]  # no table without rows
     lines += ["", f"MoE beats LSTM after Holm's correction on reconstruction in {wins[0]} and on contact in {wins[1]} "
                   f"of {len(out)} pairs." if out else "No technique has both a MoE and an LSTM run evaluated yet."]
     return lines, out
@@ -147,6 +148,7 @@ def rq2(rows: list[dict]) -> tuple[list[str], list[dict]]:
                                 "p_contact_holm": a[0], "p_recon": t[1], "p_recon_holm": a[1]})
         lines.append(f"| {k[0]} | {k[1]} | {k[2]} | " + " | ".join(cells) + " |")
     wins = [sum(t[key] is not None and t[key] < ALPHA for t in out) for key in ("p_contact_holm", "p_recon_holm")]
+    lines = lines if keys else lines[:-2]
     lines += ["", f"Warm beats cold after Holm's correction on contact in {wins[0]} and on reconstruction in {wins[1]} "
                   f"of {len(out)} warm runs." if out else "No new rig has a cold and a warm run evaluated yet."]
     return lines, out
@@ -169,7 +171,7 @@ def clusters(rows: list[dict]) -> list[str]:
                 if any(c != "-" for c in cells):
                     any_ = True
                     lines.append(f"| {tech} | {mg} | {e} | " + " | ".join(cells) + " |")
-    return lines + ([] if any_ else ["", "No FC run evaluated yet."])
+    return lines if any_ else lines[:-2] + ["No FC run evaluated yet."]
 
 
 def e5(rows: list[dict]) -> list[str]:
@@ -191,7 +193,7 @@ def e5(rows: list[dict]) -> list[str]:
         lines.append(f"| {s} | {r} | E5/{e} | {mg} | {fs['contact_reactive']:.3f}, {fs['recon']:.4f} | "
                      f"{fe['contact_reactive']:.3f}, {fe['recon']:.4f} | {_pcell(pc, adj[2 * i])} | "
                      f"{_pcell(pr, adj[2 * i + 1])} |")
-    return lines + ([] if keys else ["", "No FS run has its FE counterpart evaluated yet."])
+    return lines if keys else lines[:-2] + ["No FS run has its FE counterpart evaluated yet."]
 
 
 def _save(fig, path: Path) -> None:
@@ -252,7 +254,8 @@ def write_grid(metrics: list[dict], out: Path, plots: bool = True, img: Path = P
     rows = [row(m) for m in metrics]
     profiles = sorted({r["profile"] for r in rows})
     head = ["# The experiment grid (E0-E5): RQ1 and RQ2", "",
-            f"{len(rows)} evaluated runs; profile {', '.join(profiles) or '-'}; seeds "
+            f"{len(rows)} evaluated runs (the whole grid has {len(REGISTRY) * 13} a seed: E1 on R1 and E2-E4 on R2-R5 "
+            f"of {len(REGISTRY)} models); profile {', '.join(profiles) or '-'}; seeds "
             f"{', '.join(map(str, sorted({r['seed'] for r in rows}))) or '-'}; test clips per run "
             f"{', '.join(map(str, sorted({r['clips'] for r in rows}))) or '-'}; scored on the pose the page draws. "
             "Written by `python -m onerig results --grid` (and by `python -m onerig grid` as runs land)."

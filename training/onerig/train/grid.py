@@ -150,8 +150,10 @@ def eval_task(trained: dict, runs: str, data: str, cwd: str, max_clips: int | No
     from onerig.eval.results import run_metrics
     os.chdir(cwd)
     torch.set_num_threads(1)
+    t0 = time.monotonic()
     try:
-        return {**trained, "metrics": run_metrics(Path(runs) / trained["run"], data, max_clips)}
+        metrics = run_metrics(Path(runs) / trained["run"], data, max_clips)
+        return {**trained, "metrics": metrics, "eval_seconds": round(time.monotonic() - t0, 1)}
     except Exception:
         return {"run": trained["run"], "status": "failed", "log": traceback.format_exc(limit=4)}
 
@@ -237,7 +239,7 @@ def line(ans: dict) -> str:
     how = "already trained" if ans.get("already") else f"trained in {ans['seconds']:.0f} s"
     m = ans.get("metrics")
     if m:
-        how += (f"; test contact {m['closed_loop']['contact_accuracy']:.3f}, reactive "
+        how += (f", evaluated in {ans['eval_seconds']:.0f} s; test contact {m['closed_loop']['contact_accuracy']:.3f}, reactive "
                 f"{m['reactive']['contact_accuracy']:.3f}, reconstruction {m['closed_loop']['reconstruction']:.4f}")
     return f"{ans['run']}: {how}"
 
