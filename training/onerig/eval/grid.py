@@ -221,7 +221,8 @@ def plot_rq1(rows: list[dict], path: Path) -> None:
         ax.set_xlabel("MFLOPs per step (one character)")
         ax.set_title(what, fontsize=9)
         ax.legend(fontsize=7)
-    fig.suptitle(f"RQ1 on R1 (E1, profile {', '.join(sorted({r['profile'] for r in r1})) or '-'})", fontsize=10)
+    fig.suptitle(f"RQ1 on R1 (E1, profile {', '.join(sorted({r['profile'] for r in r1})) or '-'}; "
+                 f"{len(r1)} of the grid's {len(REGISTRY)} R1 models a seed)", fontsize=10)
     fig.tight_layout()
     _save(fig, path)
 
@@ -242,7 +243,9 @@ def plot_rq2(rows: list[dict], path: Path) -> None:
         ax.set_ylabel(f"{rig} contact")
         ax.legend(fontsize=7, ncol=3)
     axes[-1].set_xticks(x, models, rotation=60, ha="right", fontsize=7)
-    fig.suptitle("RQ2: reactive contact accuracy on the new rigs' test clips (FS = E5)", fontsize=10)
+    n = sum(r["rig"] != "R1" for r in rows)
+    fig.suptitle(f"RQ2: reactive contact accuracy on the new rigs' test clips (FS = E5; {n} of the grid's "
+                 f"{len(REGISTRY) * 12} transfer runs a seed)", fontsize=10)
     fig.tight_layout()
     _save(fig, path)
 
@@ -253,6 +256,10 @@ def write_grid(metrics: list[dict], out: Path, plots: bool = True, img: Path = P
     img/grid-rq1.png, img/grid-rq2.png), each written whole (files.write_atomic)."""
     rows = [row(m) for m in metrics]
     profiles = sorted({r["profile"] for r in rows})
+    seeds = {r["seed"] for r in rows}
+    if len(rows) < len(REGISTRY) * 13 * len(seeds):  # what a reader must know before any number
+        note = ("**A slice of the grid, not the whole grid**: the runs missing from it are missing from "
+                "every table and count below. " + note).strip()
     head = ["# The experiment grid (E0-E5): RQ1 and RQ2", "",
             f"{len(rows)} evaluated runs (the whole grid has {len(REGISTRY) * 13} a seed: E1 on R1 and E2-E4 on R2-R5 "
             f"of {len(REGISTRY)} models); profile {', '.join(profiles) or '-'}; seeds "
