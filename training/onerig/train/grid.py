@@ -254,6 +254,9 @@ def grid_cli(args) -> int:
     start_ray(args.address, args.cpus)
     try:
         answers = run_grid(jobs, finished, args.runs, args.data, args.out, args.cpus_per_run)
+    except KeyboardInterrupt:  # the workers stop with the instance; every run resumes
+        print("grid: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
     finally:
         import ray
         ray.shutdown()
