@@ -88,7 +88,7 @@ const state = {
   rig: params.get('rig') ?? 'R2',
   technique: params.get('technique') ?? 'fe',
   mogen: params.get('mogen') ?? 'moe',
-  start: (params.get('start') as Start) ?? 'warm-frozen',
+  start: (params.get('start') ?? '') as Start, // none: the default view's start for the rig (refreshOptions)
   compare: params.get('compare') ?? 'cold',
   backend: (params.get('backend') as BackendChoice) || 'auto',
   hand: 'auto' as HandName | 'auto',
@@ -117,13 +117,21 @@ function chosenModel(start = state.start): ModelEntry | undefined {
   return models.find((m) => m.rig === state.rig && m.technique === state.technique && m.mogen === state.mogen && m.start === start);
 }
 
+/** The start of the default view's model for the chosen rig, technique and MoGen, if it is one of starts
+ * (what the "all rigs" view runs for that rig; the widget's default start follows it the same way). */
+function shippedStart(starts: string[]): string | undefined {
+  const shipped = view.catalog!.manifest.default_view.map((id) => models.find((m) => m.id === id))
+    .find((m) => m?.rig === state.rig && m.technique === state.technique && m.mogen === state.mogen);
+  return shipped && starts.includes(shipped.start) ? shipped.start : undefined;
+}
+
 function refreshOptions() {
   const techs = options('technique', { rig: state.rig });
   if (!techs.includes(state.technique)) state.technique = techs[0];
   const mogens = options('mogen', { rig: state.rig, technique: state.technique as ModelEntry['technique'] });
   if (!mogens.includes(state.mogen)) state.mogen = mogens[0];
   const starts = options('start', { rig: state.rig, technique: state.technique as ModelEntry['technique'], mogen: state.mogen as ModelEntry['mogen'] });
-  if (!starts.includes(state.start)) state.start = (starts.includes('warm-frozen') ? 'warm-frozen' : starts[0]) as Start;
+  if (!starts.includes(state.start)) state.start = (shippedStart(starts) ?? (starts.includes('warm-frozen') ? 'warm-frozen' : starts[0])) as Start;
   ctl.technique.options(Object.fromEntries(techs.map((t) => [TECHNIQUES[t] ?? t, t]))).setValue(state.technique);
   ctl.mogen.options(mogens).setValue(state.mogen);
   ctl.start.options(Object.fromEntries(starts.map((s) => [STARTS[s] ?? s, s]))).setValue(state.start);

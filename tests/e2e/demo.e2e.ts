@@ -138,6 +138,22 @@ describe('demo page', () => {
     await page.close();
   });
 
+  it('single view: without a start, a rig runs the default view\'s model for it; an explicit start still wins', async () => {
+    const page = await site.browser.newPage({ viewport: { width: 900, height: 600 } });
+    const problems = watch(page);
+    const shipped = (await (await fetch(`${site.url}models/manifest.json`)).json()).default_view as string[];
+    const r3 = shipped.find((id) => id.startsWith('R3-fe-moe-'));
+    expect(r3, 'the default view has an R3 FE-MoE model').toBeDefined();
+    await openDemo(page, `${site.url}?view=single&rig=R3&compare=none&backend=wasm&paused=1`);
+    expect(await page.evaluate(() => (window as any).oneRig.characters())).toEqual([{ id: 'c0', rig: 'R3', model: r3 }]);
+    expect(problems).toEqual([]);
+    await page.close();
+    const chosen = await site.browser.newPage({ viewport: { width: 900, height: 600 } });
+    await openDemo(chosen, `${site.url}?view=single&rig=R3&start=warm-frozen&compare=none&backend=wasm&paused=1`);
+    expect(await chosen.evaluate(() => (window as any).oneRig.characters())).toEqual([{ id: 'c0', rig: 'R3', model: 'R3-fe-moe-E3' }]);
+    await chosen.close();
+  });
+
   it('falls back to wasm when WebGPU is asked for but unavailable', async () => {
     const page = await site.browser.newPage();
     const problems = watch(page);
