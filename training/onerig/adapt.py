@@ -139,8 +139,16 @@ def adapt(a: Adapt) -> dict:
     cfg = ReachConfig(clips=a.clips, frames=a.frames)
     if existing_hash(path) != config_hash(rig, cfg):
         from tqdm import tqdm
-        with tqdm(total=cfg.frames, unit="frame", desc=f"[2/{len(STAGES)}] data", file=sys.stderr) as bar:
-            arrays = generate_rig(rig, cfg, lambda done, total: bar.update(done - bar.n))
+        # one thread, as the data command's workers: the IK's small batched ops gain nothing from
+        # a second thread, and with other work on the cores torch's thread pool made this stage
+        # 10-30x slower than `python -m onerig data` (seconds per frame instead of a third of one)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with tqdm(total=cfg.frames, unit="frame", desc=f"[2/{len(STAGES)}] data", file=sys.stderr) as bar:
+                arrays = generate_rig(rig, cfg, lambda done, total: bar.update(done - bar.n))
+        finally:
+            torch.set_num_threads(threads)
         save_dataset(path, arrays)
         report = write_report(path, arrays)
         stages.finish("data", {"clips": a.clips})
