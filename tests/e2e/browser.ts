@@ -43,6 +43,17 @@ export async function serve(basePath = '/', userModels = join(ARTIFACTS, 'no-use
 }
 
 /** Console errors, page errors and failed requests of a page, collected as they happen. */
+/** Brightness range (max - min of the RGB mean) over every stride-th pixel of RGBA data: a blank frame is near 0. */
+export function contrast(rgba: Uint8Array, stride: number): number {
+  let min = 255, max = 0;
+  for (let i = 0; i < rgba.length; i += 4 * stride) {
+    const v = (rgba[i] + rgba[i + 1] + rgba[i + 2]) / 3;
+    min = Math.min(min, v);
+    max = Math.max(max, v);
+  }
+  return max - min;
+}
+
 export function watch(page: Page): string[] {
   const problems: string[] = [];
   page.on('console', (m) => {

@@ -9,7 +9,7 @@ import { PNG } from 'pngjs';
 import { afterAll, beforeAll, describe, expect, it } from 'vitest';
 import { offgridPoint, rng } from '../../web/core/autoplay';
 import type { RigEntry } from '../../web/core/manifest';
-import { ARTIFACTS, WEBGPU_ARGS, launch, openDemo, useSite, watch } from './browser';
+import { ARTIFACTS, contrast, launch, openDemo, useSite, watch, WEBGPU_ARGS } from './browser';
 
 /* eslint-disable @typescript-eslint/no-explicit-any */
 type Vec3 = [number, number, number];
@@ -67,13 +67,7 @@ describe('demo page', () => {
     const shot = await page.screenshot();
     writeFileSync(join(ARTIFACTS, 'demo.png'), shot);
     const png = PNG.sync.read(shot);
-    let min = 255, max = 0;
-    for (let i = 0; i < png.data.length; i += 4 * 97) {
-      const v = (png.data[i] + png.data[i + 1] + png.data[i + 2]) / 3;
-      min = Math.min(min, v);
-      max = Math.max(max, v);
-    }
-    expect(max - min, 'screenshot has contrast (not blank)').toBeGreaterThan(60);
+    expect(contrast(png.data, 97), 'screenshot has contrast (not blank)').toBeGreaterThan(60);
     const stats = await page.evaluate(() => (window as any).oneRig.stats());
     expect(stats.backend).toBe('wasm');
     expect(stats.framesStepped).toBeGreaterThan(120);

@@ -9,7 +9,7 @@ import { join } from 'node:path';
 import type { Page } from 'playwright-core';
 import { PNG } from 'pngjs';
 import { describe, expect, it } from 'vitest';
-import { ARTIFACTS, openDemo, useSite, watch } from './browser';
+import { ARTIFACTS, contrast, openDemo, useSite, watch } from './browser';
 
 /* eslint-disable @typescript-eslint/no-explicit-any */
 type Vec3 = [number, number, number];
@@ -60,13 +60,7 @@ describe('skinned robot', () => {
     expect(worst, 'largest hand bone to reported hand distance while reaching (m)').toBeLessThan(0.01);
 
     const mesh = await shot(page, 'skinned-robot.png');
-    let min = 255, max = 0;
-    for (let i = 0; i < mesh.data.length; i += 4 * 31) {
-      const v = (mesh.data[i] + mesh.data[i + 1] + mesh.data[i + 2]) / 3;
-      min = Math.min(min, v);
-      max = Math.max(max, v);
-    }
-    expect(max - min, 'the mesh screenshot has contrast (not blank)').toBeGreaterThan(60);
+    expect(contrast(mesh.data, 31), 'the mesh screenshot has contrast (not blank)').toBeGreaterThan(60);
 
     await page.evaluate(() => (window as any).oneRig.setBody('mannequin'));
     expect(await page.evaluate(() => (window as any).oneRig.meshHands('c0'))).toBeNull();
