@@ -137,6 +137,24 @@ def test_resumed_run_continues_exactly(data_dir, tmp_path, fraction, ema):
     assert json.loads((resumed / "metrics.json").read_text())["final"]["epoch"] == 3
 
 
+def test_validating_every_few_epochs_trains_the_same_weights(data_dir, tmp_path, monkeypatch):
+    """The validation loss every epoch or every VALIDATE_EVERY-th (and at the last): the same
+    weights bit for bit (validation draws no random numbers and changes no state), and
+    loss.csv has it exactly at those epochs."""
+    from onerig.train import loop
+    runs = {}
+    for every in (1, 2):
+        monkeypatch.setattr(loop, "VALIDATE_EVERY", every)
+        runs[every] = train(_cfg(data_dir, tmp_path / str(every), epochs=3), progress=False)
+    a, b = (load_checkpoint(r / CHECKPOINT) for r in runs.values())
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    for every, epochs in ((1, [1, 2, 3]), (2, [2, 3])):
+        with open(runs[every] / "loss.csv") as f:
+            assert [int(r["epoch"]) for r in csv.DictReader(f) if r["val_recon"]] == epochs, every
+    assert json.loads((runs[2] / "metrics.json").read_text())["final"]["val_recon"] > 0
+
+
 def test_resume_refuses_a_source_retrained_since(data_dir, tmp_path):
     e0 = train(_cfg(data_dir, tmp_path, experiment="E0", epochs=1), progress=False)
     cut = _cfg(data_dir, tmp_path, epochs=2, ae_from=str(e0))

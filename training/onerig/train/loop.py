@@ -11,7 +11,7 @@ its losses are reported only.
 
 Run folder runs/<rig>-<model>-<experiment>-<profile>-s<seed>/: config.json, checkpoint.pt
 (after every epoch, loadable with torch.load(weights_only=True)), loss.csv (after every
-epoch), loss.png (its plot: at the end, and meanwhile at most once a minute, since a plot costs
+epoch; its val_recon every VALIDATE_EVERY epochs and at the last), loss.png (its plot: at the end, and meanwhile at most once a minute, since a plot costs
 more than a tiny run's epoch), metrics.json, every one written atomically (onerig.files), and checkpoint.prev.pt (the
 checkpoint before the last, while the run trains) and train.lock (held while a process trains
 the run). Starting a run whose folder has a checkpoint resumes it, from the previous checkpoint
@@ -59,9 +59,25 @@ def _dataset_file(data: str, rig: str) -> Path:
     return path
 
 
+_LOADED: dict[tuple, dict] = {}  # (file, size, mtime) -> its dataset: the last two this process loaded
+
+
 def _dataset(data: str, rig: str) -> tuple[Path, dict]:
+    """The rig's dataset, loaded once per process while its file is unchanged: `adapt` trains
+    the autoencoder and then the transfer on the same file, and decompressing a 480-clip file
+    takes about 9 s here. Its arrays are read-only (every caller copies the clips it takes)."""
     path = _dataset_file(data, rig)
-    return path, load_dataset(path)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _LOADED:
+        d = load_dataset(path)
+        for v in d.values():
+            if isinstance(v, np.ndarray):
+                v.flags.writeable = False
+        _LOADED[key] = d
+        while len(_LOADED) > 2:
+            _LOADED.pop(next(iter(_LOADED)))
+    return path, _LOADED[key]
 
 
 def train_indices(cfg: TrainConfig, d: dict) -> np.ndarray:
@@ -76,7 +92,7 @@ def load_clips(cfg: TrainConfig):
     val = split_indices(d, "val")[:max(4, (cfg.max_clips or 10 ** 9) // 4)]
     x = d["X"]
     return (parse_rig(d["schema"]["rig"], str(path)), torch.from_numpy(x[train_indices(cfg, d)]),
-            torch.from_numpy(x[val]), d["mean"], d["std"], d)
+            torch.from_numpy(x[val]), d["mean"].copy(), d["std"].copy(), d)
 
 
 def source_pairs(cfg: TrainConfig, mine: dict):
@@ -346,8 +362,9 @@ def batch_loss(r: Run, idx: torch.Tensor, p_ar: float, poses: torch.Tensor | Non
     return recon + sum(reg.values(), torch.zeros(())), recon, reg, w, fakes, w.shape[0] * (w.shape[1] - 1)
 
 
-def train_epoch(r: Run, bar) -> dict:
-    """One epoch of optimiser steps -> its history row (losses, speed, validation)."""
+def train_epoch(r: Run, bar, validate_now: bool = True) -> dict:
+    """One epoch of optimiser steps -> its history row (losses, speed and, with validate_now,
+    the validation loss; None without: see VALIDATE_EVERY)."""
     cfg, model = r.cfg, r.model
     poses = r.train_x.reshape(-1, r.train_x.shape[-1])[:, model.sl["S"]] if cfg.experiment == "E0" else None
     n = len(r.train_x) if poses is None else len(poses)
@@ -374,7 +391,9 @@ def train_epoch(r: Run, bar) -> dict:
         bar.update(1)
         bar.set_postfix(epoch=r.epoch + 1, loss=f"{logs['loss']:.4f}", p_ar=p_ar)
     secs = time.time() - t0
-    val = validate_ae(r.shipped, r.val_x) if poses is not None else validate(r.shipped, r.val_x, cfg.window)
+    val = None
+    if validate_now:
+        val = validate_ae(r.shipped, r.val_x) if poses is not None else validate(r.shipped, r.val_x, cfg.window)
     return {"epoch": r.epoch + 1, "p_ar": p_ar, "lr": r.sched.get_last_lr()[0], "seconds": round(secs, 2),
             "frames_per_s": round(frames / secs, 1), **{k: v / batches for k, v in sums.items()}, "val_recon": val}
 
@@ -385,6 +404,13 @@ def batches_per_epoch(cfg: TrainConfig, train_x: torch.Tensor) -> int:
 
 
 LOCK = "train.lock"  # in a run folder: locked by the process training it
+# The validation loss is computed every VALIDATE_EVERY epochs and at the last one: a teacher-
+# forced pass over the 96 validation clips costs about 1 s here, as much as an E4 epoch's five
+# optimiser steps, and nothing reads it during training (the final row's is what a run reports
+# and what `train-set` ranks clustering layers by). Validation draws no random numbers, so the
+# weights are the same with any interval; epochs are counted, not timed, so a resumed run's
+# history is the same as an uninterrupted one's.
+VALIDATE_EVERY = 25
 PLOT_SECONDS = 60  # loss.png is redrawn at most this often while a run trains (and at its end)
 
 
@@ -442,7 +468,8 @@ def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadl
     with tqdm(total=cfg.epochs * batches, initial=r.epoch * batches, disable=not progress, desc=cfg.run_name(),
               unit="batch") as bar:
         while r.epoch < cfg.epochs:
-            r.history.append(train_epoch(r, bar))
+            validate_now = r.epoch + 1 == cfg.epochs or (r.epoch + 1) % VALIDATE_EVERY == 0
+            r.history.append(train_epoch(r, bar, validate_now))
             r.epoch += 1
             _save(r.folder, cfg, r.model, r.ema, r.opt, r.sched, r.disc, r.dopt, r.gen, r.epoch, r.history,
                   r.sources)
@@ -552,10 +579,10 @@ def _write_curves(run: Path, history: list[dict], plot: bool) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    ep = [h["epoch"] for h in history]
-    for k in ("recon", "val_recon", "adv"):
-        if k in history[-1]:
-            ax.plot(ep, [h[k] for h in history], label=k, marker="o", ms=3)
+    for k in ("recon", "val_recon", "adv"):  # val_recon: the epochs that validated
+        pts = [(h["epoch"], h[k]) for h in history if h.get(k) is not None]
+        if pts:
+            ax.plot(*zip(*pts), label=k, marker="o", ms=3)
     ax.set_xlabel("epoch")
     ax.set_yscale("log")
     ax.legend()
