@@ -160,7 +160,11 @@ def adapt(a: Adapt) -> dict:
                     f"{'n/a' if rate is None else f'{rate:.1%}'} of the reachable targets "
                     f"({tg.get('unreachable', 0)} of {tg.get('spawned', 0)} unreachable)")
 
-    # 3-4 training: the autoencoder on the subset, then the transfer from R1's core (E4)
+    # 3-4 training: the autoencoder on the subset, then the transfer from R1's core (E4), as
+    # one run on the whole machine: torch gets every core (loop._train reads ONERIG_THREADS;
+    # `train-set` and `grid` give each of their parallel runs one). Two threads step the bf16
+    # transfer about 1.2x faster than one here.
+    os.environ.setdefault("ONERIG_THREADS", str(os.cpu_count() or 1))
     runs = work / "runs"
     ae = TrainConfig(model="fe-moe", rig=rig.name, experiment="E0", subset=True, profile=a.profile,
                      data=str(data), runs=str(runs))
