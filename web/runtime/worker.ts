@@ -204,16 +204,20 @@ async function withUserRigs(bundled: Catalog, modelsUrl: string): Promise<Catalo
 
 async function doInit(r: InitRequest): Promise<Replies['init']> {
   init = r;
-  // onnxruntime-web's builds find their .mjs/.wasm at ortUrl (ort.ts), loaded with the first session
+  // The backend is chosen, and its onnxruntime-web build (ort.ts: its .mjs, its wasm compiled,
+  // its threads started by a trivial session) starts loading, while the manifest downloads:
+  // the runtime is the first pose's long pole, the manifest only says which models to fetch.
+  // A failure of the runtime shows at the first model.
+  const chosen = chooseBackend(r.backend).then((b) => {
+    void runtime(b).then((ort) => warmUp(ort, b)).catch(() => undefined);
+    return b;
+  });
   const url = new URL('manifest.json', r.modelsUrl).href;
   const res = await fetch(url);
   if (!res.ok) throw new Error(`${url}: HTTP ${res.status}`);
   catalog = parseManifestText(await res.text(), 'manifest.json');
   catalog = await withUserRigs(catalog, r.modelsUrl);
-  backend = await chooseBackend(r.backend);
-  // the runtime starts now, while the page asks for its models (a failure here shows at the first model)
-  const b = backend;
-  void runtime(b).then((ort) => warmUp(ort, b)).catch(() => undefined);
+  backend = await chosen;
   return { backend, manifest: catalog.manifest };
 }
 
