@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from onerig.rigs import BUILTIN, RigError, load_rig
+from onerig.rigs import BUILTIN, RIG_DIR, RigError, load_rig
 from onerig.rigs.exporters import export_bvh, export_gltf
 from onerig.rigs.importers import import_rig
 from onerig.rigs.roles import detect_roles, missing_roles
@@ -543,3 +544,48 @@ def test_real_cli_cmu(tmp_path):
     assert r.returncode == 0, r.stderr
     r = _cli("rigs", out, cwd=tmp_path)
     assert r.returncode == 0 and "cmu-131_01" in r.stdout
+
+
+def _split_glb(glb: Path, out: Path) -> Path:
+    """glb as a .gltf with its buffer in a .bin beside it and one (made-up) texture file."""
+    data = glb.read_bytes()
+    n, = struct.unpack_from("<I", data, 12)
+    doc = json.loads(data[20:20 + n])
+    m, = struct.unpack_from("<I", data, 20 + n)
+    (out / "body 0.bin").write_bytes(data[28 + n:28 + n + m])
+    doc["buffers"] = [{"uri": "body%200.bin", "byteLength": m}]
+    (out / "skin.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(37)))
+    doc["images"] = [{"uri": "skin.png"}]
+    path = out / "body.gltf"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_pack_glb_carries_a_gltfs_separate_files(tmp_path):
+    """A .gltf whose buffer and texture are files beside it packs into one GLB that reads the
+    same: every accessor equal, the texture's bytes in the binary chunk with its mime type."""
+    from onerig.rigs.importers import _Gltf, pack_glb
+    src = RIG_DIR / "robot-expressive.glb"
+    gltf = _split_glb(src, tmp_path)
+    packed = tmp_path / "packed.glb"
+    packed.write_bytes(pack_glb(gltf))
+    a, b = _Gltf(src), _Gltf(packed)
+    assert len(b.list("buffers")) == 1 and "uri" not in b.list("buffers")[0]
+    for i in range(len(a.list("accessors"))):
+        assert np.array_equal(a.accessor(i), b.accessor(i)), i
+    im = b.list("images")[0]
+    bv = b.list("bufferViews")[im["bufferView"]]
+    assert im["mimeType"] == "image/png" and "uri" not in im
+    assert b.buffer(0)[bv["byteOffset"]:bv["byteOffset"] + bv["byteLength"]] == (tmp_path / "skin.png").read_bytes()
+    # the same rig either way, and its missing .bin is the importer's one-line error
+    assert import_rig(packed, RIG_DIR / "robot.roles.json").parents.tolist() == import_rig(src, RIG_DIR / "robot.roles.json").parents.tolist()
+    # the page gets it as the rig's mesh: one .glb beside the models (export.mesh_entry)
+    from onerig.export import mesh_entry
+    rig = import_rig(gltf, RIG_DIR / "robot.roles.json", name="body")
+    stage = tmp_path / "stage"
+    stage.mkdir()
+    entry = mesh_entry(rig, tmp_path, stage)
+    assert entry["file"] == "body.glb" and (stage / "body.glb").read_bytes() == packed.read_bytes()
+    (tmp_path / "body 0.bin").unlink()
+    with pytest.raises(RigError, match=r"body\.gltf: buffer file 'body%200\.bin' not found"):
+        pack_glb(gltf)

@@ -35,6 +35,7 @@ from onerig.kinematics import root_frame, to_root_space
 from onerig.export.step_graph import TOLERANCE, ExportError, export_step, io_names
 from onerig.models.omg import OMG, OMGConfig
 from onerig.rigs import RIG_DIR, Rig, parse_rig
+from onerig.rigs.importers import pack_glb
 from onerig.train.checkpoint import read_packed, unpack_state
 
 MANIFEST_FORMAT = "onerig.manifest"
@@ -104,18 +105,18 @@ def rig_entry(rig: Rig, x_test: np.ndarray, schema: dict) -> dict:
 
 
 def mesh_entry(rig: Rig, meshes: Path | None, stage: Path) -> dict | None:
-    """The rig's own skinned mesh for the page: the .glb it was imported from (found in meshes,
-    e.g. the bundled rigs' folder), copied beside the models as RIG.glb. None for a rig with no file
-    mapping (BVH, built by hand) or whose .glb is not there (a .gltf's external files are not
-    carried)."""
+    """The rig's own skinned mesh for the page: the glTF file it was imported from (found in
+    meshes, e.g. the bundled rigs' folder), written beside the models as RIG.glb, one
+    self-contained file (importers.pack_glb: a .gltf's separate .bin and textures go inside).
+    None for a rig with no file mapping (BVH, built by hand) or whose file is not there."""
     src = rig.source
     name = src.get("file", "")
-    if meshes is None or src.get("format") != "gltf" or not src.get("nodes") or not name.endswith(".glb"):
+    if meshes is None or src.get("format") != "gltf" or not src.get("nodes") or not name.endswith((".glb", ".gltf")):
         return None
     path = meshes / name
     if not path.is_file():
         return None
-    data = path.read_bytes()
+    data = path.read_bytes() if name.endswith(".glb") else pack_glb(path)
     (stage / f"{rig.name}.glb").write_bytes(data)  # named as the rig (its model files are too)
     return {"file": f"{rig.name}.glb", "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 

@@ -571,6 +571,66 @@ class _Gltf:
         return out
 
 
+_MIME = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".webp": "image/webp", ".ktx2": "image/ktx2"}
+
+
+def pack_glb(path) -> bytes:
+    """A .gltf (or .glb) and the files it refers to as one self-contained GLB: every buffer
+    (embedded, a data: URI or a file beside it) concatenated into the binary chunk, each at a
+    4-byte boundary with its bufferViews moved along, and every image given by a URI stored in
+    the chunk too (a bufferView and its mimeType). What the page loads as a rig's mesh is one
+    file with one size and sha256 (the manifest's `mesh` entry); a glTF exported with separate
+    files (Blender's "glTF Separate") would otherwise lose its .bin and textures on the way.
+    RigError (naming the file) when a buffer or an image is missing or malformed."""
+    path = Path(path)
+    g = _Gltf(path)
+    doc = json.loads(json.dumps(g.doc))  # a copy to rewrite
+    blob, starts = bytearray(), []
+
+    def append(data: bytes) -> int:
+        blob.extend(b"\0" * (-len(blob) % 4))
+        starts.append(len(blob))
+        blob.extend(data)
+        return starts[-1]
+    buffers = g.list("buffers")
+    for i in range(len(buffers)):
+        append(g.buffer(i))
+    views = doc.get("bufferViews", []) if isinstance(doc.get("bufferViews"), list) else []
+    for v in views:
+        if not isinstance(v, dict) or not isinstance(v.get("buffer"), int) or not 0 <= v["buffer"] < len(buffers):
+            raise g.bad("a bufferView without a valid buffer")
+        v["byteOffset"] = starts[v["buffer"]] + int(v.get("byteOffset", 0))
+        v["buffer"] = 0
+    for k, im in enumerate(doc.get("images", []) if isinstance(doc.get("images"), list) else []):
+        uri = im.get("uri") if isinstance(im, dict) else None
+        if not isinstance(uri, str):
+            continue  # already in a bufferView
+        if uri.startswith("data:"):
+            head, _, body = uri.partition(",")
+            try:
+                data, mime = base64.b64decode(body), head[5:].split(";")[0]
+            except ValueError:
+                raise g.bad(f"image {k}: a malformed data: URI") from None
+        else:
+            file = path.parent / unquote(uri)
+            if not file.is_file():
+                raise g.bad(f"image file {uri!r} not found next to it")
+            data, mime = file.read_bytes(), _MIME.get(file.suffix.lower(), "application/octet-stream")
+        views.append({"buffer": 0, "byteOffset": append(data), "byteLength": len(data)})
+        im.pop("uri")
+        im["bufferView"], im["mimeType"] = len(views) - 1, im.get("mimeType", mime)
+    if views:
+        doc["bufferViews"] = views
+    blob.extend(b"\0" * (-len(blob) % 4))
+    doc["buffers"] = [{"byteLength": len(blob)}] if blob else []
+    text = json.dumps(doc, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<II", len(text), _GLB_JSON) + text
+    if blob:
+        chunks += struct.pack("<II", len(blob), _GLB_BIN) + bytes(blob)
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
+
+
 def _local(node: dict) -> np.ndarray:
     """[4, 4] local transform of a glTF node (column-major matrix, or T * R * S)."""
     if "matrix" in node:
