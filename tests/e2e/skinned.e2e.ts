@@ -2,14 +2,15 @@
  * The bundled robot drawn as its own skinned mesh (web/render/skinned.ts) in Chromium: the mesh
  * is on screen (a screenshot that is not blank and differs from the mannequin's where the
  * character stands), and the file's hand bones are where the page reports the drawn hands
- * (window.oneRig handPositions), within 1 cm, at rest and while it reaches.
+ * (window.oneRig handPositions), within 1 cm, at rest and while it reaches. The widget's `body`
+ * attribute does the same toggle, and a bad value is its inline error.
  */
 import { writeFileSync } from 'node:fs';
 import { join } from 'node:path';
 import type { Page } from 'playwright-core';
 import { PNG } from 'pngjs';
 import { describe, expect, it } from 'vitest';
-import { ARTIFACTS, contrast, openDemo, useSite, watch } from './browser';
+import { ARTIFACTS, contrast, openDemo, openHtml, useSite, watch } from './browser';
 
 /* eslint-disable @typescript-eslint/no-explicit-any */
 type Vec3 = [number, number, number];
@@ -82,6 +83,44 @@ describe('skinned robot', () => {
 
     await page.evaluate(() => (window as any).oneRig.setBody('mesh'));
     expect(await handGap(page)).toBeLessThan(0.01);
+    expect(problems).toEqual([]);
+    await page.close();
+  });
+
+  it('the widget draws the robot as its mesh, body="mannequin" as the mannequin, and a bad body is an inline error', async () => {
+    const page = await site.browser.newPage({ viewport: { width: 520, height: 520 } });
+    const problems = watch(page);
+    await openHtml(page, `${site.url}robot-widget.html`, `<!doctype html><html><head><meta charset="utf-8"><title>robot</title>
+<script type="module" src="./one-rig-reach.js"></script></head><body>
+<one-rig-reach id="w" rig="robot" style="width:400px;height:400px"></one-rig-reach></body></html>`);
+    await page.evaluate(() => (document.getElementById('w') as any).ready);
+    const state = () => page.evaluate(() => {
+      const w = document.getElementById('w') as any; // its view: the body drawn and the file's hand bones (null: no mesh)
+      return { model: w.model, body: w.view.body, bones: w.view.meshHands('c0') !== null };
+    });
+    expect(await state()).toEqual({ model: 'robot-fe-moe-E4', body: 'mesh', bones: true });
+    await page.evaluate(async () => {
+      const w = document.getElementById('w') as any;
+      w.setAttribute('body', 'mannequin');
+      await w.setTarget('left', null); // settles once the attributes so far are applied
+    });
+    expect(await state()).toEqual({ model: 'robot-fe-moe-E4', body: 'mannequin', bones: false });
+    const err = await page.evaluate(async () => {
+      const w = document.getElementById('w') as any;
+      const ev = new Promise<string>((r) => w.addEventListener('error', (e: CustomEvent) => r(e.detail.message), { once: true }));
+      w.setAttribute('body', 'marble');
+      const message = await ev;
+      const box = w.shadowRoot.querySelector('.error');
+      return { message, shown: !box.hidden };
+    });
+    expect(err.message).toMatch(/body must be one of mesh, mannequin, not "marble"/);
+    expect(err.shown).toBe(true);
+    await page.evaluate(async () => {
+      const w = document.getElementById('w') as any;
+      w.setAttribute('body', 'mesh');
+      await w.setTarget('left', null);
+    });
+    expect(await state()).toEqual({ model: 'robot-fe-moe-E4', body: 'mesh', bones: true });
     expect(problems).toEqual([]);
     await page.close();
   });
