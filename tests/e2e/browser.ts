@@ -80,6 +80,19 @@ export async function openHtml(page: Page, url: string, html: string, headers: R
   await page.goto(url);
 }
 
+/** Set a <one-rig-reach> attribute to a bad value: the message of the error event it fires and
+ * its inline error box (shown, text). */
+export function badAttribute(page: Page, id: string, name: string, value: string): Promise<{ message: string; shown: boolean; text: string }> {
+  return page.evaluate(async ([i, n, v]) => {
+    const w = document.getElementById(i) as HTMLElement & { shadowRoot: ShadowRoot };
+    const ev = new Promise<string>((r) => w.addEventListener('error', (e) => r((e as unknown as CustomEvent<{ message: string }>).detail.message), { once: true }));
+    w.setAttribute(n, v);
+    const message = await ev;
+    const box = w.shadowRoot.querySelector('.error') as HTMLElement;
+    return { message, shown: !box.hidden, text: box.textContent ?? '' };
+  }, [id, name, value]);
+}
+
 /** The built site served at `basePath` and one Chromium, for the tests of a file. */
 export function useSite(basePath = '/'): { readonly url: string; readonly browser: Browser } {
   const site = { url: '', browser: null as unknown as Browser };

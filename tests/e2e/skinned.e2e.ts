@@ -10,7 +10,7 @@ import { join } from 'node:path';
 import type { Page } from 'playwright-core';
 import { PNG } from 'pngjs';
 import { describe, expect, it } from 'vitest';
-import { ARTIFACTS, contrast, openDemo, openHtml, useSite, watch } from './browser';
+import { ARTIFACTS, badAttribute, contrast, openDemo, openHtml, useSite, watch } from './browser';
 
 /* eslint-disable @typescript-eslint/no-explicit-any */
 type Vec3 = [number, number, number];
@@ -105,14 +105,7 @@ describe('skinned robot', () => {
       await w.setTarget('left', null); // settles once the attributes so far are applied
     });
     expect(await state()).toEqual({ model: 'robot-fe-moe-E4', body: 'mannequin', bones: false });
-    const err = await page.evaluate(async () => {
-      const w = document.getElementById('w') as any;
-      const ev = new Promise<string>((r) => w.addEventListener('error', (e: CustomEvent) => r(e.detail.message), { once: true }));
-      w.setAttribute('body', 'marble');
-      const message = await ev;
-      const box = w.shadowRoot.querySelector('.error');
-      return { message, shown: !box.hidden };
-    });
+    const err = await badAttribute(page, 'w', 'body', 'marble');
     expect(err.message).toMatch(/body must be one of mesh, mannequin, not "marble"/);
     expect(err.shown).toBe(true);
     await page.evaluate(async () => {

@@ -6,7 +6,7 @@
  */
 import type { Page } from 'playwright-core';
 import { describe, expect, it } from 'vitest';
-import { openHtml as openAt, useSite, watch } from './browser';
+import { badAttribute, openHtml as openAt, useSite, watch } from './browser';
 
 /* eslint-disable @typescript-eslint/no-explicit-any */
 const site = useSite('/some/sub/path/');
@@ -65,14 +65,7 @@ describe('<one-rig-reach>', () => {
     expect(await page.evaluate(() => ['a', 'b'].map((id) => (document.getElementById(id) as any).model))).toEqual(['R1-fe-moe-E1', 'R5-fe-moe-E3']);
     expect(await page.evaluate(() => (document.getElementById('a') as any).pose().positions.length)).toBe(aPose);
     // an invalid attribute: inline error in the shadow root and an error event, the page lives on
-    const err = await page.evaluate(async () => {
-      const a = document.getElementById('a') as any;
-      const ev = new Promise<string>((r) => a.addEventListener('error', (e: CustomEvent) => r(e.detail.message), { once: true }));
-      a.setAttribute('start', 'lukewarm');
-      const message = await ev;
-      const box = a.shadowRoot.querySelector('.error');
-      return { message, shown: !box.hidden, text: box.textContent };
-    });
+    const err = await badAttribute(page, 'a', 'start', 'lukewarm');
     expect(err.message).toMatch(/start must be one of/);
     expect(err.shown).toBe(true);
     expect(err.text).toContain('lukewarm');
