@@ -9,8 +9,11 @@
 // 1. One character of --model (default R1-fe-moe-E1), 1 thread: on onnxruntime-web's plain wasm
 //    build (what the page loads for wasm), on the JSEP bundle (what it loaded before, for every
 //    backend: ?wasmbuild=jsep), and on Node's build of the same package (plain wasm), through the
-//    same Rollout and step runner as the worker. Each case steps --frames frames (default 600)
+//    same Rollout and step runner as the worker. Each case steps --frames frames (default 1800)
 //    and takes the p50 of the last 240 (the worker's own step timings, stats().msPerStep); the
+//    frames before are warm-up, since each browser case is a new page whose wasm V8 compiles
+//    baseline first and optimises in the background, while Node's session, made once, is warm
+//    after its first round; the
 //    three cases alternate for --rounds rounds (default 3), in a rotating order, so a change in
 //    the machine's load hits all three. The ratio is of the medians over the rounds.
 // 2. The batched step of N characters of the model (one session run per frame) for each
@@ -40,7 +43,7 @@ const ROOT = fileURLToPath(new URL('..', import.meta.url));
 const arg = (n, d) => { const i = process.argv.indexOf(`--${n}`); return i > 0 ? process.argv[i + 1] : d; };
 const list = (s) => s.split(',').filter(Boolean).map(Number);
 const model = arg('model', 'R1-fe-moe-E1');
-const frames = Number(arg('frames', '600'));
+const frames = Number(arg('frames', '1800'));
 const rounds = Number(arg('rounds', '3'));
 const batches = list(arg('batches', '1,8,32,64,128,256'));
 const threadsList = list(arg('threads', '1,2'));
@@ -149,7 +152,7 @@ async function batchCurve(t, bytes) {
   const page = await openPage(`threads=${t}`, bytes);
   const out = [];
   for (const n of batches) {
-    const s = await stepOn(page, n, Math.max(WINDOW + 30, Math.round(frames / 2)));
+    const s = await stepOn(page, n, Math.max(WINDOW + 30, 600));
     out.push({ n, p50: s.msPerStep.p50, p95: s.msPerStep.p95 });
   }
   await page.close();
