@@ -161,14 +161,13 @@ def adapt(a: Adapt) -> dict:
                     f"({tg.get('unreachable', 0)} of {tg.get('spawned', 0)} unreachable)")
 
     # 3-4 training: the autoencoder on the subset, then the transfer from R1's core (E4), as
-    # one run on the whole machine: torch gets every core (loop._train reads ONERIG_THREADS;
-    # `train-set` and `grid` give each of their parallel runs one). Two threads step the bf16
-    # transfer about 1.2x faster than one here.
-    os.environ.setdefault("ONERIG_THREADS", str(os.cpu_count() or 1))
+    # one run on the whole machine: torch gets every core (`train-set` and `grid` give each of
+    # their parallel runs one). Two threads step the bf16 transfer about 1.2x faster than one here.
+    cores = os.cpu_count() or 1
     runs = work / "runs"
     ae = TrainConfig(model="fe-moe", rig=rig.name, experiment="E0", subset=True, profile=a.profile,
                      data=str(data), runs=str(runs))
-    ae_run = train(ae)
+    ae_run = train(ae, threads=cores)
     stages.finish("ae", {"run": ae_run.name})
     _say(3, "ae", f"{ae_run.name} ({time.monotonic() - t0:.0f} s so far)")
     left = deadline - RESERVE_S - time.monotonic()
@@ -183,7 +182,7 @@ def adapt(a: Adapt) -> dict:
         stages.done.pop("export", None)
         _say(4, "transfer", f"{max(0, left):.0f} s left for it ({precision or tr.resolved().precision})")
         try:
-            tr_run = train(tr, deadline=max(time.monotonic() + 1.0, deadline - RESERVE_S))
+            tr_run = train(tr, deadline=max(time.monotonic() + 1.0, deadline - RESERVE_S), threads=cores)
         except CheckpointError as e:
             raise AdaptError(f"{a.core}: {e}") from None
         ck = torch.load(tr_run / "checkpoint.pt", map_location="cpu", weights_only=True)

@@ -439,22 +439,25 @@ def run_lock(folder: Path):
 
 
 def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None = None,
-          deadline: float | None = None) -> Path:
+          deadline: float | None = None, threads: int | None = None) -> Path:
     """Train (or resume) one run; returns its folder. stop_after_epoch simulates an interruption;
     deadline (a time.monotonic() value) stops after the epoch in which it passes, checkpointed
-    like an interruption (a time-budgeted run: `adapt`)."""
+    like an interruption (a time-budgeted run: `adapt`). threads: torch's threads for it (None:
+    ONERIG_THREADS, else 1)."""
     cfg = cfg.resolved()
     _dataset_file(cfg.data, cfg.rig)  # before the run folder is made: a missing dataset leaves none
     folder = Path(cfg.runs) / cfg.run_name()
     folder.mkdir(parents=True, exist_ok=True)
     with run_lock(folder):
-        return _train(cfg, progress, stop_after_epoch, deadline)
+        return _train(cfg, progress, stop_after_epoch, deadline, threads)
 
 
-def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadline: float | None) -> Path:
+def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadline: float | None,
+           threads: int | None) -> Path:
     from tqdm import tqdm
 
-    torch.set_num_threads(int(os.environ.get("ONERIG_THREADS", "1")))
+    # torch's threads: one by default, as `train-set` and `grid` run several runs side by side
+    torch.set_num_threads(threads or int(os.environ.get("ONERIG_THREADS", "1")))
     ck = resume_checkpoint(Path(cfg.runs) / cfg.run_name())  # loaded once: its precision, then its state
     r = setup(cfg, ck)
     cfg = r.cfg  # in the precision it trains in here
