@@ -209,7 +209,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", default="data")
     s.add_argument("--runs", default="runs")
     s.add_argument("--seed", type=int, default=2021)
-    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--workers", type=int, default=2,
+                   help="CPUs of the embedded local Ray instance: runs trained at a time, one CPU each (default 2)")
+    s.add_argument("--address", help="a running Ray cluster instead (as for grid); data, runs and this checkout "
+                                     "at the same paths on every node")
     s.add_argument("--clusters", nargs="+", choices=["rbf", "vae", "dec"],
                    help="clustering layers to train and compare for FC-CAT (default: all three)")
     s.add_argument("--studies", action="store_true",

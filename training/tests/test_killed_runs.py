@@ -2,6 +2,7 @@
 mid-epoch and mid-checkpoint-write; a rerun completes with the final checkpoints an
 uninterrupted run has, bit for bit; no run is duplicated or lost; a truncated checkpoint is
 detected and the run restarts from the previous good one."""
+import contextlib
 import json
 import os
 import random
@@ -19,7 +20,7 @@ from onerig.data.reaching import ReachConfig
 from onerig.rigs import load_rig
 from onerig.train.checkpoint import CHECKPOINT, KILL_MID_WRITE, PREVIOUS, CheckpointError, load_checkpoint
 from onerig.train.config import TrainConfig
-from onerig.train.loop import TrainError, run_lock, train
+from onerig.train.loop import LOCK, TrainError, run_lock, train
 
 TRAINING = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(TRAINING)}
@@ -97,6 +98,46 @@ def children(pid: int) -> list[int]:
         if int(fields[1]) == pid:
             out.append(int(stat.parent.name))
     return out
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process under pid (children, theirs, ...), from one pass over /proc (quick: the
+    test kills the command while a tiny run is under way)."""
+    kids = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            kids.setdefault(int(stat.read_text().rsplit(")", 1)[1].split()[1]), []).append(int(stat.parent.name))
+        except (OSError, IndexError):
+            continue
+    out, todo = [], [pid]
+    while todo:
+        found = kids.get(todo.pop(), [])
+        out += found
+        todo += found
+    return out
+
+
+RAY_AGENTS = ("ray::DashboardAgent", "ray::RuntimeEnvAgent")
+
+
+def command(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def under_way_by(pid: int) -> bool:
+    """Whether process pid holds a run folder's training lock open (it is training a run)."""
+    try:
+        fds = list(Path(f"/proc/{pid}/fd").iterdir())
+    except OSError:
+        return False
+    for fd in fds:
+        with contextlib.suppress(OSError):  # closed meanwhile
+            if os.readlink(fd).endswith("/" + LOCK):
+                return True
+    return False
 
 
 def alive(pid: int) -> bool:
@@ -214,7 +255,9 @@ def test_train_set_killed_resumes_with_every_run_once_and_bit_for_bit(data, tmp_
     r = subprocess.run(cmd, env={**ENV, KILL_MID_WRITE: f"{victim}:2"}, capture_output=True, text=True, timeout=300)
     errors = error_lines(r.stderr)
     assert r.returncode == 2 and len(errors) == 1, r.stderr[-2000:]
-    assert f"{victim}: the worker training it died (killed by signal 9); run train-set again" in errors[0]
+    assert f"{victim}: its worker died (WorkerCrashedError: killed" in errors[0] and "run train-set again" in errors[0]
+    # the stage's other runs finished all the same (one CPU stayed free)
+    assert (runs / "R1-fs-moe-E1-tiny-s2021" / "metrics.json").exists()
     assert load_checkpoint(runs / victim / CHECKPOINT)["epoch"] == 1
     assert (runs / victim / (CHECKPOINT + ".tmp")).exists()  # the half-written one
     interrupted = {victim}
@@ -231,10 +274,13 @@ def test_train_set_killed_resumes_with_every_run_once_and_bit_for_bit(data, tmp_
                 and any((d / CHECKPOINT).exists() for d in under_way() if d.name != victim))
     p = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     assert wait_for(due, p), p.communicate()[1][-2000:]
-    workers = children(p.pid)
+    # Ray's raylet and GCS, and the workers under the raylet; not Ray's two idle agents, which
+    # see the raylet die at once but take a minute or two to exit (Ray's issue 52385)
+    workers = [w for w in descendants(p.pid) if not command(w).startswith(RAY_AGENTS)]
+    trainers = [w for w in workers if under_way_by(w)]
     p.send_signal(signal.SIGKILL)
     p.communicate()
-    assert p.returncode == -signal.SIGKILL and workers
+    assert p.returncode == -signal.SIGKILL and trainers, (workers, trainers)
     end = time.monotonic() + 10
     while any(alive(w) for w in workers) and time.monotonic() < end:
         time.sleep(0.05)
