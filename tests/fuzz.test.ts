@@ -11,9 +11,10 @@
  *     starting with the file's name,
  * and nothing else: no other exception, no NaN, no input slower than SLOW_MS.
  *
- * Fast profile (`npm test`): FAST_RUNS inputs per loader. Long profile: `npm run fuzz:long`
- * (FUZZ_RUNS=10000, FUZZ_SEED=2021 unless set), whose counts docs/hardening.md gives. FUZZ_SEED
- * replays a run (fast-check prints the seed of a failure).
+ * Fast profile (`npm test`): FAST_RUNS inputs per loader, seed 2021, so every run of the suite
+ * tries the same inputs (as the Python profile's derandomize does). Long profile: `npm run
+ * fuzz:long` (FUZZ_RUNS=10000, FUZZ_SEED=2021 unless set), whose counts docs/hardening.md gives.
+ * FUZZ_SEED=<integer> tries other inputs, or replays a run (fast-check prints the seed of a failure).
  */
 import { readdirSync, readFileSync } from 'node:fs';
 import { join } from 'node:path';
@@ -34,7 +35,8 @@ const MANIFEST = join(ROOT, 'public', 'models', 'manifest.json');
 
 const FAST_RUNS = 100;
 const RUNS = Number(process.env.FUZZ_RUNS ?? FAST_RUNS);
-const SEED = process.env.FUZZ_SEED === undefined ? undefined : Number(process.env.FUZZ_SEED);
+const SEED = Number(process.env.FUZZ_SEED ?? 2021);
+if (!Number.isSafeInteger(SEED)) throw new Error(`FUZZ_SEED must be an integer, not ${JSON.stringify(process.env.FUZZ_SEED)}`);
 const SLOW_MS = 2000;
 
 const read = (p: string) => readFileSync(p, 'utf8');
@@ -152,7 +154,7 @@ const LOADERS: Loader[] = [
 
 const counts: Record<string, { tried: number; accepted: number; rejected: number; other: number; ms: number }> = {};
 
-describe(`fuzzed loaders (${RUNS} inputs each${SEED === undefined ? '' : `, seed ${SEED}`})`, () => {
+describe(`fuzzed loaders (${RUNS} inputs each, seed ${SEED})`, () => {
   it('the real files are accepted', () => {
     for (const t of rigTexts) expect(() => checkRig(parseRigText(t, rigWhere))).not.toThrow();
     expect(() => checkCatalog(parseManifestText(manifestText, manifestWhere))).not.toThrow();
