@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-from onerig.data.dataset import generate_rig, save_dataset
 from onerig.data.features import costs_from_pose
 from onerig.data.reaching import ReachConfig
 from onerig.eval import closed_loop, delayed, evaluate, metrics, target_events
@@ -16,11 +15,8 @@ from onerig.rigs import load_rig
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    d = tmp_path_factory.mktemp("data")
-    rig = load_rig("R4")
-    save_dataset(d / "R4.npz", generate_rig(rig, ReachConfig(clips=30, frames=90)))
-    return d, rig
+def data(datasets):
+    return datasets(("R4",), clips=30, frames=90), load_rig("R4")
 
 
 def _model(rig, path):

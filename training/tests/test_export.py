@@ -6,8 +6,8 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from onerig.data.dataset import generate_rig, save_dataset
-from onerig.data.reaching import ReachConfig, rig_scale
+from onerig.data.dataset import save_dataset
+from onerig.data.reaching import rig_scale
 from onerig.export import ExportError, export_all, validate_manifest
 from onerig.export.fixtures import rollout_fixture, step_fixture
 from onerig.export.step_graph import export_step
@@ -18,10 +18,8 @@ from onerig.train.pack import pack_tensor
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("data")
-    save_dataset(d / "R4.npz", generate_rig(load_rig("R4"), ReachConfig(clips=40, frames=300)))
-    return d
+def data_dir(datasets):
+    return datasets(("R4",), clips=40, frames=300)
 
 
 def packed_model(name="fe-moe", rig="R4", seed=0):

@@ -4,8 +4,7 @@ import json
 import pytest
 import torch
 
-from onerig.data.dataset import generate_rig, load_dataset, save_dataset
-from onerig.data.reaching import ReachConfig
+from onerig.data.dataset import load_dataset
 from onerig.models import REGISTRY, build
 from onerig.rigs import load_rig
 from onerig.train import fast
@@ -22,10 +21,8 @@ needs_bf16 = pytest.mark.skipif(not fast.cpu_has_bf16(), reason="this CPU has no
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("data")
-    save_dataset(d / "R1.npz", generate_rig(load_rig("R1"), ReachConfig(clips=24, frames=40)))
-    return d
+def data_dir(datasets):
+    return datasets(("R1",), clips=24, frames=40)
 
 
 def _cfg(data_dir, tmp_path, **kw):

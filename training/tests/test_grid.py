@@ -11,11 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from onerig.data.dataset import generate_rig, save_dataset
-from onerig.data.reaching import ReachConfig
 from onerig.eval.grid import holm
 from onerig.models import REGISTRY
-from onerig.rigs import load_rig
 from onerig.train.checkpoint import CHECKPOINT, KILL_MID_WRITE, load_checkpoint
 from onerig.train.config import TrainConfig
 from onerig.train.grid import plan, select
@@ -55,12 +52,9 @@ def test_holm_adjusts_a_family_step_down():
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
+def data(datasets):
     """Tiny datasets of R1 and R2, made by the real generator."""
-    d = tmp_path_factory.mktemp("data")
-    for name in ("R1", "R2"):
-        save_dataset(d / f"{name}.npz", generate_rig(load_rig(name), ReachConfig(clips=8, frames=30)))
-    return d
+    return datasets(("R1", "R2"), clips=8, frames=30)
 
 
 def test_tiny_grid_with_a_killed_task_goes_on_and_a_rerun_completes_it(data, tmp_path):

@@ -15,9 +15,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from onerig.data.dataset import generate_rig, save_dataset
-from onerig.data.reaching import ReachConfig
-from onerig.rigs import load_rig
 from onerig.train.checkpoint import CHECKPOINT, KILL_MID_WRITE, PREVIOUS, CheckpointError, load_checkpoint
 from onerig.train.config import TrainConfig
 from onerig.train.loop import LOCK, TrainError, run_lock, train
@@ -28,13 +25,9 @@ TIMING = ("seconds", "frames_per_s")  # history fields that measure the machine,
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    """Tiny datasets of all five rigs, made by the real generator with the same clip settings
-    (train-set's alignment study pairs them)."""
-    d = tmp_path_factory.mktemp("data")
-    for name in ("R1", "R2", "R3", "R4", "R5"):
-        save_dataset(d / f"{name}.npz", generate_rig(load_rig(name), ReachConfig(clips=8, frames=30)))
-    return d
+def data(datasets):
+    """Tiny datasets of all five rigs, made by the real generator."""
+    return datasets(("R1", "R2", "R3", "R4", "R5"), clips=8, frames=30)
 
 
 def same(a, b, where=""):
@@ -87,37 +80,25 @@ def epochs_done(folder: Path) -> int:
         return 0
 
 
-def children(pid: int) -> list[int]:
-    """Processes whose parent is pid (Linux /proc)."""
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
-    return out
-
-
-def descendants(pid: int) -> list[int]:
-    """Every process under pid (children, theirs, ...), from one pass over /proc (quick: the
-    test kills the command while a tiny run is under way)."""
-    kids = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            kids.setdefault(int(stat.read_text().rsplit(")", 1)[1].split()[1]), []).append(int(stat.parent.name))
-        except (OSError, IndexError):
-            continue
-    out, todo = [], [pid]
-    while todo:
-        found = kids.get(todo.pop(), [])
-        out += found
-        todo += found
-    return out
-
-
+TAG = "ONERIG_TEST_TAG"
+# Ray's two idle agents see their raylet die at once but take a minute or two to exit (Ray's
+# issue 52385); they train nothing
 RAY_AGENTS = ("ray::DashboardAgent", "ray::RuntimeEnvAgent")
+
+
+def tagged(tag: str) -> list[int]:
+    """Live processes whose environment has TAG=tag, Ray's idle agents aside (Linux /proc)."""
+    want = f"{TAG}={tag}".encode()
+    out = []
+    for env in Path("/proc").glob("[0-9]*/environ"):
+        try:
+            hit = want in env.read_bytes().split(b"\0")
+        except OSError:
+            continue
+        pid = int(env.parent.name)
+        if hit and alive(pid) and not command(pid).startswith(RAY_AGENTS):
+            out.append(pid)
+    return out
 
 
 def command(pid: int) -> str:
@@ -272,19 +253,24 @@ def test_train_set_killed_resumes_with_every_run_once_and_bit_for_bit(data, tmp_
     def due():
         return (len(list(runs.glob("*/metrics.json"))) >= k
                 and any((d / CHECKPOINT).exists() for d in under_way() if d.name != victim))
-    p = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    assert wait_for(due, p), p.communicate()[1][-2000:]
-    # Ray's raylet and GCS, and the workers under the raylet; not Ray's two idle agents, which
-    # see the raylet die at once but take a minute or two to exit (Ray's issue 52385)
-    workers = [w for w in descendants(p.pid) if not command(w).startswith(RAY_AGENTS)]
-    trainers = [w for w in workers if under_way_by(w)]
-    p.send_signal(signal.SIGKILL)
+    # every process the command starts (Ray's raylet and GCS, the workers under the raylet)
+    # inherits this tag, so they are found after the kill too, when they have no parent left
+    tag = f"{os.getpid()}-{time.monotonic_ns()}"
+    p = subprocess.Popen(cmd, env={**ENV, TAG: tag}, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    trainers = []  # seen training before the kill: the tag reaches the processes that train
+
+    def due_now():
+        if not trainers:
+            trainers.extend(w for w in tagged(tag) if under_way_by(w))
+        return due()
+    assert wait_for(due_now, p), p.communicate()[1][-2000:]
+    p.send_signal(signal.SIGKILL)  # at once: a tiny run under way finishes in a fraction of a second
     p.communicate()
-    assert p.returncode == -signal.SIGKILL and trainers, (workers, trainers)
+    assert p.returncode == -signal.SIGKILL and trainers
     end = time.monotonic() + 10
-    while any(alive(w) for w in workers) and time.monotonic() < end:
+    while tagged(tag) and time.monotonic() < end:
         time.sleep(0.05)
-    assert not any(alive(w) for w in workers), "a worker lives on after its command was killed"
+    assert not tagged(tag), f"processes live on after their command was killed: {tagged(tag)}"
     interrupted |= {d.name for d in under_way()}
     # rerun: completes with every run of the protocol trained once, nothing left half-written
     r = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=600)

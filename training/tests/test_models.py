@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from onerig.data.dataset import generate_rig, load_dataset, save_dataset
-from onerig.data.reaching import ReachConfig
+from onerig.data.dataset import load_dataset
 from onerig.models import REGISTRY, build, parse_name
 from onerig.models.layers import MoE
 from onerig.rigs import load_rig
@@ -18,13 +17,9 @@ from onerig.train.loop import TrainError, kept_windows, train, windows
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
+def data_dir(datasets):
     """Tiny datasets for two rigs, made by the real generator."""
-    d = tmp_path_factory.mktemp("data")
-    for name in ("R1", "R4"):
-        arrays = generate_rig(load_rig(name), ReachConfig(clips=24, frames=40))
-        save_dataset(d / f"{name}.npz", arrays)
-    return d
+    return datasets(("R1", "R4"), clips=24, frames=40)
 
 
 @pytest.mark.parametrize("name", REGISTRY)
@@ -325,13 +320,10 @@ def test_checkpoint_loads_without_pickle(data_dir, tmp_path):
     assert np.isfinite(json.loads((run / "metrics.json").read_text())["final"]["val_recon"])
 
 
-def test_train_set_command_runs_the_protocol(data_dir, tmp_path):
+def test_train_set_command_runs_the_protocol(datasets, tmp_path):
     import subprocess
     import sys
-    d2 = tmp_path / "data"  # all five rigs, tiny
-    d2.mkdir()
-    for r in ("R1", "R2", "R3", "R4", "R5"):  # the same clip settings: the alignment study pairs them
-        save_dataset(d2 / f"{r}.npz", generate_rig(load_rig(r), ReachConfig(clips=8, frames=30)))
+    d2 = datasets(("R1", "R2", "R3", "R4", "R5"), clips=8, frames=30)  # all five rigs, tiny
     r = subprocess.run([sys.executable, "-m", "onerig", "train-set", "--profile", "tiny", "--data", str(d2),
                         "--runs", str(tmp_path / "runs"), "--workers", "2", "--studies", "--transfer-seeds", "2022"],
                        capture_output=True, text=True)

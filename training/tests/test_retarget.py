@@ -3,9 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from onerig.data.dataset import generate_rig, load_dataset, save_dataset
+from onerig.data.dataset import load_dataset
 from onerig.data.features import K, joint_positions
-from onerig.data.reaching import ReachConfig
 from onerig.eval import DrawnPose, closed_loop
 from onerig.eval.retarget import Retarget, chain_length, evaluate_retarget
 from onerig.models import build
@@ -13,11 +12,8 @@ from onerig.rigs import load_rig
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    d = tmp_path_factory.mktemp("data")
-    for name in ("R1", "R3"):
-        save_dataset(d / f"{name}.npz", generate_rig(load_rig(name), ReachConfig(clips=12, frames=60)))
-    return d
+def data(datasets):
+    return datasets(("R1", "R3"), clips=12, frames=60)
 
 
 def _model(rig, path):

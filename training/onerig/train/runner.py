@@ -85,16 +85,16 @@ _watching: list = []  # the watch below, once started in this worker
 
 def end_with_raylet() -> None:
     """A worker's watch on the raylet that started it: once that is gone (with its command, on a
-    local instance, by Ray's fate sharing), the worker ends within a fraction of a second
-    instead of training on until Ray's own check notices (a second or more, enough for a short
-    run to finish beside the command started again)."""
+    local instance, by Ray's fate sharing), the worker ends within 0.05 s instead of training
+    on until Ray's own check notices (a second or more, enough for a short run to finish beside
+    the command started again)."""
     if _watching:
         return
     parent = os.getppid()
 
     def watch():
         while os.getppid() == parent:
-            time.sleep(0.2)
+            time.sleep(0.05)
         os._exit(1)
     _watching.append(threading.Thread(target=watch, daemon=True))
     _watching[0].start()
