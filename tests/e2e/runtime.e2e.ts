@@ -42,14 +42,15 @@ describe('first frame and model loading', () => {
     });
     await page.goto(`${site.url}?backend=wasm`);
     await page.waitForFunction(() => (window as any).oneRig?.view?.firstPoseAt != null, null, { timeout: 60_000 });
-    const first = await page.evaluate(() => (window as any).oneRig.view.firstPoseAt as number);
+    const [first, frameIn] = await page.evaluate(() => [(window as any).oneRig.view.firstPoseAt, (window as any).oneRig.view.firstFrameAt] as number[]);
     const manifest = await page.evaluate(() => (window as any).oneRig.view.catalog.manifest);
     const want = manifest.default_view.map((id: string) => manifest.models.find((m: any) => m.id === id));
     await expect.poll(() => models.length, { timeout: 10_000 }).toBe(want.length);
     models.sort((a, b) => a.file.localeCompare(b.file));
     const total = want.reduce((a: number, m: any) => a + m.bytes, 0), sent = models.reduce((a, m) => a + m.sent, 0);
     const parallel = Math.max(...models.map((m) => m.start)) < Math.min(...models.map((m) => m.end));
-    console.log(`first drawn pose ${first.toFixed(0)} ms after navigation (wall ${Date.now() - t0} ms to see it here); `
+    console.log(`first drawn pose ${first.toFixed(0)} ms after navigation (the worker's first frame arrived at ${frameIn.toFixed(0)} ms, `
+      + `then ${(first - frameIn).toFixed(0)} ms to the next animation frame; wall ${Date.now() - t0} ms to see it here); `
       + `the default view loads ${models.length} models, ${(total / 1e6).toFixed(2)} MB (${(sent / 1e6).toFixed(2)} MB sent, ${models[0].encoding}), `
       + `${parallel ? 'in parallel' : 'one after another'}; `
       + `Cache-Control "${models[0].cache}", ETag ${models[0].etag ? 'yes' : 'no'}`);
@@ -57,6 +58,7 @@ describe('first frame and model loading', () => {
     expect(parallel, 'every model requested before the first one is in').toBe(true);
     for (const m of models) expect([m.cache, m.etag !== ''], m.file).toEqual(['no-cache', true]); // kept, revalidated on reload
     expect(first, 'first drawn pose (ms after navigation; 2 s is the aim on an unloaded machine)').toBeLessThan(20_000);
+    expect(frameIn, 'the first frame arrives before its pose is drawn').toBeLessThanOrEqual(first);
 
     // on demand: paused and untouched, nothing is drawn; a new target draws it again; playing draws
     const drawn = (ms: number) => page.evaluate(async (t) => {

@@ -174,6 +174,8 @@ export class OneRigView {
   private lastFrameAt = -Infinity; // performance.now() of the last frame from the worker
   /** performance.now() when a pose from the worker was first drawn: ms since the page's navigation started */
   firstPoseAt: number | null = null;
+  /** performance.now() when the worker's first frame arrived (the pose it carries is drawn at the next animation frame) */
+  firstFrameAt: number | null = null;
   private lastStats: Stats | null = null;
 
   constructor(readonly container: HTMLElement, readonly options: ViewOptions) {
@@ -618,6 +620,7 @@ export class OneRigView {
     }
     this.lastFrame = m.frame;
     this.lastFrameAt = performance.now();
+    if (this.firstFrameAt === null) this.firstFrameAt = this.lastFrameAt;
     this.lastStats = m.stats;
     if (this.listeners.get('frame')?.size) this.emit('frame', { frame: m.frame, stats: m.stats });
     const w = this.frameWaiters;
