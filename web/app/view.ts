@@ -165,7 +165,6 @@ export class OneRigView {
   private readonly listeners = new Map<keyof Events, Set<(e: never) => void>>();
   private readonly offs: (() => void)[] = [];
   private disposed = false;
-  private held = false; // hold(true): not drawn (e.g. a widget off screen)
   private frameWaiters: { frame: number; resolve: () => void }[] = [];
   /** per worker group: its characters by index in the group, and the layout of its frame data */
   /** the crowd view's instanced mannequins, one per rig (grid layout; empty otherwise) */
@@ -209,14 +208,7 @@ export class OneRigView {
     }));
     if (options.interactive !== false) this.bindPointer();
     this.ready = this.init();
-    // The stage starts drawing once the worker has answered init (failed or not): its first
-    // render compiles the backdrop's and the ground's shaders, 0.1-0.8 s of this thread, and the
-    // worker's script does not start until this thread is free, so drawing first held back the
-    // worker, the long pole of the first pose. Beside a training job here, 8 loads each,
-    // alternated: first pose median 4.9 s against 6.1 s (the worker's first frame 4.9 against 6.1).
-    void this.ready.catch(() => undefined).then(() => {
-      if (!this.disposed && !this.held) this.stage.start();
-    });
+    this.stage.start();
   }
 
   /** Init the client unless it already was with these models (a failed init is tried again). */
@@ -579,7 +571,6 @@ export class OneRigView {
 
   /** Stop (or restart) rendering and simulating this view's characters, e.g. off screen. */
   async hold(held: boolean): Promise<void> {
-    this.held = held;
     if (held) this.stage.stop();
     else this.stage.start();
     for (const g of new Set(this.slots.map((s) => s.group))) await this.client.request({ type: 'hold', group: g, held });
