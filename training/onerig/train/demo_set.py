@@ -33,7 +33,7 @@ from pathlib import Path
 from onerig.files import write_text_atomic
 from onerig.train.checkpoint import run_summary
 from onerig.train.config import TrainConfig
-from onerig.train.runner import Job, finished, folder, run_jobs, start_ray, stop_ray
+from onerig.train.runner import Job, finished, folder, line, run_jobs, start_ray, stop_ray
 
 TARGET_RIGS = ("R2", "R3", "R4", "R5")
 CLUSTER_CHOICES = ("rbf", "vae", "dec")
@@ -100,7 +100,7 @@ def run_stage(cfgs: list[TrainConfig], workers: int, address: str | None = None)
     done = {j.name for j in jobs if finished(j.cfg)}  # TrainError for a stale finished run
     if len(done) == len(jobs):  # nothing to train: told here, without starting Ray
         for k, j in enumerate(jobs, 1):
-            print(f"[{k}/{len(jobs)}] {j.name}: already trained", file=sys.stderr, flush=True)
+            print(f"[{k}/{len(jobs)}] {line({'run': j.name, 'status': 'trained', 'already': True})}", file=sys.stderr, flush=True)
         return
     start_ray(address, workers, "train-set")
     answers = run_jobs(jobs, done, cfgs[0].runs, evaluate=False)

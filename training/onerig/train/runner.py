@@ -121,12 +121,11 @@ def train_task(cfg: TrainConfig, cwd: str, threads: int, *needs: dict) -> dict:
         return {"run": name, "status": "skipped", "why": f"needs {', '.join(missing)}"}
     run = Path(cfg.runs) / name
     run.mkdir(parents=True, exist_ok=True)
-    os.environ["ONERIG_THREADS"] = str(threads)  # loop._train sets torch's threads from it
     t0 = time.monotonic()
     with open(run / LOG, "a") as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
         print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} pid {os.getpid()}", flush=True)
         try:
-            train(cfg, progress=False)
+            train(cfg, progress=False, threads=threads)
         except Exception as e:  # answered with the log: a failed run does not stop the others
             traceback.print_exc()
             f.flush()
