@@ -60,7 +60,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
                       lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align, window_fraction=args.window_fraction,
                       lr_step=args.lr_step, ema=args.ema, cost_weight=args.cost_weight, window=args.window,
-                      skeleton=args.skeleton, precision=args.precision,
+                      skeleton=args.skeleton, precision=args.precision, device=args.device,
                       ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
     print(f"{train(cfg)}: done")
     return 0
@@ -112,6 +112,27 @@ def add_precision(s: argparse.ArgumentParser) -> None:
     s.add_argument("--precision", choices=["bf16", "fp32"],
                    help="training arithmetic: bf16 (bf16 matmuls on float32 weights, compiled; float32 where the "
                         "CPU has no bf16 support) or fp32 (default: the profile's; an interrupted run resumes in its own)")
+
+
+def gpu_share(text: str) -> float:
+    """--gpus-per-run: a share of one GPU (0 < G <= 1) or a whole number of them, as Ray takes."""
+    try:
+        g = float(text)
+    except ValueError:
+        g = float("nan")
+    if not (0 < g <= 1 or (g > 1 and g.is_integer())):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a share of one GPU (0 < G <= 1) or a whole number of GPUs")
+    return g
+
+
+def add_device(s: argparse.ArgumentParser, many: bool = False) -> None:
+    s.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
+                   help="where the training step runs (cuda: torch's first CUDA device; bf16 where it supports it); "
+                        "checkpoints are saved on the CPU, so the run evaluates, exports and resumes anywhere")
+    if many:
+        s.add_argument("--gpus-per-run", type=gpu_share, default=1.0, metavar="G",
+                       help="with --device cuda: the GPUs each run asks Ray for (a fraction such as 0.25 lets four "
+                            "runs share one GPU; default 1)")
 
 
 def add_scale(s: argparse.ArgumentParser) -> None:
@@ -200,6 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="feed back and score the rig's skeleton posed by the decoded rotations (default: the profile's)")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
     add_precision(s)
+    add_device(s)
     s.add_argument("--align", type=float, default=0.0, metavar="WEIGHT",
                    help="E3/E4: weight of the latent alignment with the source rig's paired clips (0: the thesis)")
     s.set_defaults(func=cmd_train)
@@ -220,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--transfer-seeds", type=int, nargs="+", metavar="SEED",
                    help="also train stage 2 (R2-R5) with these seeds, on the same R1 models (evaluated, not shipped)")
     add_precision(s)
+    add_device(s, many=True)
     s.set_defaults(func=cmd_train_set)
 
     s = sub.add_parser("grid", help="the thesis's experiments E0-E5 (every technique x MoGen x clustering layer, "
@@ -238,6 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--runs", default="runs")
     s.add_argument("--out", default="results", help="where results/grid.md goes as runs land ('' for nowhere)")
     add_precision(s)
+    add_device(s, many=True)
     s.set_defaults(func=cmd_grid)
 
     s = sub.add_parser("eval", help="closed-loop evaluation of a run (or of the ground truth) to a metrics JSON")

@@ -78,6 +78,9 @@ PROFILE_LR = {"paper": 1e-4, "cpu": 1e-3, "grid": 1e-3, "tiny": 1e-3}
 PROFILE_EVAL_CLIPS = {"grid": 48}
 
 
+DEVICES = ("cpu", "cuda")
+
+
 @dataclass
 class TrainConfig:
     model: str = "fe-moe"
@@ -132,11 +135,18 @@ class TrainConfig:
     # on a CPU without bf16 support. Validation, evaluation and export are float32 either way.
     # None: the profile's
     precision: str | None = None
+    # where the step runs: "cpu" or "cuda" (torch's first CUDA device; the run fails at its
+    # start where torch sees none). Like precision, how a run computes, not what it trains: its
+    # checkpoints are saved on the CPU, so a run trained on a GPU evaluates, exports and resumes
+    # anywhere (bit for bit only on the device it started on)
+    device: str = "cpu"
 
     def resolved(self) -> "TrainConfig":
         """Fill epochs/milestones/max_clips from the profile where not set."""
         if self.experiment not in EXPERIMENTS:
             raise OneRigError(f"unknown experiment {self.experiment!r}; known: {', '.join(EXPERIMENTS)}")
+        if self.device not in DEVICES:
+            raise OneRigError(f"unknown device {self.device!r}; known: {', '.join(DEVICES)}")
         if self.profile not in PROFILES:
             raise OneRigError(f"unknown profile {self.profile!r}; known: {', '.join(PROFILES)}")
         group = self.experiment if self.experiment in ("E0", "E1") else "E2"

@@ -91,7 +91,7 @@ def _exit_on_sigterm(signum, frame):
     raise SystemExit(f"stopped by signal {signum}")
 
 
-def run_stage(cfgs: list[TrainConfig], workers: int, address: str | None = None) -> None:
+def run_stage(cfgs: list[TrainConfig], workers: int, address: str | None = None, gpus_per_run: float = 1.0) -> None:
     """Train cfgs on Ray (runner.run_jobs: one CPU each, `workers` CPUs on the local instance,
     started on the first stage with something to train); returns when all are done. A run
     that fails, or whose worker dies, stops the command once the others have finished."""
@@ -102,8 +102,8 @@ def run_stage(cfgs: list[TrainConfig], workers: int, address: str | None = None)
         for k, j in enumerate(jobs, 1):
             print(f"[{k}/{len(jobs)}] {line({'run': j.name, 'status': 'trained', 'already': True})}", file=sys.stderr, flush=True)
         return
-    start_ray(address, workers, "train-set")
-    answers = run_jobs(jobs, done, cfgs[0].runs, evaluate=False)
+    start_ray(address, workers, "train-set", gpus=cfgs[0].device == "cuda")
+    answers = run_jobs(jobs, done, cfgs[0].runs, evaluate=False, gpus_per_run=gpus_per_run)
     bad = [a for a in answers.values() if a["status"] != "trained"]
     if bad:
         raise TrainError("; ".join(f"{Path(cfgs[0].runs) / a['run']}: {a['why']}" for a in bad)
@@ -112,7 +112,7 @@ def run_stage(cfgs: list[TrainConfig], workers: int, address: str | None = None)
 
 def train_set_cli(args) -> int:
     base = TrainConfig(profile=args.profile, data=args.data, runs=args.runs, seed=args.seed,
-                       precision=args.precision)
+                       precision=args.precision, device=getattr(args, "device", "cpu"))
     # a `kill` of this command exits the `try`, whose `finally` stops Ray and its workers
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
@@ -123,16 +123,17 @@ def train_set_cli(args) -> int:
 
 def _train_set(base: TrainConfig, args) -> int:
     address = getattr(args, "address", None)
-    run_stage(stage0(base), args.workers, address)
+    gpus = getattr(args, "gpus_per_run", 1.0)
+    run_stage(stage0(base), args.workers, address, gpus)
     clusters = tuple(args.clusters or CLUSTER_CHOICES)
-    run_stage(stage1(base, clusters), args.workers, address)
+    run_stage(stage1(base, clusters), args.workers, address, gpus)
     cluster = best_cluster(base, clusters)
     print(f"clustering layer for fc-cat: {cluster} (lowest validation reconstruction on R1)", file=sys.stderr)
     study = studies(base) if args.studies else []
     seeds = [s for s in dict.fromkeys(args.transfer_seeds or []) if s != base.seed]
     # the same runs with another seed, still from base's R1 sources and subset autoencoders
     study += [dataclasses.replace(r, seed=s) for s in seeds for r in stage2(base, cluster)]
-    run_stage(stage2(base, cluster) + study, args.workers, address)
+    run_stage(stage2(base, cluster) + study, args.workers, address, gpus)
 
     def names(cfgs):
         return [c.resolved().run_name() for c in cfgs if c.experiment != "E0"]

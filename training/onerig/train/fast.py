@@ -20,6 +20,7 @@ falls back to float32, today's path, unchanged.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 
@@ -50,17 +51,21 @@ def bf16_supported() -> bool:
     return os.environ.get(NO_BF16_ENV, "0") in ("", "0") and cpu_has_bf16()
 
 
-def effective_precision(precision: str) -> str:
+def effective_precision(precision: str, device: str = "cpu") -> str:
     """The precision a run asking for `precision` trains in here: bf16 falls back to fp32 on
-    CPUs without bf16 support."""
+    CPUs without bf16 support (and on CUDA devices without it: before Ampere)."""
     if precision not in PRECISIONS:
         raise ValueError(f"unknown precision {precision!r}; known: {', '.join(PRECISIONS)}")
+    if device == "cuda":
+        return "bf16" if precision == "bf16" and torch.cuda.is_bf16_supported() else "fp32"
     return "bf16" if precision == "bf16" and bf16_supported() else "fp32"
 
 
-def autocast(precision: str):
-    """The autocast context of a precision (bf16: matmuls in bf16; fp32: off)."""
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+def autocast(precision: str, device: str = "cpu"):
+    """The autocast context of a precision on a device type (bf16: matmuls in bf16; fp32: none)."""
+    if precision != "bf16":
+        return contextlib.nullcontext()
+    return torch.autocast(device, dtype=torch.bfloat16)
 
 
 def prepared_weights(model: nn.Module) -> dict[str, torch.Tensor]:
@@ -94,7 +99,7 @@ class _Frame(nn.Module):
 
     def forward(self, phase, pose, control, state, tgt, keep):
         m, sl = self.model, self.model.sl
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with autocast("bf16", pose.device.type):
             out = m.step(phase, pose, control, state)
         # float32 from here on (the pose, phase and cost come out of denormalise in float32)
         p_out, pose_out, cost_out = out["phase"].float(), out["pose"].float(), out["cost"].float()
@@ -158,7 +163,7 @@ class FastRollout:
                  + F.mse_loss(m.normalise(pose_out, "S"), m.normalise(tgt[..., sl["S"]], "S"))
                  + F.mse_loss(m.normalise(cost_out, "cost"), m.normalise(tgt[..., sl["cost"]], "cost"))) / 3
         if self.ae_weight:
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with autocast("bf16", z.device.type):
                 ae = m.dec(z.flatten(0, 1))
             target = m.normalise(torch.stack(poses_in, 1), "S").flatten(0, 1)
             reg["ae"] = self.ae_weight * F.mse_loss(ae.float(), target)
@@ -178,7 +183,7 @@ class FastRollout:
         if p_ar > 0:
             for t in range(steps - 1):  # nothing is fed back after the window's last frame
                 keep[t] = (torch.rand(len(w), 1, generator=gen) < p_ar).to(w.dtype)
-        return keep
+        return keep.to(w.device)  # drawn on the CPU's generator whatever the device: the same draws
 
     def __call__(self, w: torch.Tensor, p_ar: float, gen: torch.Generator | None):
         """-> (recon loss, reg losses, fake poses), as rollout_window."""

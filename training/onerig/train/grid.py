@@ -84,15 +84,17 @@ def select(jobs: list[Job], patterns: list[str] | None) -> list[Job]:
 
 
 def grid_cli(args) -> int:
-    base = TrainConfig(profile=args.profile, data=args.data, runs=args.runs, precision=args.precision)
+    base = TrainConfig(profile=args.profile, data=args.data, runs=args.runs, precision=args.precision,
+                       device=args.device)
     seeds = list(dict.fromkeys(args.seeds or [2021]))
     jobs = select(plan(base, seeds), args.only)
     # before anything starts: TrainError for a finished run of another config or stale sources
     done = {j.name for j in jobs if finished(j.cfg)}
     t0 = time.monotonic()
-    start_ray(args.address, args.cpus)
+    start_ray(args.address, args.cpus, gpus=args.device == "cuda" and len(done) < len(jobs))
     try:
-        answers = run_jobs(jobs, done, args.runs, args.data, args.out, args.cpus_per_run)
+        answers = run_jobs(jobs, done, args.runs, args.data, args.out, args.cpus_per_run,
+                           gpus_per_run=args.gpus_per_run)
     except KeyboardInterrupt:  # the workers stop with the instance; every run resumes
         print("grid: interrupted; run the same command again to resume", file=sys.stderr)
         return 130

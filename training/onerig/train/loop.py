@@ -121,7 +121,7 @@ def align_loss(model: OMG, src: OMG, pose: torch.Tensor, src_pose: torch.Tensor)
 
 # fields that say where a run was written (a run folder moved elsewhere is the same run) or how
 # its steps were computed, not what it trains
-NOT_COMPARED = ("runs", "precision")
+NOT_COMPARED = ("runs", "precision", "device")
 
 
 def config_differences(stored: dict, cfg: TrainConfig) -> str:
@@ -140,7 +140,15 @@ def run_precision(cfg: TrainConfig, stored: dict | None) -> str:
     would have without the interruption; else cfg's where this CPU supports it."""
     if stored is not None:
         return stored.get("precision") or "fp32"
-    return effective_precision(cfg.precision)
+    return effective_precision(cfg.precision, cfg.device)
+
+
+def device_of(cfg: TrainConfig) -> torch.device:
+    """The torch device cfg trains on; TrainError where it is CUDA and torch sees none."""
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        why = "built without CUDA" if torch.version.cuda is None else f"CUDA {torch.version.cuda}, no device visible"
+        raise TrainError(f"{cfg.run_name()}: --device cuda, but torch {torch.__version__} sees no CUDA device here ({why})")
+    return torch.device(cfg.device)
 
 
 def model_for(cfg: TrainConfig, rig, mean, std, fps: float) -> OMG:
@@ -225,7 +233,8 @@ def rollout_window(model: OMG, w: torch.Tensor, p_ar: float, gen: torch.Generato
                 model.normalise(fed[:, c:], "cost"), model.normalise(tgt[:, sl["cost"]], "cost")) / steps
         if not last:
             if p_ar > 0:
-                m = (torch.rand(len(w), 1, generator=gen) < p_ar).to(w.dtype)
+                # drawn on the CPU's generator whatever the device: the same draws everywhere
+                m = (torch.rand(len(w), 1, generator=gen) < p_ar).to(w.device, w.dtype)
                 phase = m * out["phase"] + (1 - m) * tgt[:, sl["P"]]
                 pose = m * out["pose"] + (1 - m) * tgt[:, sl["S"]]
                 control = m * fed + (1 - m) * ctrl
@@ -262,12 +271,15 @@ class Run:
         return self.ema.module if self.ema else self.model
 
 
-def setup(cfg: TrainConfig, ck: dict | None) -> Run:
+def setup(cfg: TrainConfig, ck: dict | None, device: torch.device | str | None = None) -> Run:
     """A resolved config -> its run at epoch 0: data, model (autoencoder and warm start loaded,
-    what does not train frozen), optimisers, random generator, the sources' digests. The
-    precision is the one the run trains in here (run_precision; ck: the run's checkpoint, if
-    it has one)."""
+    what does not train frozen), optimisers, random generator, the sources' digests, all of it
+    on cfg's device (device: another, for tests; the random generator stays on the CPU, so a
+    run draws the same batches and windows on any device). The precision is the one the run
+    trains in here (run_precision; ck: the run's checkpoint, if it has one)."""
+    dev = torch.device(device) if device is not None else device_of(cfg)
     rig, train_x, val_x, mean, std, dataset = load_clips(cfg)
+    train_x, val_x = train_x.to(dev), val_x.to(dev)
     folder = Path(cfg.runs) / cfg.run_name()
     folder.mkdir(parents=True, exist_ok=True)
     precision = run_precision(cfg, json.loads(ck["config"]) if ck is not None else None)
@@ -277,7 +289,7 @@ def setup(cfg: TrainConfig, ck: dict | None) -> Run:
         cfg = dataclasses.replace(cfg, precision=precision)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    model = model_for(cfg, rig, mean, std, dataset["schema"]["fps"])
+    model = model_for(cfg, rig, mean, std, dataset["schema"]["fps"]).to(dev)  # loads below copy onto it
     sources = source_digests(cfg)  # what this run starts from, before anything is loaded
     if cfg.ae_from:
         ae = load_model(cfg.ae_from)
@@ -288,6 +300,8 @@ def setup(cfg: TrainConfig, ck: dict | None) -> Run:
             raise TrainError(f"{cfg.experiment} needs --warm-from (the R1 E1 run folder)")
         warm_start(model, cfg.warm_from, freeze=cfg.freeze_core)
     src, src_poses = source_pairs(cfg, dataset) if cfg.aligned else (None, None)
+    if src is not None:
+        src, src_poses = src.to(dev), src_poses.to(dev)
     if cfg.experiment == "E0":  # only the autoencoder trains
         for p in model.parameters():
             p.requires_grad_(False)
@@ -304,7 +318,7 @@ def setup(cfg: TrainConfig, ck: dict | None) -> Run:
                             fused=True if bf16 else None)
     sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step, cfg.lr_gamma)
     use_disc = cfg.discriminator and cfg.experiment != "E0"
-    disc = Discriminator(cfg.window - 1, model.sl["S"].stop - model.sl["S"].start) if use_disc else None
+    disc = Discriminator(cfg.window - 1, model.sl["S"].stop - model.sl["S"].start).to(dev) if use_disc else None
     if disc and bf16:  # channels-last: its 8- and 16-channel convolutions and poolings run about twice as fast
         disc.to(memory_format=torch.channels_last)
     dopt = torch.optim.AdamW(disc.parameters(), lr=1e-4) if disc else None
@@ -337,6 +351,8 @@ def resume(r: Run, ck: dict | None) -> None:
         r.dopt.load_state_dict(ck["dopt"])
     r.gen.set_state(ck["gen"])
     torch.set_rng_state(ck["torch_rng"])
+    if "cuda_rng" in ck and r.model.mean.is_cuda:  # dropout and the VAE's sample draw on the GPU's generator there
+        torch.cuda.set_rng_state(ck["cuda_rng"])
     r.epoch, r.history = ck["epoch"], json.loads(ck["history"])
 
 
@@ -346,7 +362,7 @@ def batch_loss(r: Run, idx: torch.Tensor, p_ar: float, poses: torch.Tensor | Non
     model, cfg = r.model, r.cfg
     if poses is not None:  # E0: reconstruct single poses
         target = model.normalise(poses[idx], "S")
-        with autocast(cfg.precision):  # mse_loss runs in float32 under autocast
+        with autocast(cfg.precision, cfg.device):  # mse_loss runs in float32 under autocast
             recon = F.mse_loss(model.dec(model.encode(poses[idx])), target)
         return recon, recon, {}, None, None, len(idx)
     keep = kept_windows(len(idx) * ((r.train_x.shape[1] - 1) // cfg.window), cfg, r.gen)
@@ -356,10 +372,10 @@ def batch_loss(r: Run, idx: torch.Tensor, p_ar: float, poses: torch.Tensor | Non
     else:
         recon, reg, fakes = rollout_window(model, w, p_ar, r.gen, cfg.ae_weight, cfg.cost_weight)
     if r.src is not None:
-        with autocast(cfg.precision):
+        with autocast(cfg.precision, cfg.device):
             reg["align"] = cfg.align_weight * align_loss(model, r.src, w[..., model.sl["S"]],
                                                          batch_windows(r.src_poses, idx, cfg.window, keep))
-    return recon + sum(reg.values(), torch.zeros(())), recon, reg, w, fakes, w.shape[0] * (w.shape[1] - 1)
+    return recon + sum(reg.values(), torch.zeros((), device=w.device)), recon, reg, w, fakes, w.shape[0] * (w.shape[1] - 1)
 
 
 def train_epoch(r: Run, bar, validate_now: bool = True) -> dict:
@@ -385,7 +401,8 @@ def train_epoch(r: Run, bar, validate_now: bool = True) -> dict:
         frames += size
         logs = {"loss": loss.item(), "recon": recon.item(), **{k: float(v.detach()) for k, v in reg.items()}}
         if r.disc:
-            logs.update(_disc_step(model, r.disc, r.dopt, w, fakes.detach(), r.gen, precision=cfg.precision))
+            logs.update({k: v.item() for k, v in
+                         _disc_step(model, r.disc, r.dopt, w, fakes.detach(), r.gen, precision=cfg.precision).items()})
         for k, v in logs.items():
             sums[k] = sums.get(k, 0.0) + v
         bar.update(1)
@@ -446,6 +463,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
     ONERIG_THREADS, else 1)."""
     cfg = cfg.resolved()
     _dataset_file(cfg.data, cfg.rig)  # before the run folder is made: a missing dataset leaves none
+    device_of(cfg)  # and a missing GPU
     folder = Path(cfg.runs) / cfg.run_name()
     folder.mkdir(parents=True, exist_ok=True)
     with run_lock(folder):
@@ -518,13 +536,14 @@ def source_commit() -> str:
 
 def _disc_step(model, disc, dopt, w, fakes, gen, n: int = 64, precision: str = "fp32"):
     """One LSGAN step on n random windows: real next poses vs the model's (bf16: the
-    discriminator's layers under autocast, its scores and losses in float32)."""
+    discriminator's layers under autocast, its scores and losses in float32) -> its losses
+    (0-d tensors on the device)."""
     idx = torch.randperm(len(w), generator=gen)[:n]
     real = model.normalise(w[idx, 1:, model.sl["S"]], "S")
     fake = model.normalise(fakes[idx], "S")
 
     def score(x):
-        with autocast(precision):
+        with autocast(precision, x.device.type):
             return disc(x).float()
     d_loss = 0.5 * ((score(real) - 1) ** 2).mean() + 0.5 * (score(fake) ** 2).mean()
     dopt.zero_grad(set_to_none=True)
@@ -532,7 +551,7 @@ def _disc_step(model, disc, dopt, w, fakes, gen, n: int = 64, precision: str = "
     dopt.step()
     with torch.no_grad():
         adv = 0.5 * ((score(fake) - 1) ** 2).mean()
-    return {"disc": d_loss.item(), "adv": adv.item()}
+    return {"disc": d_loss.detach(), "adv": adv}
 
 
 @torch.no_grad()
@@ -565,7 +584,21 @@ def _save(folder, cfg, model, ema, opt, sched, disc, dopt, gen, epoch, history, 
         ck["ema"], ck["ema_updates"] = ema.module.state_dict(), int(ema.n_averaged)
     if disc:
         ck["disc"], ck["dopt"] = disc.state_dict(), dopt.state_dict()
-    save_checkpoint(folder, ck)
+    if model.mean.is_cuda:
+        ck["cuda_rng"] = torch.cuda.get_rng_state()
+    save_checkpoint(folder, on_cpu(ck))
+
+
+def on_cpu(x):
+    """x (a checkpoint: dicts, lists and tensors) with every tensor on the CPU, so a checkpoint
+    written on a GPU loads anywhere; on the CPU the same objects, nothing copied."""
+    if isinstance(x, torch.Tensor):
+        return x.cpu()
+    if isinstance(x, dict):
+        return {k: on_cpu(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(on_cpu(v) for v in x)
+    return x
 
 
 def _write_curves(run: Path, history: list[dict], plot: bool) -> None:

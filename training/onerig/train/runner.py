@@ -155,9 +155,12 @@ def eval_task(trained: dict, runs: str, data: str, cwd: str, max_clips: int | No
 
 
 # ---- the driver ------------------------------------------------------------------------------
-def start_ray(address: str | None, cpus: int | None, what: str = "grid") -> None:
-    """A new embedded local Ray instance (cpus: its CPUs, default the machine's), or the cluster
-    at address; quiet, no dashboard. Nothing happens when this process is connected already."""
+def start_ray(address: str | None, cpus: int | None, what: str = "grid", gpus: bool = False) -> None:
+    """A new embedded local Ray instance (cpus: its CPUs, default the machine's; the GPUs Ray
+    finds), or the cluster at address; quiet, no dashboard. Nothing happens when this process
+    is connected already. gpus: runs will ask for a GPU (--device cuda); a local instance
+    without one is an error (its tasks would wait forever), a cluster without one now is told
+    so (an autoscaling cluster adds GPU nodes when tasks ask)."""
     import ray
     if ray.is_initialized():
         return
@@ -169,6 +172,13 @@ def start_ray(address: str | None, cpus: int | None, what: str = "grid") -> None
         raise OneRigError(f"{what}: no Ray cluster at {address} ({e}); one started with token authentication "
                           "(Ray's default) also needs RAY_AUTH_MODE=token here and its token in ~/.ray/auth_token "
                           "or RAY_AUTH_TOKEN") from None
+    if gpus and not ray.cluster_resources().get("GPU", 0):
+        if not address:
+            ray.shutdown()
+            raise OneRigError(f"{what}: --device cuda, but Ray finds no GPU on this machine; train on the CPU "
+                              "(--device cpu) or give --address of a cluster with GPU nodes")
+        print(f"{what}: --device cuda, but the cluster at {address} has no GPU now; the runs wait until a GPU "
+              "node joins", file=sys.stderr)
 
 
 def stop_ray() -> None:
@@ -180,11 +190,12 @@ def stop_ray() -> None:
 
 
 def run_jobs(jobs: list[Job], done: set, runs: str, data: str | None = None, results: str | None = None,
-             cpus_per_run: int = 1, evaluate: bool = True) -> dict:
+             cpus_per_run: int = 1, evaluate: bool = True, gpus_per_run: float = 1.0) -> dict:
     """Run jobs on the Ray instance this process is connected to -> {run name: answer}; the runs
-    named in `done` are not trained again (only evaluated, with evaluate). One line per
-    finished run, a bar with ETA; with evaluate and results, the grid's tables rewritten as
-    evaluations land."""
+    named in `done` are not trained again (only evaluated, with evaluate). A run on CUDA
+    (cfg.device) asks Ray for gpus_per_run GPUs as well (a fraction: that many runs share one;
+    evaluation stays on the CPU). One line per finished run, a bar with ETA; with evaluate and
+    results, the grid's tables rewritten as evaluations land."""
     import ray
     from ray.exceptions import RayError
     from tqdm import tqdm
@@ -199,7 +210,8 @@ def run_jobs(jobs: list[Job], done: set, runs: str, data: str | None = None, res
         if j.name in done:
             refs[j.name] = ray.put({"run": j.name, "status": "trained", "seconds": 0, "already": True})
         else:  # Ray starts it once the refs of its needs are ready
-            refs[j.name] = train_r.remote(j.cfg, cwd, cpus_per_run, *[refs[n] for n in j.needs])
+            task = train_r.options(num_gpus=gpus_per_run) if j.cfg.device == "cuda" else train_r
+            refs[j.name] = task.remote(j.cfg, cwd, cpus_per_run, *[refs[n] for n in j.needs])
         last = refs[j.name]
         if evaluate and j.cfg.experiment != "E0":  # an autoencoder has no closed loop to evaluate
             last = eval_r.remote(last, runs, data, cwd, PROFILE_EVAL_CLIPS.get(j.cfg.profile))
