@@ -298,6 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--characters", type=int, default=16, help="characters stepped side by side per model (default 16)")
     s.add_argument("--seed", type=int, default=2021, help="seed of the target schedule")
     s.add_argument("--out", help="JSON of the results (e.g. results/soak.json)")
+    s.add_argument("--workers", type=int, default=1, help="models soaked at a time, one process and thread each (default 1)")
     s.set_defaults(func=cmd_soak)
 
     s = sub.add_parser("pack", help="write compact checkpoints (int8/fp16) of the shipped demo models")

@@ -2,14 +2,19 @@
 and home targets in onnxruntime, every bound held; and the checks see a model that drifts off,
 goes non-finite or stays away from home."""
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from onerig.cli import main
 from onerig.data.features import input_layout
-from onerig.eval.soak import HOME_TOLERANCE, MARGIN, broken, chain_lengths, read_manifest, session, soak, soak_model
+from onerig.data.reaching import clamp_to_reach
+from onerig.eval.soak import (FAR, HOME_TOLERANCE, MARGIN, Schedule, broken, chain_lengths, read_manifest, session, soak,
+                              soak_model)
 from onerig.rigs import load_rig
 
 MODELS = Path(__file__).resolve().parents[2] / "public" / "models"
@@ -109,3 +114,54 @@ def test_soak_cli_writes_its_table_and_fails_on_bad_input(tmp_path, capsys):
     (tmp_path / "manifest.json").write_text(json.dumps({"models": [{"id": "x", "file": "x.onnx"}], "rigs": {}}))
     assert main(["soak", "--models", str(tmp_path)]) == 2
     assert "manifest" in capsys.readouterr().err
+
+
+REACH = {"centre": [0.05, 0.9, 0.1], "radii": [0.7, 0.35], "height": [0.55, 1.25], "contact_radius": 0.1}
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(-10, 10, allow_nan=False), min_size=3, max_size=3))
+def test_clamp_to_reach_keeps_points_inside_and_brings_the_rest_to_the_nearest_edge(p):
+    c, r_max = REACH["centre"], 0.7 + 0.1
+    y0, y1 = 0.55 - 0.1, 1.25 + 0.1
+    q = clamp_to_reach(p, REACH)
+    d_in, d_out = math.hypot(p[0] - c[0], p[2] - c[2]), math.hypot(q[0] - c[0], q[2] - c[2])
+    assert d_out <= r_max + 1e-9 and y0 <= q[1] <= y1
+    if d_in <= r_max:  # inside the radius: x and z exactly as they came
+        assert (q[0], q[2]) == (p[0], p[2])
+    else:  # beyond it: on the rim, in the same horizontal direction
+        assert d_out == pytest.approx(r_max, abs=1e-9)
+        assert (q[0] - c[0]) * (p[0] - c[0]) + (q[2] - c[2]) * (p[2] - c[2]) == pytest.approx(d_in * r_max, rel=1e-9)
+    assert q[1] == min(max(p[1], y0), y1)
+    assert np.allclose(clamp_to_reach(q, REACH), q, rtol=0, atol=1e-12)  # a clamped point is inside (to rounding)
+
+
+def test_the_soak_gives_the_model_far_targets_within_reach_and_measures_the_set_ones(manifest):
+    """Out-of-reach targets reach the model moved into the volume (as the page's Rollout gives
+    them); reachable and home targets go as they are; the targets the checks measure stay as set."""
+    e = manifest["rigs"]["R2"]
+    s = Schedule(e, batch=32, seed=3)
+    lay = input_layout(0)["control"]
+    tp, tr = lay["target_pos"][0], lay["target_rot"][0]
+    far = near = 0
+    for f in range(40):
+        for b in range(32):
+            s.switch(b, f)
+            for h in range(2):
+                pos, rot = slice(tp + 3 * h, tp + 3 * h + 3), slice(tr + 6 * h, tr + 6 * h + 6)
+                got, want = s.model_targets[b], s.targets[b]
+                if s.kind[b, h] == FAR:
+                    far += 1
+                    assert np.allclose(got[pos], clamp_to_reach(want[pos], e["reach"]), atol=1e-6)
+                    assert not np.allclose(got[pos], want[pos]) and not np.allclose(got[rot], want[rot])
+                else:
+                    near += 1
+                    assert np.array_equal(got[pos], want[pos]) and np.array_equal(got[rot], want[rot])
+    assert far > 100 and near > 100
+
+
+def test_soaking_models_side_by_side_gives_the_rows_of_one_after_another():
+    one = soak(MODELS, SHORT, frames=300, batch=2)
+    two = soak(MODELS, SHORT, frames=300, batch=2, workers=2)
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]  # noqa: E731
+    assert [r["id"] for r in two] == SHORT and drop(two) == drop(one)

@@ -38,6 +38,30 @@ export function offgridPoint(reach: RigEntry['reach'], rand: () => number, out: 
   out[2] = reach.centre[2] + r * Math.cos(phi);
 }
 
+/**
+ * A hand target p (root space, m) as the model is given it, onerig.data.reaching.clamp_to_reach:
+ * the nearest point of the volume the data spawns targets in (the cylinder about reach.centre
+ * of radius max(radii), between the two heights), grown by one contact radius. A point inside
+ * comes back unchanged; one beyond the radius is pulled in along its horizontal direction, one
+ * above or below to the top or bottom. A model given targets far beyond any it trained on
+ * wanders off and may not bring its hands home (docs/hardening.md, "Soak"); the target drawn
+ * and measured stays the one set (Rollout keeps both). out may be p.
+ */
+export function clampToReach(reach: RigEntry['reach'], p: ArrayLike<number>, out: number[] | Float64Array): void {
+  const c = reach.centre, m = reach.contact_radius;
+  let rMax = 0;
+  for (let k = 0; k < reach.radii.length; k++) rMax = Math.max(rMax, reach.radii[k]);
+  rMax += m;
+  let x = p[0], z = p[2];
+  const y = Math.min(Math.max(p[1], reach.height[0] - m), reach.height[1] + m);
+  const d = Math.hypot(x - c[0], z - c[2]);
+  if (d > rMax) { // (inside, x and z are returned as they came, not recomputed)
+    x = c[0] + ((x - c[0]) * rMax) / d;
+    z = c[2] + ((z - c[2]) * rMax) / d;
+  }
+  out[0] = x; out[1] = y; out[2] = z;
+}
+
 /** The spawn point `index` (level * points_per_level + k) at `radius` (m), root space. */
 export function spawnPoint(reach: RigEntry['reach'], index: number, radius: number, out: number[] | Float64Array): void {
   const level = Math.floor(index / reach.points_per_level), k = index % reach.points_per_level;

@@ -7,7 +7,13 @@
  * (costsFromPose, as OMG.control_for does), then one batched run, then the outputs become the
  * next phase, pose (and LSTM state). Matches onerig.eval.closed_loop. Every row is in the
  * model's Layout; the rig's vectors (start, home) are unpacked into it once.
+ *
+ * A hand target set with setHandTarget (a click, a drag, autoplay, the API) reaches the model
+ * moved into the rig's reach volume (clampToReach): `control` keeps the target as set (what is
+ * drawn and what contacts are measured against), `modelControl` the one the model is given.
+ * Targets from setTargets (the data's) go to the model as they are.
  */
+import { clampToReach } from './autoplay';
 import { costsFromPose, targetRotation, unpackBlocks } from './features';
 import { matrixTo6d } from './kinematics';
 import { span, type Layout, type ModelEntry, type RigEntry } from './manifest';
@@ -48,6 +54,8 @@ export class Rollout {
   readonly pose: Float32Array;
   /** [B, control width]: the targets as set (root space), and the costs that drove the last step */
   readonly control: Float32Array;
+  /** [B, control width]: the model's input, the targets within reach (clampToReach) and their costs */
+  readonly modelControl: Float32Array;
   readonly cost: Float32Array; // [B, cost_pos + cost_rot] the model's predicted cost of the last step
   readonly gating: Float32Array; // [B, E]
   readonly h: Float32Array | null;
@@ -74,6 +82,7 @@ export class Rollout {
     this.phase = new Float32Array(batch * this.phaseWidth);
     this.pose = new Float32Array(batch * this.poseWidth);
     this.control = new Float32Array(batch * this.controlWidth);
+    this.modelControl = new Float32Array(batch * this.controlWidth);
     this.cost = new Float32Array(batch * span(layout.order.costs));
     this.gating = new Float32Array(batch * this.experts);
     this.startPhase = new Float32Array(this.phaseWidth);
@@ -86,7 +95,7 @@ export class Rollout {
     const state = model.state ? model.state.layers * batch * model.state.hidden : 0;
     this.h = state ? new Float32Array(state) : null;
     this.c = state ? new Float32Array(state) : null;
-    this.inputs = { batch, phase: this.phase, pose: this.pose, control: this.control };
+    this.inputs = { batch, phase: this.phase, pose: this.pose, control: this.modelControl };
     if (this.h && this.c) {
       this.inputs.h = this.h;
       this.inputs.c = this.c;
@@ -99,6 +108,7 @@ export class Rollout {
     this.phase.set(this.startPhase, i * this.phaseWidth);
     this.pose.set(this.startPose, i * this.poseWidth);
     this.control.set(this.home, i * this.controlWidth);
+    this.modelControl.set(this.home, i * this.controlWidth);
     if (this.h && this.c) {
       const layers = this.h.length / (this.batch * this.stateSize);
       for (let l = 0; l < layers; l++) {
@@ -112,36 +122,49 @@ export class Rollout {
   /** Targets of character i from target_pos | target_rot packed (the data's order, e.g. a test clip's frame). */
   setTargets(i: number, targets: ArrayLike<number>, offset = 0): void {
     unpackBlocks(this.layout.order.targets, targets, offset, this.control, i * this.controlWidth);
+    unpackBlocks(this.layout.order.targets, targets, offset, this.modelControl, i * this.controlWidth);
   }
 
   /**
-   * Move one hand's target of character i to p (root space). The orientation follows the
-   * training data's rule (targetRotation) unless rot [9] is given.
+   * Move one hand's target of character i to p (root space); the model is given p within reach
+   * (clampToReach). The orientation follows the training data's rule (targetRotation, of the
+   * point each row holds) unless rot [9] is given.
    */
   setHandTarget(i: number, hand: Hand, p: ArrayLike<number>, rot?: ArrayLike<number>): void {
+    clampToReach(this.rig.reach, p, scratchPoint);
+    this.writeTarget(this.control, i, hand, p, rot);
+    this.writeTarget(this.modelControl, i, hand, scratchPoint, rot);
+  }
+
+  private writeTarget(row: Float32Array, i: number, hand: Hand, p: ArrayLike<number>, rot?: ArrayLike<number>): void {
     const o = i * this.controlWidth, c = this.layout.control;
-    for (let a = 0; a < 3; a++) this.control[o + c.targetPos.start + 3 * hand + a] = p[a];
+    for (let a = 0; a < 3; a++) row[o + c.targetPos.start + 3 * hand + a] = p[a];
     const home = this.rig.home;
     if (!rot) {
       targetRotation(p, 0, home.shoulder[hand], 0, home.hand_pos[hand], 0, home.hand_rot[hand], 0, scratchRot);
     }
     // target_rot of this hand: (forward, up) = columns 2, 1
-    matrixTo6d(rot ?? scratchRot, 0, this.control, o + c.targetRot.start + 6 * hand);
+    matrixTo6d(rot ?? scratchRot, 0, row, o + c.targetRot.start + 6 * hand);
   }
 
   /** Hand back to its home target. */
   homeHand(i: number, hand: Hand): void {
     const o = i * this.controlWidth, c = this.layout.control;
     const p = c.targetPos.start + 3 * hand, r = c.targetRot.start + 6 * hand;
-    for (let a = 0; a < 3; a++) this.control[o + p + a] = this.home[p + a];
-    for (let a = 0; a < 6; a++) this.control[o + r + a] = this.home[r + a];
+    for (let a = 0; a < 3; a++) this.control[o + p + a] = this.modelControl[o + p + a] = this.home[p + a];
+    for (let a = 0; a < 6; a++) this.control[o + r + a] = this.modelControl[o + r + a] = this.home[r + a];
   }
 
   /** One frame for all characters. */
   async step(run: RunStep): Promise<void> {
-    const w = this.poseWidth, cw = this.controlWidth;
+    const w = this.poseWidth, cw = this.controlWidth, { costPos, costRot } = this.layout.control;
+    const mc = this.modelControl, ctl = this.control;
     for (let i = 0; i < this.batch; i++) {
-      costsFromPose(this.pose, i * w, this.control, i * cw, this.layout, this.key, this.control, i * cw);
+      const o = i * cw;
+      costsFromPose(this.pose, i * w, mc, o, this.layout, this.key, mc, o);
+      // the costs that drive this step, in the row of the targets as set too
+      for (let k = costPos.start; k < costPos.stop; k++) ctl[o + k] = mc[o + k];
+      for (let k = costRot.start; k < costRot.stop; k++) ctl[o + k] = mc[o + k];
     }
     const out = await run(this.inputs);
     this.phase.set(out.next_phase);
@@ -174,3 +197,4 @@ export class Rollout {
 }
 
 const scratchRot = new Float64Array(9);
+const scratchPoint = new Float64Array(3);

@@ -111,6 +111,27 @@ def spawn_point(cfg: ReachConfig, index: int, radius: float, centre: np.ndarray,
     return np.array([centre[0] + r * math.sin(phi), y, centre[2] + r * math.cos(phi)])
 
 
+def clamp_to_reach(p, reach: dict) -> np.ndarray:
+    """A hand target p [3] (root space, m) as the runtime gives it to the model (clampToReach in
+    web/core/autoplay.ts): moved to the nearest point of the volume the data spawns targets in,
+    grown by one contact radius. reach: a manifest rig's "reach" (centre, radii, height: the
+    cylinder about the hips of radius max(radii) between the two heights, contact_radius). A
+    point inside is returned unchanged; one beyond the radius is pulled in along its horizontal
+    direction, one above or below to the cylinder's top or bottom. A model given targets two to
+    four radii away, where no training target ever was, wanders off and may not bring its hands
+    home (docs/hardening.md, "Soak"); given the nearest reachable point, its hand reaches as far
+    toward the target as the volume goes. The target the page draws and measures contacts
+    against stays the one set."""
+    c, m = reach["centre"], reach["contact_radius"]
+    r_max = max(reach["radii"]) + m
+    y0, y1 = reach["height"][0] - m, reach["height"][1] + m
+    x, y, z = (float(v) for v in p)
+    d = math.hypot(x - c[0], z - c[2])
+    if d > r_max:  # (inside, x and z are returned as they came, not recomputed)
+        x, z = c[0] + (x - c[0]) * r_max / d, c[2] + (z - c[2]) * r_max / d
+    return np.array([x, min(max(y, y0), y1), z])
+
+
 def target_rotation(target: torch.Tensor, shoulder: torch.Tensor, home: torch.Tensor,
                     home_rot: torch.Tensor) -> torch.Tensor:
     """A target's orientation: the home hand rotation turned by the minimal rotation taking the

@@ -47,7 +47,7 @@ import numpy as np
 import torch
 
 from onerig.data.features import N_COST, N_TARGETS, costs_from_pose, input_layout, joint_positions
-from onerig.data.reaching import target_rotation
+from onerig.data.reaching import clamp_to_reach, target_rotation
 from onerig.errors import OneRigError
 from onerig.eval import DrawnPose
 from onerig.kinematics import matrix_to_6d
@@ -122,7 +122,8 @@ class Schedule:
         self.hand_pos = torch.tensor(home["hand_pos"], dtype=torch.float64)  # [2, 3]
         self.hand_rot = torch.tensor(home["hand_rot"], dtype=torch.float64).view(2, 3, 3)
         self.shoulder = torch.tensor(home["shoulder"], dtype=torch.float64)
-        self.targets = np.tile(self.home, (batch, 1))  # [B, N_TARGETS]
+        self.targets = np.tile(self.home, (batch, 1))  # [B, N_TARGETS] as set: drawn and measured
+        self.model_targets = self.targets.copy()  # [B, N_TARGETS] as the model is given them (clamp_to_reach)
         self.kind = np.zeros((batch, 2), np.int64)
         self.ids = np.zeros((batch, 2), np.int64)
         self.next_id = 0
@@ -139,7 +140,7 @@ class Schedule:
         """Character b's next period, starting at `frame`."""
         rng = self.rng
         go_home = self.away[b] and rng.uniform() < HOME_AFTER_AWAY
-        self.targets[b] = self.home
+        self.targets[b] = self.model_targets[b] = self.home
         self.kind[b] = HOME
         if not go_home:
             kinds = [FAR if rng.uniform() < FAR_SHARE else NEAR for _ in range(2)]
@@ -169,12 +170,14 @@ class Schedule:
         return np.array([c[0] + rad * math.sin(phi), y, c[2] + rad * math.cos(phi)])
 
     def _set(self, b: int, h: int, p: np.ndarray) -> None:
-        """Hand h's target of character b at p, its orientation by the data's rule."""
-        rot = target_rotation(torch.tensor(p), self.shoulder[h], self.hand_pos[h], self.hand_rot[h])
-        lay = input_layout(0)["control"]  # the target blocks are per key joint: J plays no part
-        tp, tr = lay["target_pos"][0], lay["target_rot"][0]
-        self.targets[b, tp + 3 * h:tp + 3 * h + 3] = p
-        self.targets[b, tr + 6 * h:tr + 6 * h + 6] = matrix_to_6d(rot).numpy()
+        """Hand h's target of character b at p, its orientation by the data's rule; the model's
+        within reach, as the page's Rollout.setHandTarget gives it."""
+        for row, q in ((self.targets, p), (self.model_targets, clamp_to_reach(p, self.reach))):
+            rot = target_rotation(torch.tensor(q), self.shoulder[h], self.hand_pos[h], self.hand_rot[h])
+            lay = input_layout(0)["control"]  # the target blocks are per key joint: J plays no part
+            tp, tr = lay["target_pos"][0], lay["target_rot"][0]
+            row[b, tp + 3 * h:tp + 3 * h + 3] = q
+            row[b, tr + 6 * h:tr + 6 * h + 6] = matrix_to_6d(rot).numpy()
 
 
 class Tally:
@@ -291,7 +294,7 @@ def soak_model(models: Path, manifest: dict, entry: dict, frames: int, batch: in
         for f in range(frames):
             for b in sched.due(f):
                 sched.switch(b, f)
-            control[:, :N_TARGETS] = sched.targets
+            control[:, :N_TARGETS] = sched.model_targets
             control[:, N_TARGETS:] = costs_from_pose(torch.from_numpy(pose), torch.from_numpy(control), j, key).numpy()
             out = run(outs, {"phase": phase, "pose": pose, "control": control, **state})
             phase, pose = out[0], out[1]
@@ -313,8 +316,10 @@ def soak_model(models: Path, manifest: dict, entry: dict, frames: int, batch: in
 
 
 def soak(models: str | Path, only: list[str] | None = None, frames: int = 100_000, batch: int = 16,
-         seed: int = 2021, progress: bool = False) -> list[dict]:
-    """Every shipped model's soak (or those in `only`), one after another, single-threaded."""
+         seed: int = 2021, progress: bool = False, workers: int = 1) -> list[dict]:
+    """Every shipped model's soak (or those in `only`), each single-threaded: one after another,
+    or with workers > 1 that many models at a time in their own processes (a line as each ends
+    instead of the bars). The rows in the manifest's order either way."""
     models = Path(models)
     manifest = read_manifest(models)
     entries = [m for m in manifest["models"] if not only or m["id"] in only]
@@ -322,7 +327,21 @@ def soak(models: str | Path, only: list[str] | None = None, frames: int = 100_00
     if missing:
         raise SoakError(f"{models / 'manifest.json'}: no model {', '.join(missing)}")
     torch.set_num_threads(1)
-    return [soak_model(models, manifest, e, frames, batch, seed, progress) for e in entries]
+    if workers <= 1 or len(entries) <= 1:
+        return [soak_model(models, manifest, e, frames, batch, seed, progress) for e in entries]
+    import multiprocessing as mp
+    import sys
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    rows = {}
+    with ProcessPoolExecutor(min(workers, len(entries)), mp_context=mp.get_context("spawn"),
+                             initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        jobs = {pool.submit(soak_model, models, manifest, e, frames, batch, seed): e["id"] for e in entries}
+        for k, job in enumerate(as_completed(jobs), 1):
+            row = rows[jobs[job]] = job.result()
+            if progress:
+                print(f"[{k}/{len(entries)}] {row['id']}: {row['seconds']:.0f} s, "
+                      f"{'; '.join(row['broken'].values()) or 'every bound held'}", file=sys.stderr, flush=True)
+    return [rows[e["id"]] for e in entries]
 
 
 def soak_table(rows: list[dict]) -> str:
@@ -347,7 +366,8 @@ def soak_table(rows: list[dict]) -> str:
 
 
 def soak_cli(args) -> int:
-    rows = soak(args.models, args.only, args.frames, args.characters, args.seed, progress=True)
+    rows = soak(args.models, args.only, args.frames, args.characters, args.seed, progress=True,
+                workers=getattr(args, "workers", 1))
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
