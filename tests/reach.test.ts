@@ -9,7 +9,7 @@ import { join } from 'node:path';
 import { fileURLToPath } from 'node:url';
 import fc from 'fast-check';
 import { describe, expect, it } from 'vitest';
-import { clampToReach } from '../web/core/autoplay';
+import { clampToReach, spawnPoint } from '../web/core/autoplay';
 import { parseManifest } from '../web/core/manifest';
 import { Rollout, type StepInputs, type StepOutputs } from '../web/core/rollout';
 
@@ -18,36 +18,46 @@ const catalog = parseManifest(JSON.parse(readFileSync(join(ROOT, 'public', 'mode
 
 describe('clampToReach', () => {
   const reach = catalog.rigs.get('R2')!.entry.reach;
-  const c = reach.centre, m = reach.contact_radius, rMax = Math.max(...reach.radii) + m;
-  const y0 = reach.height[0] - m, y1 = reach.height[1] + m;
-  const point = fc.tuple(fc.double({ min: -10, max: 10, noNaN: true }), fc.double({ min: -10, max: 10, noNaN: true }),
-    fc.double({ min: -10, max: 10, noNaN: true }));
+  const c = reach.centre, rMax = Math.max(...reach.radii), [y0, y1] = reach.height;
+  const coord = fc.double({ min: -10, max: 10, noNaN: true });
 
-  it('keeps a point inside as it is and brings one outside to the nearest edge, in the same direction', () => {
-    fc.assert(fc.property(point, (p) => {
+  it('keeps a point inside as it is; turns one behind to its side, pulls one beyond the radius onto the rim', () => {
+    fc.assert(fc.property(fc.tuple(coord, coord, coord), (p) => {
       const q = [0, 0, 0];
       clampToReach(reach, p, q);
-      const dIn = Math.hypot(p[0] - c[0], p[2] - c[2]), dOut = Math.hypot(q[0] - c[0], q[2] - c[2]);
-      expect(dOut).toBeLessThanOrEqual(rMax + 1e-9);
+      const dx = p[0] - c[0], dz = p[2] - c[2], dIn = Math.hypot(dx, dz), qx = q[0] - c[0], qz = q[2] - c[2];
+      expect(Math.hypot(qx, qz)).toBeLessThanOrEqual(rMax + 1e-9);
+      expect(qz).toBeGreaterThanOrEqual(-1e-9);
       expect(q[1]).toBe(Math.min(Math.max(p[1], y0), y1));
-      if (dIn <= rMax) {
+      if (dz >= -1e-9 && dIn <= rMax + 1e-9) {
         expect([q[0], q[2]]).toEqual([p[0], p[2]]);
+      } else if (dz >= -1e-9) {
+        expect(Math.hypot(qx, qz)).toBeCloseTo(rMax, 9);
+        expect(qx * dx + qz * dz).toBeCloseTo(dIn * rMax, 6);
       } else {
-        expect(dOut).toBeCloseTo(rMax, 9);
-        expect((q[0] - c[0]) * (p[0] - c[0]) + (q[2] - c[2]) * (p[2] - c[2])).toBeCloseTo(dIn * rMax, 6);
+        expect(qz).toBe(0);
+        expect(qx).toBeCloseTo((dx >= 0 ? 1 : -1) * Math.min(dIn, rMax), 12);
       }
     }), { numRuns: 500, seed: 2021 });
   });
 
   it('leaves every autoplay and off-grid target of every rig as it is', () => {
     for (const [name, { entry }] of catalog.rigs) {
-      const r = entry.reach, lo = Math.min(...r.radii), hi = Math.max(...r.radii);
+      const r = entry.reach, q = [0, 0, 0], p = [0, 0, 0], lo = Math.min(...r.radii), hi = Math.max(...r.radii);
+      for (let k = 0; k < r.levels * r.points_per_level; k++) { // the grid's frontal points, as Autoplay picks them
+        if (Math.cos((2 * Math.PI * (k % r.points_per_level)) / r.points_per_level) < -1e-9) continue;
+        for (const radius of r.radii) {
+          spawnPoint(r, k, radius, p);
+          clampToReach(r, p, q);
+          expect(q, `${name} spawn point ${k}`).toEqual(p);
+        }
+      }
       for (const rad of [lo, hi]) {
-        for (const phi of [-Math.PI / 2, 0, 1, Math.PI]) {
+        for (const phi of [-Math.PI / 2, -0.5, 0, 1, Math.PI / 2]) { // offgridPoint's ends and middle
           for (const y of r.height) {
-            const p = [r.centre[0] + rad * Math.sin(phi), y, r.centre[2] + rad * Math.cos(phi)], q = [0, 0, 0];
-            clampToReach(r, p, q);
-            expect(q, name).toEqual(p);
+            const o = [r.centre[0] + rad * Math.sin(phi), y, r.centre[2] + rad * Math.cos(phi)];
+            clampToReach(r, o, q);
+            expect(q, name).toEqual(o);
           }
         }
       }

@@ -119,20 +119,24 @@ def test_soak_cli_writes_its_table_and_fails_on_bad_input(tmp_path, capsys):
 REACH = {"centre": [0.05, 0.9, 0.1], "radii": [0.7, 0.35], "height": [0.55, 1.25], "contact_radius": 0.1}
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=400, deadline=None)
 @given(st.lists(st.floats(-10, 10, allow_nan=False), min_size=3, max_size=3))
-def test_clamp_to_reach_keeps_points_inside_and_brings_the_rest_to_the_nearest_edge(p):
-    c, r_max = REACH["centre"], 0.7 + 0.1
-    y0, y1 = 0.55 - 0.1, 1.25 + 0.1
+def test_clamp_to_reach_keeps_points_inside_and_brings_the_rest_in(p):
+    """The front half of the reach cylinder: inside unchanged; behind turned to the nearer side
+    at the same distance; beyond the radius onto the rim in the same direction; heights clamped."""
+    (cx, _, cz), r_max, (y0, y1) = REACH["centre"], 0.7, REACH["height"]
     q = clamp_to_reach(p, REACH)
-    d_in, d_out = math.hypot(p[0] - c[0], p[2] - c[2]), math.hypot(q[0] - c[0], q[2] - c[2])
-    assert d_out <= r_max + 1e-9 and y0 <= q[1] <= y1
-    if d_in <= r_max:  # inside the radius: x and z exactly as they came
-        assert (q[0], q[2]) == (p[0], p[2])
-    else:  # beyond it: on the rim, in the same horizontal direction
-        assert d_out == pytest.approx(r_max, abs=1e-9)
-        assert (q[0] - c[0]) * (p[0] - c[0]) + (q[2] - c[2]) * (p[2] - c[2]) == pytest.approx(d_in * r_max, rel=1e-9)
+    dx, dz, d_in = p[0] - cx, p[2] - cz, math.hypot(p[0] - cx, p[2] - cz)
+    qx, qz = q[0] - cx, q[2] - cz
+    assert math.hypot(qx, qz) <= r_max + 1e-9 and qz >= -1e-9 and y0 <= q[1] <= y1
     assert q[1] == min(max(p[1], y0), y1)
+    if dz >= -1e-9 and d_in <= r_max + 1e-9:  # inside: x and z exactly as they came
+        assert (q[0], q[2]) == (p[0], p[2])
+    elif dz >= -1e-9:  # in front, beyond the radius: on the rim, in the same direction
+        assert math.hypot(qx, qz) == pytest.approx(r_max, abs=1e-9)
+        assert qx * dx + qz * dz == pytest.approx(d_in * r_max, rel=1e-9)
+    else:  # behind: to the side it is on, as far from the axis (at most the radius)
+        assert qz == 0 and qx == pytest.approx(math.copysign(min(d_in, r_max), dx if dx != 0 else 1.0), abs=1e-12)
     assert np.allclose(clamp_to_reach(q, REACH), q, rtol=0, atol=1e-12)  # a clamped point is inside (to rounding)
 
 

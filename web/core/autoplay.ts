@@ -40,24 +40,31 @@ export function offgridPoint(reach: RigEntry['reach'], rand: () => number, out: 
 
 /**
  * A hand target p (root space, m) as the model is given it, onerig.data.reaching.clamp_to_reach:
- * the nearest point of the volume the data spawns targets in (the cylinder about reach.centre
- * of radius max(radii), between the two heights), grown by one contact radius. A point inside
- * comes back unchanged; one beyond the radius is pulled in along its horizontal direction, one
- * above or below to the top or bottom. A model given targets far beyond any it trained on
- * wanders off and may not bring its hands home (docs/hardening.md, "Soak"); the target drawn
- * and measured stays the one set (Rollout keeps both). out may be p.
+ * moved into the volume autoplay and offgridPoint draw from, the front half (+Z) of the
+ * cylinder about reach.centre of radius max(radii) between the two heights. A point inside
+ * comes back unchanged (to 1 nm, so a point computed on the rim or the plane stays put); one
+ * behind the frontal plane is turned about the axis to the nearer side (+X when straight behind), one beyond the radius pulled in along its
+ * horizontal direction, one above or below brought to the top or bottom. A model given targets
+ * far beyond any it trained on, or behind it, wanders off and may not bring its hands home
+ * (docs/hardening.md, "Soak"); the target drawn and measured stays the one set (Rollout keeps
+ * both). out may be p.
  */
 export function clampToReach(reach: RigEntry['reach'], p: ArrayLike<number>, out: number[] | Float64Array): void {
-  const c = reach.centre, m = reach.contact_radius;
+  const c = reach.centre;
   let rMax = 0;
   for (let k = 0; k < reach.radii.length; k++) rMax = Math.max(rMax, reach.radii[k]);
-  rMax += m;
   let x = p[0], z = p[2];
-  const y = Math.min(Math.max(p[1], reach.height[0] - m), reach.height[1] + m);
-  const d = Math.hypot(x - c[0], z - c[2]);
-  if (d > rMax) { // (inside, x and z are returned as they came, not recomputed)
-    x = c[0] + ((x - c[0]) * rMax) / d;
-    z = c[2] + ((z - c[2]) * rMax) / d;
+  const y = Math.min(Math.max(p[1], reach.height[0]), reach.height[1]);
+  let dx = x - c[0], dz = z - c[2];
+  const d = Math.hypot(dx, dz);
+  if (dz < -1e-9 || d > rMax + 1e-9) { // (inside, to 1 nm: x and z are returned as they came)
+    if (dz < -1e-9) { // behind: the same distance from the axis, to the side
+      dx = dx >= 0 ? d : -d;
+      dz = 0;
+    }
+    const s = d > rMax ? rMax / d : 1;
+    x = c[0] + dx * s;
+    z = c[2] + dz * s;
   }
   out[0] = x; out[1] = y; out[2] = z;
 }

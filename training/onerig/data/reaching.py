@@ -113,22 +113,27 @@ def spawn_point(cfg: ReachConfig, index: int, radius: float, centre: np.ndarray,
 
 def clamp_to_reach(p, reach: dict) -> np.ndarray:
     """A hand target p [3] (root space, m) as the runtime gives it to the model (clampToReach in
-    web/core/autoplay.ts): moved to the nearest point of the volume the data spawns targets in,
-    grown by one contact radius. reach: a manifest rig's "reach" (centre, radii, height: the
-    cylinder about the hips of radius max(radii) between the two heights, contact_radius). A
-    point inside is returned unchanged; one beyond the radius is pulled in along its horizontal
-    direction, one above or below to the cylinder's top or bottom. A model given targets two to
-    four radii away, where no training target ever was, wanders off and may not bring its hands
-    home (docs/hardening.md, "Soak"); given the nearest reachable point, its hand reaches as far
-    toward the target as the volume goes. The target the page draws and measures contacts
-    against stays the one set."""
-    c, m = reach["centre"], reach["contact_radius"]
-    r_max = max(reach["radii"]) + m
-    y0, y1 = reach["height"][0] - m, reach["height"][1] + m
+    web/core/autoplay.ts): moved into the volume the page's autoplay and off-grid targets come
+    from, the front half (+Z) of the cylinder about the hips of radius max(radii) between the
+    two heights (reach: a manifest rig's "reach"). A point inside comes back unchanged. One
+    behind the hips' frontal plane is turned about the axis to the nearer side (+X, the left,
+    when straight behind), one beyond the radius pulled in along its horizontal
+    direction, one above or below brought to the top or bottom. A model given targets far
+    beyond any it was trained on, or behind it, wanders off and may not bring its hands home
+    (docs/hardening.md, "Soak"); given the point within reach, its hand reaches toward the
+    target as far as the volume goes. The target the page draws and measures contacts against
+    stays the one set. "Inside" is to 1 nm, so that a point computed on the rim or the plane
+    (a spawn point, an off-grid one) is not moved by its rounding."""
+    c, r_max = reach["centre"], max(reach["radii"])
+    y0, y1 = reach["height"]
     x, y, z = (float(v) for v in p)
-    d = math.hypot(x - c[0], z - c[2])
-    if d > r_max:  # (inside, x and z are returned as they came, not recomputed)
-        x, z = c[0] + (x - c[0]) * r_max / d, c[2] + (z - c[2]) * r_max / d
+    dx, dz = x - c[0], z - c[2]
+    d = math.hypot(dx, dz)
+    if dz < -1e-9 or d > r_max + 1e-9:  # (inside, to 1 nm: x and z are returned as they came)
+        if dz < -1e-9:  # behind: the same distance from the axis, to the side
+            dx, dz = (d if dx >= 0 else -d), 0.0
+        s = r_max / d if d > r_max else 1.0
+        x, z = c[0] + dx * s, c[2] + dz * s
     return np.array([x, min(max(y, y0), y1), z])
 
 
