@@ -20,7 +20,7 @@ from onerig.rigs import load_rig
 MODELS = Path(__file__).resolve().parents[2] / "public" / "models"
 # the LSTM (its state fed back too) and another rig's model; both hold every bound over the full
 # soak's 100,000 frames too (results/soak.json)
-SHORT = ["R1-fe-lstm-E1", "R2-fe-moe-E4"]
+SHORT = ["R1-fe-lstm-E1", "R3-fe-moe-E4"]
 
 
 @pytest.fixture(scope="module")
