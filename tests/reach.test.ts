@@ -91,7 +91,7 @@ describe('Rollout with a target out of reach', () => {
     });
     expect(hand(fed!, 0)).toEqual(hand(r.modelControl, 0));
     // the costs that drove the step are the model's, in both rows
-    const costs = (row: Float32Array) => Array.from(row.slice(c.costPos.start, c.costRot.stop));
+    const costs = (row: Float32Array) => [c.costPos, c.costRot].flatMap((b) => Array.from(row.slice(b.start, b.stop)));
     expect(costs(r.control)).toEqual(costs(fed!));
     expect(Math.max(...costs(fed!).map(Math.abs))).toBeGreaterThan(0);
     r.homeHand(0, 0);

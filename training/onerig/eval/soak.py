@@ -172,10 +172,10 @@ class Schedule:
     def _set(self, b: int, h: int, p: np.ndarray) -> None:
         """Hand h's target of character b at p, its orientation by the data's rule; the model's
         within reach, as the page's Rollout.setHandTarget gives it."""
+        lay = input_layout(0)["control"]  # the target blocks are per key joint: J plays no part
+        tp, tr = lay["target_pos"][0], lay["target_rot"][0]
         for row, q in ((self.targets, p), (self.model_targets, clamp_to_reach(p, self.reach))):
             rot = target_rotation(torch.tensor(q), self.shoulder[h], self.hand_pos[h], self.hand_rot[h])
-            lay = input_layout(0)["control"]  # the target blocks are per key joint: J plays no part
-            tp, tr = lay["target_pos"][0], lay["target_rot"][0]
             row[b, tp + 3 * h:tp + 3 * h + 3] = q
             row[b, tr + 6 * h:tr + 6 * h + 6] = matrix_to_6d(rot).numpy()
 

@@ -362,7 +362,7 @@ def batch_loss(r: Run, idx: torch.Tensor, p_ar: float, poses: torch.Tensor | Non
     model, cfg = r.model, r.cfg
     if poses is not None:  # E0: reconstruct single poses
         target = model.normalise(poses[idx], "S")
-        with autocast(cfg.precision, cfg.device):  # mse_loss runs in float32 under autocast
+        with autocast(cfg.precision, poses.device.type):  # mse_loss runs in float32 under autocast
             recon = F.mse_loss(model.dec(model.encode(poses[idx])), target)
         return recon, recon, {}, None, None, len(idx)
     keep = kept_windows(len(idx) * ((r.train_x.shape[1] - 1) // cfg.window), cfg, r.gen)
@@ -372,7 +372,7 @@ def batch_loss(r: Run, idx: torch.Tensor, p_ar: float, poses: torch.Tensor | Non
     else:
         recon, reg, fakes = rollout_window(model, w, p_ar, r.gen, cfg.ae_weight, cfg.cost_weight)
     if r.src is not None:
-        with autocast(cfg.precision, cfg.device):
+        with autocast(cfg.precision, w.device.type):
             reg["align"] = cfg.align_weight * align_loss(model, r.src, w[..., model.sl["S"]],
                                                          batch_windows(r.src_poses, idx, cfg.window, keep))
     return recon + sum(reg.values(), torch.zeros((), device=w.device)), recon, reg, w, fakes, w.shape[0] * (w.shape[1] - 1)
