@@ -18,7 +18,8 @@ from onerig.train.config import TrainConfig
 from onerig.train.grid import plan, select
 
 TRAINING = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "PYTHONPATH": str(TRAINING)}
+# a checkpoint after every epoch (loop.CHECKPOINT_SECONDS), so a run can be killed at a chosen one
+ENV = {**os.environ, "PYTHONPATH": str(TRAINING), "ONERIG_CHECKPOINT_SECONDS": "0"}
 
 
 def test_plan_is_the_thesis_grid_in_dependency_order():

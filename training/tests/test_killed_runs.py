@@ -17,10 +17,12 @@ import torch
 
 from onerig.train.checkpoint import CHECKPOINT, KILL_MID_WRITE, PREVIOUS, CheckpointError, load_checkpoint
 from onerig.train.config import TrainConfig
+from onerig.train import loop
 from onerig.train.loop import LOCK, TrainError, run_lock, train
 
 TRAINING = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "PYTHONPATH": str(TRAINING)}
+# a checkpoint after every epoch (loop.CHECKPOINT_SECONDS), so a run can be killed at a chosen one
+ENV = {**os.environ, "PYTHONPATH": str(TRAINING), "ONERIG_CHECKPOINT_SECONDS": "0"}
 TIMING = ("seconds", "frames_per_s")  # history fields that measure the machine, not the run
 
 
@@ -165,6 +167,12 @@ def test_train_killed_mid_epoch_and_mid_checkpoint_write_ends_as_an_uninterrupte
     assert not tmp.exists()  # the half-written file was replaced by a whole one
 
 
+@pytest.fixture(autouse=True)
+def every_epoch(monkeypatch):
+    """The runs trained in this process checkpoint after every epoch, as ENV makes the others."""
+    monkeypatch.setattr(loop, "CHECKPOINT_SECONDS", 0.0)
+
+
 @pytest.fixture(scope="module")
 def ref3(data, tmp_path_factory):
     """An uninterrupted 3-epoch run (R1, tiny) and its config's fields."""
@@ -185,6 +193,27 @@ def test_truncated_checkpoint_restarts_from_the_previous_good_one(ref3, tmp_path
     assert f"{path}: not a readable checkpoint" in err and "resuming from the previous checkpoint" in err, err
     assert "(epoch 1)" in err
     assert_same_run(ref, folder)
+
+
+def test_checkpoints_are_written_at_most_every_interval_and_always_at_the_end(ref3, tmp_path, monkeypatch):
+    """With epochs shorter than loop.CHECKPOINT_SECONDS a run writes its checkpoint after its last
+    epoch and where it stops early, not after every epoch; stopped and resumed, it ends as the
+    uninterrupted run, and with the interval at 0 it writes one after every epoch."""
+    ref, cfg = ref3
+    written = []
+    save = loop.save_checkpoint
+    monkeypatch.setattr(loop, "save_checkpoint", lambda folder, ck: (written.append(ck["epoch"]), save(folder, ck)))
+    monkeypatch.setattr(loop, "CHECKPOINT_SECONDS", 3600.0)
+    cut = TrainConfig(**cfg, runs=str(tmp_path / "a"))
+    folder = train(cut, progress=False, stop_after_epoch=2)
+    assert written == [2] and not (folder / PREVIOUS).exists()  # epoch 1's was skipped
+    train(cut, progress=False)
+    assert written == [2, 3]
+    assert_same_run(ref, folder)
+    monkeypatch.setattr(loop, "CHECKPOINT_SECONDS", 0.0)
+    written.clear()
+    train(TrainConfig(**cfg, runs=str(tmp_path / "b")), progress=False)
+    assert written == [1, 2, 3]
 
 
 def test_a_run_killed_between_its_checkpoint_moves_resumes(ref3, tmp_path):

@@ -1,7 +1,8 @@
 """Checkpoint files and run folders: the one place that reads them.
 
 Two forms of checkpoint exist, and `load_run` takes either (or a run folder):
-  - a run's `checkpoint.pt` (train/loop.py writes it after every epoch): the training and model
+  - a run's `checkpoint.pt` (train/loop.py writes it after an epoch, at most every
+    CHECKPOINT_SECONDS, and after the last): the training and model
     configs as JSON, the trained weights ("model"), the moving average when the run kept one
     ("ema"), optimiser, scheduler and random states;
   - a packed checkpoint (train/pack.py, committed in training/checkpoints/, what export turns

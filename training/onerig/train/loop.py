@@ -10,7 +10,8 @@ paired clips, `align_loss`). An LSGAN discriminator learns real vs generated pos
 its losses are reported only.
 
 Run folder runs/<rig>-<model>-<experiment>-<profile>-s<seed>/: config.json, checkpoint.pt
-(after every epoch, loadable with torch.load(weights_only=True)), loss.csv (after every
+(after an epoch once CHECKPOINT_SECONDS have passed, after the last and when stopped early;
+loadable with torch.load(weights_only=True)), loss.csv (after every
 epoch; its val_recon every VALIDATE_EVERY epochs and at the last), loss.png (its plot: at the end, and meanwhile at most once a minute, since a plot costs
 more than a tiny run's epoch), metrics.json, every one written atomically (onerig.files), and checkpoint.prev.pt (the
 checkpoint before the last, while the run trains) and train.lock (held while a process trains
@@ -429,6 +430,15 @@ LOCK = "train.lock"  # in a run folder: locked by the process training it
 # history is the same as an uninterrupted one's.
 VALIDATE_EVERY = 25
 PLOT_SECONDS = 60  # loss.png is redrawn at most this often while a run trains (and at its end)
+# A checkpoint is written after an epoch once CHECKPOINT_SECONDS have passed since the last one,
+# and always after the last epoch and when a run stops early (stop_after_epoch, a deadline). An
+# E4 epoch takes about a second here and its checkpoint (17.6 MB) about 0.05 s: written after
+# every epoch, 200 of them took 10 s of a 5-minute adaptation. A run killed in between redoes
+# the epochs since its last checkpoint, at most this many seconds of training, and still ends
+# bit for bit as an uninterrupted one (resuming from any epoch replays the same batches). The
+# environment variable (seconds; 0: after every epoch) is for the tests that kill runs at a
+# chosen epoch.
+CHECKPOINT_SECONDS = float(os.environ.get("ONERIG_CHECKPOINT_SECONDS", "30"))
 
 
 @contextlib.contextmanager
@@ -484,7 +494,7 @@ def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadl
     write_text_atomic(r.folder / CONFIG, json.dumps({"train": cfg.to_dict(), "model": r.model.cfg.to_dict()},
                                                     indent=1))
     batches = batches_per_epoch(cfg, r.train_x)
-    plotted = time.monotonic()  # when loss.png was last drawn
+    plotted = saved = time.monotonic()  # when loss.png was last drawn, the checkpoint last written
     last = False  # this call trained the final epoch and wrote its curves (else, resumed at its end, it writes them)
     with tqdm(total=cfg.epochs * batches, initial=r.epoch * batches, disable=not progress, desc=cfg.run_name(),
               unit="batch") as bar:
@@ -492,11 +502,13 @@ def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadl
             validate_now = r.epoch + 1 == cfg.epochs or (r.epoch + 1) % VALIDATE_EVERY == 0
             r.history.append(train_epoch(r, bar, validate_now))
             r.epoch += 1
-            _save(r.folder, cfg, r.model, r.ema, r.opt, r.sched, r.disc, r.dopt, r.gen, r.epoch, r.history,
-                  r.sources)
             last = r.epoch == cfg.epochs
             stop = ((stop_after_epoch is not None and r.epoch >= stop_after_epoch)
                     or (deadline is not None and time.monotonic() >= deadline and not last))
+            if last or stop or time.monotonic() - saved >= CHECKPOINT_SECONDS:
+                _save(r.folder, cfg, r.model, r.ema, r.opt, r.sched, r.disc, r.dopt, r.gen, r.epoch, r.history,
+                      r.sources)
+                saved = time.monotonic()
             plot = last or stop or time.monotonic() - plotted >= PLOT_SECONDS
             _write_curves(r.folder, r.history, plot)
             plotted = time.monotonic() if plot else plotted
