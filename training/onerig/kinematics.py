@@ -44,7 +44,7 @@ def rotvec_to_matrix(v: torch.Tensor) -> torch.Tensor:
     """Rotation vector (axis * angle) [..., 3] -> [..., 3, 3]; the zero vector gives identity."""
     ang = v.norm(dim=-1)
     axis = v / ang.clamp_min(1e-12)[..., None]
-    axis = torch.where((ang > 1e-12)[..., None], axis, torch.tensor([1.0, 0, 0], dtype=v.dtype))
+    axis = torch.where((ang > 1e-12)[..., None], axis, torch.tensor([1.0, 0, 0], dtype=v.dtype, device=v.device))
     return axis_angle_to_matrix(axis, ang)
 
 
@@ -66,9 +66,9 @@ def rotation_between(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     s = axis.norm(dim=-1)
     c = (a * b).sum(-1)
     # antiparallel: any axis perpendicular to a
-    perp = torch.cross(a, torch.tensor([1.0, 0.0, 0.0], dtype=a.dtype).expand_as(a), dim=-1)
+    perp = torch.cross(a, torch.tensor([1.0, 0.0, 0.0], dtype=a.dtype, device=a.device).expand_as(a), dim=-1)
     perp = torch.where(perp.norm(dim=-1, keepdim=True) > 1e-6, perp,
-                       torch.cross(a, torch.tensor([0.0, 1.0, 0.0], dtype=a.dtype).expand_as(a), dim=-1))
+                       torch.cross(a, torch.tensor([0.0, 1.0, 0.0], dtype=a.dtype, device=a.device).expand_as(a), dim=-1))
     axis = torch.where((s > 1e-9)[..., None], axis / s.clamp_min(1e-12)[..., None],
                        torch.nn.functional.normalize(perp, dim=-1))
     return axis_angle_to_matrix(axis, torch.atan2(s, c))
@@ -298,7 +298,7 @@ def clavicle_swing(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.T
     cos_x = ((r * r + d * d - span * span) / (2 * r * d).clamp_min(1e-12)).clamp(-1, 1)
     swing = ((t - a).norm(dim=-1) > span) & (s > 1e-9 * r * d)
     theta = torch.where(swing, (phi - torch.arccos(cos_x)).clamp_min(0).minimum(phi.clamp_max(cap)), 0.0)
-    axis = torch.where(swing[..., None], n / s.clamp_min(1e-12)[..., None], torch.tensor([1.0, 0.0, 0.0], dtype=p.dtype))
+    axis = torch.where(swing[..., None], n / s.clamp_min(1e-12)[..., None], torch.tensor([1.0, 0.0, 0.0], dtype=p.dtype, device=p.device))
     return axis_angle_to_matrix(axis, theta)
 
 

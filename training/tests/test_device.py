@@ -101,3 +101,13 @@ def test_grid_on_cuda_without_a_gpu_stops_before_any_run(data_dir, tmp_path):
     assert r.returncode == 2, r.stderr
     assert "grid: --device cuda, but Ray finds no GPU on this machine" in r.stderr and "Traceback" not in r.stderr
     assert not runs.exists() or not any(runs.iterdir())
+
+
+def test_the_rotation_helpers_build_their_constants_on_the_input_device():
+    """rotvec_to_matrix's, rotation_between's and clavicle_swing's fallback axes are made on
+    the device of their inputs (the meta device checks devices as CUDA does)."""
+    from onerig import kinematics as k
+    v = torch.zeros(4, 3, device="meta")
+    assert k.rotvec_to_matrix(v).device.type == "meta"
+    assert k.rotation_between(v, v).device.type == "meta"
+    assert k.clavicle_swing(v, v, v, v, v, 0.4).device.type == "meta"
