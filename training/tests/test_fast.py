@@ -45,7 +45,10 @@ def _skeleton(rig) -> dict:
     return {"skeleton": True, "parents": rig.parents.tolist(), "offsets": rig.offsets.tolist()}
 
 
-@pytest.mark.parametrize("name", [*REGISTRY, "fe-moe+skeleton"])
+# oneDNN has no bf16 LSTM without the CPU's bf16 support (and train() never asks it there: it
+# falls back to float32); the MoE models' bf16 matmuls run emulated, so they are checked anywhere
+@pytest.mark.parametrize("name", [pytest.param(n, marks=needs_bf16) if n.endswith("lstm") else n
+                                  for n in [*REGISTRY, "fe-moe+skeleton"]])
 def test_fast_step_matches_float32_within_bf16_tolerance(data_dir, name):
     """Every registry model: losses and gradients of one training batch (autoregressive, with
     the costs recomputed from the decoded pose) on the fast path against the float32 step. The

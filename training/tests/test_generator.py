@@ -42,8 +42,12 @@ def test_spawn_points_on_scaled_cylinder():
 
 def test_deterministic_by_seed(run):
     rig, cfg, gen, clips = run
+    # the same seed and settings: the same clips, bit for bit
+    assert np.array_equal(ReachingGenerator(rig, cfg).generate().q, clips.q)
+    # a clip does not depend on the others generated with it; a smaller batch may round its
+    # batched linear algebra differently on some CPUs (1e-15 rad on AVX2), so to within 1e-12
     again = ReachingGenerator(rig, ReachConfig(clips=2, frames=300)).generate()
-    assert np.array_equal(again.q, clips.q[:2])
+    np.testing.assert_allclose(again.q, clips.q[:2], rtol=0, atol=1e-12)
 
 
 def test_joint_limits_and_planted_feet(run):
