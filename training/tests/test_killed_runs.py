@@ -26,6 +26,12 @@ ENV = {**os.environ, "PYTHONPATH": str(TRAINING), "ONERIG_CHECKPOINT_SECONDS": "
 TIMING = ("seconds", "frames_per_s")  # history fields that measure the machine, not the run
 
 
+@pytest.fixture(autouse=True)
+def every_epoch(monkeypatch):
+    """The runs trained in this process checkpoint after every epoch, as ENV makes the others."""
+    monkeypatch.setattr(loop, "CHECKPOINT_SECONDS", 0.0)
+
+
 @pytest.fixture(scope="module")
 def data(datasets):
     """Tiny datasets of all five rigs, made by the real generator."""
@@ -165,12 +171,6 @@ def test_train_killed_mid_epoch_and_mid_checkpoint_write_ends_as_an_uninterrupte
     assert r.returncode == 0, r.stderr[-2000:]
     assert_same_run(ref, folder)
     assert not tmp.exists()  # the half-written file was replaced by a whole one
-
-
-@pytest.fixture(autouse=True)
-def every_epoch(monkeypatch):
-    """The runs trained in this process checkpoint after every epoch, as ENV makes the others."""
-    monkeypatch.setattr(loop, "CHECKPOINT_SECONDS", 0.0)
 
 
 @pytest.fixture(scope="module")

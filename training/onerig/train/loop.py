@@ -432,7 +432,7 @@ VALIDATE_EVERY = 25
 PLOT_SECONDS = 60  # loss.png is redrawn at most this often while a run trains (and at its end)
 # A checkpoint is written after an epoch once CHECKPOINT_SECONDS have passed since the last one,
 # and always after the last epoch and when a run stops early (stop_after_epoch, a deadline). An
-# E4 epoch takes about a second here and its checkpoint (17.6 MB) about 0.05 s: written after
+# E4 epoch takes about a second in bf16 on AMX and its checkpoint (17.6 MB) about 0.05 s: written after
 # every epoch, 200 of them took 10 s of a 5-minute adaptation. A run killed in between redoes
 # the epochs since its last checkpoint, at most this many seconds of training, and still ends
 # bit for bit as an uninterrupted one (resuming from any epoch replays the same batches). The
