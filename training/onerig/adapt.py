@@ -203,9 +203,10 @@ def adapt(a: Adapt) -> dict:
     packed = work / "checkpoints"
     packed.mkdir(exist_ok=True)
     shutil.copy2(a.core, packed / a.core.name)  # the core a packed E3 file refers to (E4 carries its own)
-    # the core's step settings (the position blend that smooths the shipped models' motion)
+    # the core's step settings (the position blend that smooths the shipped models' motion, the
+    # hands' aim gain)
     core_cfg = json.loads(torch.load(a.core, map_location="cpu", weights_only=True)["model_config"])
-    pack_run(tr_run, packed, position_blend=core_cfg.get("position_blend", 0.0))
+    pack_run(tr_run, packed, position_blend=core_cfg.get("position_blend", 0.0), aim_gain=core_cfg.get("aim_gain", 1.0))
     stage = work / "export"
     # a .glb's own skinned mesh goes along (export.mesh_entry): the page can draw it posed
     exported = export_all(packed, data, stage, None, only=[mid], workers=1, meshes=a.file.resolve().parent)

@@ -288,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fixtures", default="tests/fixtures")
     s.add_argument("--workers", type=int, default=2, help="packed models evaluated at a time for the headline metrics")
     s.add_argument("--only", nargs="+", metavar="ID", help="export only these models (e.g. R1-fe-moe-E1)")
+    s.add_argument("--cache", default="results/packed",
+                   help="full evaluations shared with `results --packed`, reused where their key matches ('' for none)")
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("soak", help="long closed loops of every shipped model in onnxruntime, with random and "
@@ -306,8 +308,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="training/checkpoints")
     s.add_argument("--position-blend", type=float, metavar="A",
                    help="velocity-integrated position blend of the packed models' step (OMGConfig.position_blend, 0 off)")
+    s.add_argument("--aim-gain", type=float, metavar="G",
+                   help="the hands aim past their targets: the network sees their error times G (OMGConfig.aim_gain, 1 off)")
     s.add_argument("--packed", nargs="+", metavar="FILE",
-                   help="set --position-blend on these packed checkpoints instead of packing runs")
+                   help="set --position-blend / --aim-gain on these packed checkpoints instead of packing runs")
     s.set_defaults(func=cmd_pack)
 
     s = sub.add_parser("results", help="evaluate the demo set and write the transfer table (results/)")

@@ -169,6 +169,31 @@ def test_manifest_headline_metrics_are_the_packed_models_and_are_kept_while_noth
     assert export_all(path.parent, data_dir, out, fix, workers=1)["models"][0]["metrics"] == {"contact_accuracy": 0.25}
 
 
+def test_export_and_results_share_one_evaluation_of_a_packed_model(data_dir, tmp_path, monkeypatch):
+    """With a cache folder, export scores a model through results' packed_metrics and leaves the
+    full evaluation there, so `results --packed` does not run it again (and the reverse)."""
+    import json
+    import onerig.eval.results as results
+    from onerig.eval import evaluate
+    from onerig.train.checkpoint import load_model
+    import onerig.export as ex
+    path = packed_checkpoint(tmp_path / "ck")
+    cache = tmp_path / "results" / "packed"
+    m = export_all(path.parent, data_dir, tmp_path / "models", tmp_path / "fixtures", workers=1, cache=cache)["models"][0]
+    full = json.loads((cache / f"{path.stem}.json").read_text())
+    assert m["metrics"] == ex.headline(full) == ex.headline(evaluate(load_model(path), data_dir / "R4.npz", "test", drawn=True))
+    assert full["metrics_of"] == m["metrics_of"] and full["reactive"]["per_clip_contact_accuracy"]
+    # a cached evaluation under the model's key is what both read: results finds export's ...
+    monkeypatch.setattr(results, "evaluate", lambda *a, **k: pytest.fail("evaluated again"))
+    tcfg = json.loads(torch.load(path, weights_only=True)["train_config"])
+    assert results.packed_metrics((path, tcfg), str(data_dir), cache) == full
+    # ... and export, with its own manifest gone, reads the cache's
+    full["reactive"]["contact_accuracy"] = 0.125
+    (cache / f"{path.stem}.json").write_text(json.dumps(full))
+    m = export_all(path.parent, data_dir, tmp_path / "models2", tmp_path / "fixtures2", workers=1, cache=cache)["models"][0]
+    assert m["metrics"]["reactive_contact_accuracy"] == 0.125
+
+
 def test_eval_takes_the_packed_checkpoints_that_ship(data_dir, tmp_path):
     """`onerig eval` on a packed checkpoint (what training/checkpoints holds) gives the packed
     model's metrics, as it does for a run folder."""

@@ -92,7 +92,34 @@ def test_position_blend_moves_the_input_positions_by_the_decoded_velocities():
     assert (blended[:, p] - plain[:, p]).abs().max() > 0.1
 
 
-def test_packed_files_take_a_position_blend_and_load_with_it(data_dir, tmp_path):
+def test_aim_gain_is_the_plain_step_given_each_hand_a_target_moved_out_along_its_error():
+    """aim_gain g: the step on a control block equals the plain step on the block whose hand
+    targets are hand + g (target - hand), costs recomputed from the pose (control_for); the
+    feet's targets and every rotation are unchanged; g = 1 is the plain step."""
+    from onerig.data.features import input_layout, joint_positions
+    rig = load_rig("R1")
+    j = rig.num_joints
+    torch.manual_seed(0)
+    m = build("fe-moe", j, rig.selected_joints, rig.key_joints).eval()
+    torch.manual_seed(0)
+    mg = build("fe-moe", j, rig.selected_joints, rig.key_joints, aim_gain=1.5).eval()
+    phase, pose, targets = torch.randn(3, 8), torch.randn(3, 12 * j), torch.randn(3, 60)
+    control = m.control_for(pose, targets)
+    tp = slice(*input_layout(j)["control"]["target_pos"])
+    hands = joint_positions(pose, j)[:, rig.key_joints[:2]]  # [3, 2, 3]
+    moved = targets.clone()
+    t = moved[:, tp].unflatten(-1, (4, 3))
+    t[:, :2] = hands + 1.5 * (t[:, :2] - hands)
+    moved[:, tp] = t.flatten(-2)
+    want, got = m.step(phase, pose, m.control_for(pose, moved)), mg.step(phase, pose, control)
+    for k in ("phase", "pose", "cost"):
+        torch.testing.assert_close(got[k], want[k])
+    assert (mg.aim(control) - control).abs().max() > 0.1  # the block the network sees moved
+    assert (got["pose"] - m.step(phase, pose, control)["pose"]).abs().max() > 1e-5
+    assert m.aim(control) is control  # g = 1: the block itself
+
+
+def test_packed_files_take_step_settings_and_load_with_them(data_dir, tmp_path):
     import argparse
     from onerig.train.pack import pack_cli
     run = train(_cfg(data_dir, tmp_path, epochs=1, max_clips=8), progress=False)
@@ -100,13 +127,24 @@ def test_packed_files_take_a_position_blend_and_load_with_it(data_dir, tmp_path)
     out.mkdir()
     from onerig.train.pack import pack_run
     f = pack_run(run, out)
-    assert load_model(f).cfg.position_blend == 0.0
+    assert (load_model(f).cfg.position_blend, load_model(f).cfg.aim_gain) == (0.0, 1.0)
     weights = load_checkpoint(f)["state"]
-    pack_cli(argparse.Namespace(packed=[str(f)], position_blend=0.7, runs="", out=""))
-    assert load_model(f).cfg.position_blend == 0.7
+
+    def cli(**kw):
+        pack_cli(argparse.Namespace(**{"packed": [str(f)], "position_blend": None, "aim_gain": None,
+                                       "runs": "", "out": "", **kw}))
+    cli(position_blend=0.7)
+    assert (load_model(f).cfg.position_blend, load_model(f).cfg.aim_gain) == (0.7, 1.0)
+    cli(aim_gain=1.5)  # one setting at a time: the other one stays
+    assert (load_model(f).cfg.position_blend, load_model(f).cfg.aim_gain) == (0.7, 1.5)
     assert all(torch.equal(a, b) for a, b in zip(weights.values(), load_checkpoint(f)["state"].values()))
-    with pytest.raises(Exception, match="must be in"):
-        pack_cli(argparse.Namespace(packed=[str(f)], position_blend=1.0, runs="", out=""))
+    with pytest.raises(Exception, match=r"--position-blend must be a number in \[0, 1\), got 1.0"):
+        cli(position_blend=1.0)
+    with pytest.raises(Exception, match=r"--aim-gain must be a number in \[1, 4\], got 0.5"):
+        cli(aim_gain=0.5)
+    with pytest.raises(Exception, match="give one"):
+        cli()
+    assert (load_model(f).cfg.position_blend, load_model(f).cfg.aim_gain) == (0.7, 1.5)
 
 
 def _cfg(data_dir, tmp_path, **kw):

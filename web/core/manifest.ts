@@ -89,6 +89,8 @@ export interface ModelEntry {
   phase_blend: number;
   /** velocity-integrated position blend inside the step graph (0 off); informational */
   position_blend?: number;
+  /** the hands aim past their targets inside the step graph (the network sees their error times this; 1 off); informational */
+  aim_gain?: number;
   fps: number;
   training: { run: string; commit: string; profile: string; epochs: number; seed: number; core_from: string | null };
   metrics: Record<string, number | null> | null;

@@ -172,13 +172,15 @@ def validate_manifest(manifest: dict, where: str) -> None:
 
 
 def export_all(checkpoints: Path, data: Path, out: Path, fixtures: Path | None, only: list[str] | None = None,
-               workers: int = 2, meshes: Path | None = RIG_DIR) -> dict:
+               workers: int = 2, meshes: Path | None = RIG_DIR, cache: Path | None = None) -> dict:
     """fixtures None: no parity fixtures (an adapted user rig: `adapt`). meshes: where the rigs'
-    glTF files are (mesh_entry); None: no meshes."""
+    glTF files are (mesh_entry); None: no meshes. cache: a folder of full evaluations shared
+    with `results --packed` (eval.results.packed_metrics, same key), so a model is scored once
+    for both; None: evaluate without one."""
     stage_models = out.with_name(out.name + ".tmp")
     stage_fix = fixtures.with_name(fixtures.name + ".tmp") if fixtures is not None else stage_models / "fixtures"
     try:
-        return _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix, meshes)
+        return _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix, meshes, cache)
     finally:  # nothing half-written: the staging folders go, whatever happened
         for d in (stage_models, stage_fix):
             shutil.rmtree(d, ignore_errors=True)
@@ -195,13 +197,17 @@ def previous_entries(manifest: Path) -> dict:
 def _evaluate_packed(job) -> dict:
     """Worker: the headline test metrics of one packed checkpoint, scored on the pose the page
     draws (eval.DrawnPose: the contacts, jerk, skating and bone lengths of the skeleton on
-    screen). job = (checkpoint, dataset file)."""
+    screen). job = (checkpoint, dataset file, train config, cache folder or None)."""
     from onerig.train.checkpoint import load_model
-    checkpoint, data_file = job
+    checkpoint, data_file, tcfg, cache = job
+    if cache is not None:
+        from onerig.eval.results import packed_metrics
+        cache.mkdir(parents=True, exist_ok=True)
+        return headline(packed_metrics((checkpoint, tcfg), str(Path(data_file).parent), cache))
     return headline(evaluate(load_model(checkpoint), data_file, "test", drawn=True))
 
 
-def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix, meshes) -> dict:
+def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, stage_fix, meshes, cache) -> dict:
     import multiprocessing as mp
 
     from onerig.export.fixtures import feature_fixture, rollout_fixture, step_fixture
@@ -251,7 +257,7 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
         was = previous.get(mid, {})
         metrics = was["metrics"] if was.get("metrics_of") == key and was.get("metrics") else None
         if metrics is None:
-            to_evaluate.append((len(models), f, data_file))
+            to_evaluate.append((len(models), f, (data_file, tcfg)))
         models.append({
             "id": mid, "rig": rig_name, "technique": cfg["technique"], "cluster": cfg["cluster"],
             "mogen": cfg["mogen"], "start": STARTS[tcfg["experiment"]], "experiment": tcfg["experiment"],
@@ -259,7 +265,8 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
             "inputs": ins, "outputs": outs, "layout": input_layout(rig.num_joints),
             "state": {"layers": cfg["lstm_layers"], "hidden": cfg["hidden"]} if cfg["mogen"] == "lstm" else None,
             "experts": cfg["experts"] if cfg["mogen"] == "moe" else 0,
-            "phase_blend": cfg["phase_blend"], "position_blend": cfg.get("position_blend", 0.0), "fps": schema["fps"],
+            "phase_blend": cfg["phase_blend"], "position_blend": cfg.get("position_blend", 0.0), "aim_gain": cfg.get("aim_gain", 1.0),
+            "fps": schema["fps"],
             "training": {"run": f.stem, "commit": tcfg.get("commit") or p.get("commit", ""),
                          "profile": tcfg["profile"], "epochs": tcfg["epochs"], "seed": tcfg["seed"],
                          "core_from": p["core_from"] or None},
@@ -270,7 +277,7 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
     if to_evaluate:  # each evaluation is a closed-loop rollout of every test clip on one core
         print(f"evaluating {len(to_evaluate)} packed models on their test clips ({workers} at a time)",
               file=sys.stderr, flush=True)
-        jobs = [(f, d) for _, f, d in to_evaluate]
+        jobs = [(f, d, tcfg, cache) for _, f, (d, tcfg) in to_evaluate]
         with contextlib.ExitStack() as stack:
             if workers > 1 and len(jobs) > 1:
                 results = stack.enter_context(mp.get_context("spawn").Pool(
@@ -302,7 +309,7 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
 
 def export_cli(args) -> int:
     m = export_all(Path(args.checkpoints), Path(args.data), Path(args.out), Path(args.fixtures), args.only,
-                   args.workers)
+                   args.workers, cache=Path(args.cache) if args.cache else None)
     total = sum(x["bytes"] for x in m["models"])
     default = sum(x["bytes"] for x in m["models"] if x["id"] in m["default_view"])
     print(f"{len(m['models'])} models, {total / 1e6:.1f} MB in {args.out} (default view {default / 1e6:.1f} MB); "

@@ -55,6 +55,12 @@ class OMGConfig:
     # joints follow their own predicted velocity and the decoded positions pull them back; 0 off.
     # The data's velocities are exactly the frame differences of the root-space positions.
     position_blend: float = 0.0
+    # the hands aim past their targets: the network is given each hand's target moved out along
+    # the hand's error, target + (aim_gain - 1) * (target - hand), so it sees the error times
+    # aim_gain (a controller's proportional gain; 1 off). A network that stops a hand short of
+    # its target by a share of the distance then stops it nearer. An inference setting, like
+    # position_blend: training runs at 1; the feet's targets are left as they are.
+    aim_gain: float = 1.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -143,6 +149,19 @@ class OMG(nn.Module):
         the model's own pose back through this, which is how a moved target takes effect."""
         return torch.cat([control[..., :-N_COST], costs_from_pose(pose, control, self.cfg.joints, self.cfg.key)], -1)
 
+    def aim(self, control: torch.Tensor) -> torch.Tensor:
+        """X^V [..., 15K] as the network is given it (OMGConfig.aim_gain): the hands' cost_pos
+        (target - hand) times the gain and their target positions moved by the same error, so
+        the block stays consistent; rotations, their costs and the feet unchanged."""
+        g = self.cfg.aim_gain
+        if g == 1:
+            return control
+        lay = input_layout(self.cfg.joints)["control"]
+        tp, cp = lay["target_pos"][0], lay["cost_pos"][0]
+        err = control[..., cp:cp + 6]  # the two hands' (target - hand), keys 0 and 1
+        return torch.cat([control[..., :tp], control[..., tp:tp + 6] + (g - 1) * err, control[..., tp + 6:cp],
+                          g * err, control[..., cp + 6:]], -1)
+
     def blend_positions(self, pose: torch.Tensor, decoded: torch.Tensor) -> torch.Tensor:
         """The decoded pose [B, 12J] with its positions blended toward the input pose's moved on by
         the decoded velocities (OMGConfig.position_blend)."""
@@ -174,7 +193,7 @@ class OMG(nn.Module):
     def step(self, phase, pose, control, state=None):
         """One frame. Returns dict: phase, pose, cost, gating, state, z, z_next, reg (losses)."""
         z = self.encode(pose)
-        c = self.cost_enc(self.normalise(control, "V"))
+        c = self.cost_enc(self.normalise(self.aim(control), "V"))
         reg = {}
         if self.cluster is not None:
             psi, reg = self.cluster(z)

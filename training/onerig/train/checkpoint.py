@@ -204,6 +204,8 @@ def _size(limit: int):
     return lambda v, cfg: _int(v) and 1 <= v <= limit, f"an integer in 1..{limit}"
 
 
+AIM_GAIN_MAX = 4.0  # OMGConfig.aim_gain: beyond a few times the error a hand would fling past its target
+
 # field -> (test(value, config), what it must be): every field of OMGConfig (a test holds them equal).
 CONFIG_RULES = {
     "technique": (lambda v, cfg: isinstance(v, str) and v in TECHNIQUES, f"one of {', '.join(TECHNIQUES)}"),
@@ -224,6 +226,7 @@ CONFIG_RULES = {
                                                            for o in v), "a list of 3 finite numbers per joint"),
     "fps": (lambda v, cfg: _num(v) and v > 0, "a positive number"),
     "position_blend": (lambda v, cfg: _num(v) and 0 <= v < 1, "a number in [0, 1)"),
+    "aim_gain": (lambda v, cfg: _num(v) and 1 <= v <= AIM_GAIN_MAX, f"a number in [1, {AIM_GAIN_MAX:g}]"),
 }
 
 

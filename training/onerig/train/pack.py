@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from onerig.train.checkpoint import (CHECKPOINT, CheckpointError, deployed_state, is_packed, load_checkpoint,
+from onerig.train.checkpoint import (CHECKPOINT, CONFIG_RULES, CheckpointError, deployed_state, is_packed, load_checkpoint,
                                      run_summary, shared_prefixes)
 
 INT8_MIN_SIZE = 4096  # smaller tensors (biases, gate layers) stay fp16: int8 would save little
@@ -35,12 +35,11 @@ def pack_tensor(key: str, v: torch.Tensor):
     return v.half(), None
 
 
-def pack_run(run: Path, out: Path, position_blend: float | None = None) -> Path:
+def pack_run(run: Path, out: Path, position_blend: float | None = None, aim_gain: float | None = None) -> Path:
     ck = load_checkpoint(run / CHECKPOINT)
     train_cfg = json.loads(ck["config"])
     model_cfg = json.loads(ck["model_config"])
-    if position_blend is not None:
-        model_cfg["position_blend"] = position_blend
+    model_cfg.update(step_settings(position_blend, aim_gain))
     core_from = ""
     state = deployed_state(ck)
     if train_cfg["experiment"] == "E3":
@@ -61,14 +60,26 @@ def pack_run(run: Path, out: Path, position_blend: float | None = None) -> Path:
     return dst
 
 
-def set_position_blend(packed: Path, blend: float) -> None:
-    """Rewrite a packed checkpoint's model config with OMGConfig.position_blend = blend (an
-    inference setting: the weights are untouched). Atomic: the file is whole, old or new."""
+def step_settings(position_blend: float | None = None, aim_gain: float | None = None) -> dict:
+    """The inference settings of a packed model's step that are given (OMGConfig.position_blend,
+    OMGConfig.aim_gain), checked: a CheckpointError names the one out of range."""
+    given = {k: v for k, v in (("position_blend", position_blend), ("aim_gain", aim_gain)) if v is not None}
+    for k, v in given.items():
+        test, what = CONFIG_RULES[k]
+        if not test(v, {}):
+            raise CheckpointError(f"pack: --{k.replace('_', '-')} must be {what}, got {v}")
+    return given
+
+
+def set_step_settings(packed: Path, position_blend: float | None = None, aim_gain: float | None = None) -> None:
+    """Rewrite a packed checkpoint's model config with the given inference settings (the weights
+    are untouched). Atomic: the file is whole, old or new."""
+    settings = step_settings(position_blend, aim_gain)
     p = load_checkpoint(packed)
     if not is_packed(p):
         raise CheckpointError(f"{packed}: not a packed checkpoint (no state/scales)")
     cfg = json.loads(p["model_config"])
-    cfg["position_blend"] = blend
+    cfg.update(settings)
     p["model_config"] = json.dumps(cfg)
     tmp = packed.with_name(packed.name + ".tmp")
     torch.save(p, tmp)
@@ -76,14 +87,13 @@ def set_position_blend(packed: Path, blend: float) -> None:
 
 
 def pack_cli(args) -> int:
-    if args.position_blend is not None and not 0 <= args.position_blend < 1:
-        raise CheckpointError(f"pack: --position-blend must be in [0, 1), got {args.position_blend}")
-    if args.packed:  # only the setting, on files already packed
-        if args.position_blend is None:
-            raise CheckpointError("pack: --packed rewrites the --position-blend of packed files; give it")
+    settings = step_settings(args.position_blend, args.aim_gain)
+    if args.packed:  # only the settings, on files already packed
+        if not settings:
+            raise CheckpointError("pack: --packed rewrites the --position-blend or --aim-gain of packed files; give one")
         for f in args.packed:
-            set_position_blend(Path(f), args.position_blend)
-            print(f"{f}: position blend {args.position_blend}")
+            set_step_settings(Path(f), **settings)
+            print(f"{f}: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in settings.items()))
         return 0
     runs, out = Path(args.runs), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -91,7 +101,7 @@ def pack_cli(args) -> int:
     keep = [r for r in summary["runs"] if "fc-cat" not in r or f"fc-cat-{summary['fc_cat_cluster']}-" in r]
     total = 0
     for name in keep:
-        dst = pack_run(runs / name, out, args.position_blend)
+        dst = pack_run(runs / name, out, args.position_blend, args.aim_gain)
         total += dst.stat().st_size
         print(f"{dst}: {dst.stat().st_size / 1e6:.2f} MB")
     print(f"{len(keep)} models, {total / 1e6:.1f} MB in {out}")
