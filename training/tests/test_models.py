@@ -72,16 +72,21 @@ def test_phase_update_uses_the_configured_blend():
     torch.testing.assert_close(out["phase"], phase)  # blend 1: the previous phase only
 
 
-def test_position_blend_moves_the_input_positions_by_the_decoded_velocities():
-    """blend a: positions = a (input positions + decoded velocities / fps) + (1 - a) decoded
-    positions; rotations and velocities are the decoded ones; a = 0 is the plain step."""
-    from onerig.data.features import input_layout
+def _plain_and_set(**setting):
+    """R1, an FE-MoE and the same weights with one step setting changed, and random inputs."""
     rig = load_rig("R1")
     j = rig.num_joints
     torch.manual_seed(0)
     m = build("fe-moe", j, rig.selected_joints, rig.key_joints).eval()
     torch.manual_seed(0)
-    mb = build("fe-moe", j, rig.selected_joints, rig.key_joints, position_blend=0.7).eval()
+    return rig, j, m, build("fe-moe", j, rig.selected_joints, rig.key_joints, **setting).eval()
+
+
+def test_position_blend_moves_the_input_positions_by_the_decoded_velocities():
+    """blend a: positions = a (input positions + decoded velocities / fps) + (1 - a) decoded
+    positions; rotations and velocities are the decoded ones; a = 0 is the plain step."""
+    from onerig.data.features import input_layout
+    rig, j, m, mb = _plain_and_set(position_blend=0.7)
     phase, pose, control = torch.randn(3, 8), torch.randn(3, 12 * j), torch.randn(3, 60)
     plain, blended = m.step(phase, pose, control)["pose"], mb.step(phase, pose, control)["pose"]
     lay = input_layout(j)["pose"]
@@ -97,12 +102,7 @@ def test_aim_gain_is_the_plain_step_given_each_hand_a_target_moved_out_along_its
     targets are hand + g (target - hand), costs recomputed from the pose (control_for); the
     feet's targets and every rotation are unchanged; g = 1 is the plain step."""
     from onerig.data.features import input_layout, joint_positions
-    rig = load_rig("R1")
-    j = rig.num_joints
-    torch.manual_seed(0)
-    m = build("fe-moe", j, rig.selected_joints, rig.key_joints).eval()
-    torch.manual_seed(0)
-    mg = build("fe-moe", j, rig.selected_joints, rig.key_joints, aim_gain=1.5).eval()
+    rig, j, m, mg = _plain_and_set(aim_gain=1.5)
     phase, pose, targets = torch.randn(3, 8), torch.randn(3, 12 * j), torch.randn(3, 60)
     control = m.control_for(pose, targets)
     tp = slice(*input_layout(j)["control"]["target_pos"])
