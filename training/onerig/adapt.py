@@ -108,7 +108,7 @@ def adapt(a: Adapt) -> dict:
     from onerig.train.checkpoint import CheckpointError
     from onerig.train.config import TrainConfig
     from onerig.train.loop import train
-    from onerig.train.pack import pack_run
+    from onerig.train.pack import STEP_SETTINGS, pack_run
 
     t0 = time.monotonic()
     deadline = t0 + 60.0 * a.minutes
@@ -206,7 +206,7 @@ def adapt(a: Adapt) -> dict:
     # the core's step settings (the position blend that smooths the shipped models' motion, the
     # hands' aim gain)
     core_cfg = json.loads(torch.load(a.core, map_location="cpu", weights_only=True)["model_config"])
-    pack_run(tr_run, packed, position_blend=core_cfg.get("position_blend", 0.0), aim_gain=core_cfg.get("aim_gain", 1.0))
+    pack_run(tr_run, packed, **{k: core_cfg[k] for k in STEP_SETTINGS if k in core_cfg})
     stage = work / "export"
     # a .glb's own skinned mesh goes along (export.mesh_entry): the page can draw it posed
     exported = export_all(packed, data, stage, None, only=[mid], workers=1, meshes=a.file.resolve().parent)

@@ -310,8 +310,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="velocity-integrated position blend of the packed models' step (OMGConfig.position_blend, 0 off)")
     s.add_argument("--aim-gain", type=float, metavar="G",
                    help="the hands aim past their targets: the network sees their error times G (OMGConfig.aim_gain, 1 off)")
+    s.add_argument("--aim-limit", type=float, metavar="M",
+                   help="the aim's extra offset is at most M metres long (OMGConfig.aim_limit, 0 no limit)")
     s.add_argument("--packed", nargs="+", metavar="FILE",
-                   help="set --position-blend / --aim-gain on these packed checkpoints instead of packing runs")
+                   help="set --position-blend / --aim-gain / --aim-limit on these packed checkpoints instead of packing runs")
     s.set_defaults(func=cmd_pack)
 
     s = sub.add_parser("results", help="evaluate the demo set and write the transfer table (results/)")

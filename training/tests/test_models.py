@@ -119,6 +119,29 @@ def test_aim_gain_is_the_plain_step_given_each_hand_a_target_moved_out_along_its
     assert m.aim(control) is control  # g = 1: the block itself
 
 
+def test_aim_limit_bounds_the_extra_offset_and_keeps_the_hand_where_it_is():
+    """aim_limit L: each hand's extra offset (aimed target - target) is (g - 1) (target - hand)
+    where that is shorter than L, else L long in the same direction; the hand the block implies
+    (target - cost) is unchanged, and so are the feet and the rotations."""
+    from onerig.data.features import input_layout
+    rig, j, m, mg = _plain_and_set(aim_gain=1.5, aim_limit=0.1)
+    lay = input_layout(j)["control"]
+    tp, cp = slice(*lay["target_pos"]), slice(*lay["cost_pos"])
+    control = torch.randn(64, 60) * torch.logspace(-2, 0, 64)[:, None]  # errors from 1 cm to metres
+    aimed = mg.aim(control)
+    extra = (aimed[:, tp] - control[:, tp]).unflatten(-1, (4, 3))
+    err = control[:, cp].unflatten(-1, (4, 3))
+    want = 0.5 * err[:, :2]
+    long = want.norm(dim=-1, keepdim=True) > 0.1
+    want = torch.where(long, want / want.norm(dim=-1, keepdim=True) * 0.1, want)
+    torch.testing.assert_close(extra[:, :2], want)
+    assert long.any() and (~long).any()
+    torch.testing.assert_close(aimed[:, tp] - aimed[:, cp], control[:, tp] - control[:, cp])  # the hand
+    torch.testing.assert_close(extra[:, 2:], torch.zeros_like(extra[:, 2:]))  # the feet
+    for block in ("target_rot", "cost_rot"):
+        torch.testing.assert_close(aimed[:, slice(*lay[block])], control[:, slice(*lay[block])])
+
+
 def test_packed_files_take_step_settings_and_load_with_them(data_dir, tmp_path):
     import argparse
     from onerig.train.pack import pack_cli
@@ -135,8 +158,9 @@ def test_packed_files_take_step_settings_and_load_with_them(data_dir, tmp_path):
                                        "runs": "", "out": "", **kw}))
     cli(position_blend=0.7)
     assert (load_model(f).cfg.position_blend, load_model(f).cfg.aim_gain) == (0.7, 1.0)
-    cli(aim_gain=1.5)  # one setting at a time: the other one stays
-    assert (load_model(f).cfg.position_blend, load_model(f).cfg.aim_gain) == (0.7, 1.5)
+    cli(aim_gain=1.5)  # one setting at a time: the others stay
+    cli(aim_limit=0.1)
+    assert (load_model(f).cfg.position_blend, load_model(f).cfg.aim_gain, load_model(f).cfg.aim_limit) == (0.7, 1.5, 0.1)
     assert all(torch.equal(a, b) for a, b in zip(weights.values(), load_checkpoint(f)["state"].values()))
     with pytest.raises(Exception, match=r"--position-blend must be a number in \[0, 1\), got 1.0"):
         cli(position_blend=1.0)

@@ -91,6 +91,8 @@ export interface ModelEntry {
   position_blend?: number;
   /** the hands aim past their targets inside the step graph (the network sees their error times this; 1 off); informational */
   aim_gain?: number;
+  /** the aim's extra offset is at most this many metres long (0: no limit); informational */
+  aim_limit?: number;
   fps: number;
   training: { run: string; commit: string; profile: string; epochs: number; seed: number; core_from: string | null };
   metrics: Record<string, number | null> | null;

@@ -266,6 +266,7 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
             "state": {"layers": cfg["lstm_layers"], "hidden": cfg["hidden"]} if cfg["mogen"] == "lstm" else None,
             "experts": cfg["experts"] if cfg["mogen"] == "moe" else 0,
             "phase_blend": cfg["phase_blend"], "position_blend": cfg.get("position_blend", 0.0), "aim_gain": cfg.get("aim_gain", 1.0),
+            "aim_limit": cfg.get("aim_limit", 0.0),
             "fps": schema["fps"],
             "training": {"run": f.stem, "commit": tcfg.get("commit") or p.get("commit", ""),
                          "profile": tcfg["profile"], "epochs": tcfg["epochs"], "seed": tcfg["seed"],

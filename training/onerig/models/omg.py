@@ -56,11 +56,14 @@ class OMGConfig:
     # The data's velocities are exactly the frame differences of the root-space positions.
     position_blend: float = 0.0
     # the hands aim past their targets: the network is given each hand's target moved out along
-    # the hand's error, target + (aim_gain - 1) * (target - hand), so it sees the error times
-    # aim_gain (a controller's proportional gain; 1 off). A network that stops a hand short of
-    # its target by a share of the distance then stops it nearer. An inference setting, like
-    # position_blend: training runs at 1; the feet's targets are left as they are.
+    # the hand's error, target + (aim_gain - 1) * (target - hand), that extra offset at most
+    # aim_limit metres long (0: no limit), so near its target it sees the error times aim_gain
+    # (a controller's proportional gain; 1 off). A network that stops a hand short of its target
+    # by a share of the distance then stops it nearer, and a hand far from its target is not
+    # sent after a point far beyond it. Inference settings, like position_blend: training runs
+    # at 1; the feet's targets are left as they are.
     aim_gain: float = 1.0
+    aim_limit: float = 0.0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -150,17 +153,22 @@ class OMG(nn.Module):
         return torch.cat([control[..., :-N_COST], costs_from_pose(pose, control, self.cfg.joints, self.cfg.key)], -1)
 
     def aim(self, control: torch.Tensor) -> torch.Tensor:
-        """X^V [..., 15K] as the network is given it (OMGConfig.aim_gain): the hands' cost_pos
-        (target - hand) times the gain and their target positions moved by the same error, so
-        the block stays consistent; rotations, their costs and the feet unchanged."""
-        g = self.cfg.aim_gain
+        """X^V [..., 15K] as the network is given it (OMGConfig.aim_gain, aim_limit): each hand's
+        target position and its cost_pos (target - hand) moved by the same extra offset, so the
+        block stays consistent; rotations, their costs and the feet unchanged."""
+        g, limit = self.cfg.aim_gain, self.cfg.aim_limit
         if g == 1:
             return control
         lay = input_layout(self.cfg.joints)["control"]
         tp, cp = lay["target_pos"][0], lay["cost_pos"][0]
         err = control[..., cp:cp + 6]  # the two hands' (target - hand), keys 0 and 1
-        return torch.cat([control[..., :tp], control[..., tp:tp + 6] + (g - 1) * err, control[..., tp + 6:cp],
-                          g * err, control[..., cp + 6:]], -1)
+        extra = (g - 1) * err
+        if limit > 0:
+            e = extra.unflatten(-1, (2, 3))
+            e = e * (limit / e.norm(dim=-1, keepdim=True).clamp_min(1e-9)).clamp(max=1.0)
+            extra = e.flatten(-2)
+        return torch.cat([control[..., :tp], control[..., tp:tp + 6] + extra, control[..., tp + 6:cp],
+                          err + extra, control[..., cp + 6:]], -1)
 
     def blend_positions(self, pose: torch.Tensor, decoded: torch.Tensor) -> torch.Tensor:
         """The decoded pose [B, 12J] with its positions blended toward the input pose's moved on by

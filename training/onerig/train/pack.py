@@ -35,11 +35,12 @@ def pack_tensor(key: str, v: torch.Tensor):
     return v.half(), None
 
 
-def pack_run(run: Path, out: Path, position_blend: float | None = None, aim_gain: float | None = None) -> Path:
+def pack_run(run: Path, out: Path, **settings) -> Path:
+    """settings: the step's inference settings to pack with (STEP_SETTINGS; None: as trained)."""
     ck = load_checkpoint(run / CHECKPOINT)
     train_cfg = json.loads(ck["config"])
     model_cfg = json.loads(ck["model_config"])
-    model_cfg.update(step_settings(position_blend, aim_gain))
+    model_cfg.update(step_settings(**settings))
     core_from = ""
     state = deployed_state(ck)
     if train_cfg["experiment"] == "E3":
@@ -60,10 +61,14 @@ def pack_run(run: Path, out: Path, position_blend: float | None = None, aim_gain
     return dst
 
 
-def step_settings(position_blend: float | None = None, aim_gain: float | None = None) -> dict:
-    """The inference settings of a packed model's step that are given (OMGConfig.position_blend,
-    OMGConfig.aim_gain), checked: a CheckpointError names the one out of range."""
-    given = {k: v for k, v in (("position_blend", position_blend), ("aim_gain", aim_gain)) if v is not None}
+# OMGConfig fields that change how a trained model steps, not its weights: settable on packed files
+STEP_SETTINGS = ("position_blend", "aim_gain", "aim_limit")
+
+
+def step_settings(**settings) -> dict:
+    """The inference settings of a packed model's step that are given (not None; STEP_SETTINGS),
+    checked: a CheckpointError names the one out of range."""
+    given = {k: v for k, v in settings.items() if v is not None}
     for k, v in given.items():
         test, what = CONFIG_RULES[k]
         if not test(v, {}):
@@ -71,10 +76,10 @@ def step_settings(position_blend: float | None = None, aim_gain: float | None = 
     return given
 
 
-def set_step_settings(packed: Path, position_blend: float | None = None, aim_gain: float | None = None) -> None:
+def set_step_settings(packed: Path, **settings) -> None:
     """Rewrite a packed checkpoint's model config with the given inference settings (the weights
     are untouched). Atomic: the file is whole, old or new."""
-    settings = step_settings(position_blend, aim_gain)
+    settings = step_settings(**settings)
     p = load_checkpoint(packed)
     if not is_packed(p):
         raise CheckpointError(f"{packed}: not a packed checkpoint (no state/scales)")
@@ -87,10 +92,11 @@ def set_step_settings(packed: Path, position_blend: float | None = None, aim_gai
 
 
 def pack_cli(args) -> int:
-    settings = step_settings(args.position_blend, args.aim_gain)
+    settings = step_settings(**{k: getattr(args, k, None) for k in STEP_SETTINGS})
     if args.packed:  # only the settings, on files already packed
         if not settings:
-            raise CheckpointError("pack: --packed rewrites the --position-blend or --aim-gain of packed files; give one")
+            raise CheckpointError("pack: --packed rewrites the --position-blend, --aim-gain or --aim-limit of packed "
+                                  "files; give one")
         for f in args.packed:
             set_step_settings(Path(f), **settings)
             print(f"{f}: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in settings.items()))
@@ -101,7 +107,7 @@ def pack_cli(args) -> int:
     keep = [r for r in summary["runs"] if "fc-cat" not in r or f"fc-cat-{summary['fc_cat_cluster']}-" in r]
     total = 0
     for name in keep:
-        dst = pack_run(runs / name, out, args.position_blend, args.aim_gain)
+        dst = pack_run(runs / name, out, **settings)
         total += dst.stat().st_size
         print(f"{dst}: {dst.stat().st_size / 1e6:.2f} MB")
     print(f"{len(keep)} models, {total / 1e6:.1f} MB in {out}")
