@@ -13,15 +13,19 @@ so an interrupted adapt resumes where it stopped (a training stage mid-way resum
   1 import    the rig file (rigs.importers; its one-line errors, exit 2)     -> rig.json
   2 data      its IK reaching data (the bundled rigs' generator, --clips)   -> data/NAME.npz + report
   3 ae        its autoencoder on the 16 % subset (E0, the cpu profile)      -> runs/NAME-fe-moe-E0-sub16-...
-  4 transfer  E4 from R1's core, the default view's budget, stopped at the time budget
+  4 transfer  E4 from R1's core, the default view's recipe, its schedule fitted to the time left
   5 evaluate  its ONNX step graph (checked against PyTorch as `export` does) and the drawn pose
               on held-out test clips against the data's own contact: one table
   6 export    the graph and its manifest entries (rig and model) merged into OUT/manifest.json
               (the bundled manifest is never touched)
 
---minutes is the budget of the whole command: the transfer stops (after the epoch in which its
-deadline passes) early enough to leave the evaluation and export their measured share. Run it
-again with a larger --minutes and a transfer that its budget stopped early trains on.
+--minutes is the budget of the whole command: the transfer ends early enough to leave the
+evaluation and export their measured share. Where its recipe's epochs do not all fit, its
+schedule is fitted to the ones that do (train.loop.fit_schedule: after three epochs, from their
+time; the learning-rate decay scaled with them, so the shorter run ends its schedule instead of
+being cut in its middle), and it still stops at its deadline if the machine slows down. Run it
+again with a larger --minutes and a transfer that was shortened trains again, fitted to the new
+budget; one its deadline stopped trains on.
 """
 from __future__ import annotations
 
@@ -40,9 +44,11 @@ from onerig.files import write_text_atomic
 CORE = Path(__file__).resolve().parents[1] / "checkpoints" / "R1-fe-moe-E1-cpu-s2021.pt"
 STAGES = ("import", "data", "ae", "transfer", "evaluate", "export")
 STATE = "adapt.json"
-# seconds kept for the evaluation and export after the transfer's deadline (measured here: an
-# evaluation of 48 test clips and an export of one model take about a minute on a busy core)
-RESERVE_S = 75.0
+# seconds kept for the evaluation and export after the transfer's deadline: they took 10-15 s
+# on the machine alone (the whole command 235 s of 300 with 75 s kept: the fitted transfer ends
+# at its deadline) and about a minute on a busy core, which the budget's one minute of slack
+# covers (the issue's line: the budget plus a minute)
+RESERVE_S = 25.0
 BF16_MIN_S = 240.0  # the transfer trains on the bf16 path only with at least this long left
 
 
@@ -177,20 +183,30 @@ def adapt(a: Adapt) -> dict:
     tr = TrainConfig(model="fe-moe", rig=rig.name, experiment=a.experiment, profile=a.profile, data=str(data),
                      runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run), precision=precision)
     was = stages.done.get("transfer")
-    # a rerun with a larger budget goes on training a transfer that its budget stopped early
-    if was is None or (was["epochs"] < was["of"] and a.minutes > was.get("minutes", 0)):
+    planned = tr.resolved().epochs
+    # the transfer's schedule is fitted to the time left (loop.fit_schedule: fewer epochs, the
+    # learning-rate decay scaled with them). A rerun with a larger budget goes on training a
+    # transfer that its deadline stopped early, and trains a shortened one again from its start,
+    # fitted to the new budget (a schedule that decayed its learning rate early cannot be lengthened)
+    larger = was is not None and a.minutes > was.get("minutes", 0)
+    shortened = was is not None and was["of"] < was.get("planned", was["of"])
+    if larger and shortened:
+        shutil.rmtree(runs / was["run"], ignore_errors=True)
+    if was is None or (larger and (shortened or was["epochs"] < was["of"])):
         stages.done.pop("export", None)
         _say(4, "transfer", f"{max(0, left):.0f} s left for it ({precision or tr.resolved().precision})")
         try:
-            tr_run = train(tr, deadline=max(time.monotonic() + 1.0, deadline - RESERVE_S), threads=cores)
+            tr_run = train(tr, deadline=max(time.monotonic() + 1.0, deadline - RESERVE_S), threads=cores, fit=True)
         except CheckpointError as e:
             raise AdaptError(f"{a.core}: {e}") from None
         ck = torch.load(tr_run / "checkpoint.pt", map_location="cpu", weights_only=True)
         stages.finish("transfer", {"run": tr_run.name, "epochs": int(ck["epoch"]),
-                                   "of": tr.resolved().epochs, "minutes": a.minutes})
+                                   "of": int(json.loads(ck["config"])["epochs"]), "planned": planned,
+                                   "minutes": a.minutes})
     info = stages.done["transfer"]
     tr_run = runs / info["run"]
-    _say(4, "transfer", f"{tr_run.name}: {info['epochs']} of {info['of']} epochs in the budget")
+    fitted = f", its schedule fitted to them (the profile's: {info['planned']})" if info["of"] < info.get("planned", info["of"]) else ""
+    _say(4, "transfer", f"{tr_run.name}: {info['epochs']} of {info['of']} epochs in the budget{fitted}")
 
     # 5 evaluate: export the packed model (as the page runs it) into a staging folder, which
     # checks its ONNX graph against PyTorch and scores its drawn pose on the test clips

@@ -1,4 +1,5 @@
 """`python -m onerig adapt`: a rig file in, a model the page loads out; resume, bad input, roles."""
+import dataclasses
 import hashlib
 import json
 import subprocess
@@ -68,6 +69,27 @@ def test_adapt_resumes_without_redoing_finished_stages(adapted, monkeypatch):
     assert {p: p.stat().st_mtime_ns for p in run.rglob("checkpoint.pt")} == before
     assert onnx.stat().st_mtime_ns > t
     assert [m["id"] for m in json.loads((a.out / "manifest.json").read_text())["models"]] == ["r4-fe-moe-E4"]
+
+
+def test_a_larger_budget_trains_a_shortened_transfer_again_and_the_same_budget_does_not(adapted):
+    """The transfer's schedule is fitted to the budget (loop.fit_schedule); the tiny profile's two
+    epochs always fit, so the stage record says what a 5-minute run on a slow CPU leaves: 40 of
+    200 epochs, complete."""
+    a, _ = adapted
+    state_file = a.work / "r4" / ad.STATE
+    state = json.loads(state_file.read_text())
+    rec = state["done"]["transfer"]
+    assert (rec["epochs"], rec["of"], rec["planned"], rec["minutes"]) == (2, 2, 2, a.minutes)
+    run = a.work / "r4" / "runs" / rec["run"] / "checkpoint.pt"
+    t = run.stat().st_mtime_ns
+    state["done"]["transfer"] = {**rec, "planned": 200}  # shortened to its budget
+    state_file.write_text(json.dumps(state))
+    ad.adapt(a)  # the same budget: nothing trains again
+    assert run.stat().st_mtime_ns == t
+    ad.adapt(dataclasses.replace(a, minutes=a.minutes + 1))  # a larger one: trained again from its start
+    assert run.stat().st_mtime_ns > t
+    rec = json.loads(state_file.read_text())["done"]["transfer"]
+    assert (rec["epochs"], rec["of"], rec["planned"], rec["minutes"]) == (2, 2, 2, a.minutes + 1)
 
 
 def test_a_second_rig_joins_the_user_manifest(adapted, tmp_path):

@@ -421,6 +421,40 @@ def batches_per_epoch(cfg: TrainConfig, train_x: torch.Tensor) -> int:
     return (n + per - 1) // per
 
 
+# A time-budgeted run (`adapt`: train(..., deadline, fit=True)) fits its schedule to its deadline,
+# once, after FIT_AFTER epochs, from the mean time of the epochs this call trained after its
+# first (which carries the warm-up): where fewer epochs than its budget's fit, the run is
+# shortened to them and its learning-rate decay and autoregression milestones are scaled with it, so it ends its schedule (the learning rate
+# decayed as far as the full run's) instead of being cut in its middle at a high learning rate.
+# Measured on R3's E4 from R1's core, 40 of 200 epochs (docs/training.md, "Adapting on a
+# budget"): reactive contact of the drawn hand on the validation clips 0.587 fitted, 0.475 cut.
+# The fitted schedule is the run's config from then on: it is checkpointed with it and resumes
+# with it (train(..., fit=True) takes a stored shorter schedule over the profile's).
+FIT_AFTER = 3
+# an epoch is reckoned this much longer than measured. 1: epochs vary by +-15 % here, so an
+# estimate from two of them is as often long as short; a short one leaves time unused (R3 on two
+# threads: 5.0 s measured, then 4.4 s on average, 37 s of a 5-minute budget left over with 1.05),
+# a long one has the deadline stop the run a few epochs before its end, at a learning rate already
+# decayed, which costs little
+FIT_MARGIN = 1.0
+
+
+def fit_schedule(cfg: TrainConfig, done: int, seconds_per_epoch: float, seconds_left: float) -> TrainConfig:
+    """cfg shortened to the epochs that fit in seconds_left after `done` epochs (at least one
+    more, which validates), its lr_step and its milestones not yet passed scaled by the same
+    factor; cfg itself where every epoch fits."""
+    fit = done + max(1, int(seconds_left // (seconds_per_epoch * FIT_MARGIN)))
+    if fit >= cfg.epochs:
+        return cfg
+    k = fit / cfg.epochs
+    return dataclasses.replace(
+        cfg, epochs=fit, lr_step=max(1, round(cfg.lr_step * k)),
+        ar_milestones=tuple(m if m <= done else min(fit, max(done + 1, round(m * k))) for m in cfg.ar_milestones))
+
+
+SCHEDULE = ("epochs", "lr_step", "ar_milestones")  # what fit_schedule changes
+
+
 LOCK = "train.lock"  # in a run folder: locked by the process training it
 # The validation loss is computed every VALIDATE_EVERY epochs and at the last one: a teacher-
 # forced pass over the 96 validation clips costs about 1 s here, as much as an E4 epoch's five
@@ -466,42 +500,64 @@ def run_lock(folder: Path):
 
 
 def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None = None,
-          deadline: float | None = None, threads: int | None = None) -> Path:
+          deadline: float | None = None, threads: int | None = None, fit: bool = False) -> Path:
     """Train (or resume) one run; returns its folder. stop_after_epoch simulates an interruption;
     deadline (a time.monotonic() value) stops after the epoch in which it passes, checkpointed
-    like an interruption (a time-budgeted run: `adapt`). threads: torch's threads for it (None:
-    ONERIG_THREADS, else 1)."""
+    like an interruption (a time-budgeted run: `adapt`); with fit, the schedule is first fitted
+    to it (fit_schedule). threads: torch's threads for it (None: ONERIG_THREADS, else 1)."""
     cfg = cfg.resolved()
     _dataset_file(cfg.data, cfg.rig)  # before the run folder is made: a missing dataset leaves none
     device_of(cfg)  # and a missing GPU
     folder = Path(cfg.runs) / cfg.run_name()
     folder.mkdir(parents=True, exist_ok=True)
     with run_lock(folder):
-        return _train(cfg, progress, stop_after_epoch, deadline, threads)
+        return _train(cfg, progress, stop_after_epoch, deadline, threads, fit)
+
+
+def _write_config(r: Run) -> None:
+    """The run folder's config.json: the train config it trains on (its schedule fitted, if it was) and the model's."""
+    write_text_atomic(r.folder / CONFIG, json.dumps({"train": r.cfg.to_dict(), "model": r.model.cfg.to_dict()}, indent=1))
 
 
 def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadline: float | None,
-           threads: int | None) -> Path:
+           threads: int | None, fit: bool = False) -> Path:
     from tqdm import tqdm
 
     # torch's threads: one by default, as `train-set` and `grid` run several runs side by side
     torch.set_num_threads(threads or int(os.environ.get("ONERIG_THREADS", "1")))
     ck = resume_checkpoint(Path(cfg.runs) / cfg.run_name())  # loaded once: its precision, then its state
+    if fit and ck is not None:  # a run fitted to an earlier budget resumes on the schedule it was fitted to
+        stored = json.loads(ck["config"])
+        if stored.get("epochs", cfg.epochs) < cfg.epochs:
+            cfg = dataclasses.replace(cfg, **{k: tuple(stored[k]) if k == "ar_milestones" else stored[k] for k in SCHEDULE})
     r = setup(cfg, ck)
     cfg = r.cfg  # in the precision it trains in here
     resume(r, ck)
     del ck
-    write_text_atomic(r.folder / CONFIG, json.dumps({"train": cfg.to_dict(), "model": r.model.cfg.to_dict()},
-                                                    indent=1))
+    _write_config(r)
     batches = batches_per_epoch(cfg, r.train_x)
     plotted = saved = time.monotonic()  # when loss.png was last drawn, the checkpoint last written
     last = False  # this call trained the final epoch and wrote its curves (else, resumed at its end, it writes them)
+    took: list[float] = []  # seconds of each epoch this call trained (fit_schedule's measure)
     with tqdm(total=cfg.epochs * batches, initial=r.epoch * batches, disable=not progress, desc=cfg.run_name(),
               unit="batch") as bar:
         while r.epoch < cfg.epochs:
             validate_now = r.epoch + 1 == cfg.epochs or (r.epoch + 1) % VALIDATE_EVERY == 0
+            began = time.monotonic()
             r.history.append(train_epoch(r, bar, validate_now))
             r.epoch += 1
+            took.append(time.monotonic() - began)
+            if fit and deadline is not None and r.epoch == FIT_AFTER < cfg.epochs:
+                per = sum(took[1:]) / len(took[1:]) if len(took) > 1 else took[0]
+                fitted = fit_schedule(cfg, r.epoch, per, deadline - time.monotonic())
+                if fitted is not cfg:
+                    print(f"{cfg.run_name()}: {fitted.epochs} of its {cfg.epochs} epochs fit in the time left; its "
+                          f"schedule is fitted to them (learning rate x{cfg.lr_gamma} every {fitted.lr_step} steps, "
+                          f"not {cfg.lr_step})", file=sys.stderr)
+                    cfg = r.cfg = fitted
+                    r.sched.step_size = cfg.lr_step
+                    _write_config(r)
+                    bar.total = cfg.epochs * batches
             last = r.epoch == cfg.epochs
             stop = ((stop_after_epoch is not None and r.epoch >= stop_after_epoch)
                     or (deadline is not None and time.monotonic() >= deadline and not last))
