@@ -60,7 +60,10 @@ describe('first frame and model loading', () => {
     expect(first, 'first drawn pose (ms after navigation; 2 s is the aim on an unloaded machine)').toBeLessThan(20_000);
     expect(frameIn, 'the first frame arrives before its pose is drawn').toBeLessThanOrEqual(first);
 
-    // on demand: paused and untouched, nothing is drawn; a new target draws it again; playing draws
+    // on demand: paused and untouched, nothing is drawn; a new target draws it again; playing draws.
+    // First the whole view is loaded (the first pose can come while later models, the robot's
+    // mesh and the camera's framing still arrive, each of which draws a frame)
+    await page.evaluate(() => (window as any).oneRig.ready);
     const drawn = (ms: number) => page.evaluate(async (t) => {
       const st = (window as any).oneRig.view.stage, n = st.rendered;
       await new Promise((r) => setTimeout(r, t));
