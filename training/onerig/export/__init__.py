@@ -37,6 +37,7 @@ from onerig.models.omg import OMG, OMGConfig
 from onerig.rigs import RIG_DIR, Rig, parse_rig
 from onerig.rigs.importers import pack_glb
 from onerig.train.checkpoint import read_packed, unpack_state
+from onerig.train.pack import STEP_SETTINGS
 
 MANIFEST_FORMAT = "onerig.manifest"
 MANIFEST_VERSION = 1
@@ -265,8 +266,9 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
             "inputs": ins, "outputs": outs, "layout": input_layout(rig.num_joints),
             "state": {"layers": cfg["lstm_layers"], "hidden": cfg["hidden"]} if cfg["mogen"] == "lstm" else None,
             "experts": cfg["experts"] if cfg["mogen"] == "moe" else 0,
-            "phase_blend": cfg["phase_blend"], "position_blend": cfg.get("position_blend", 0.0), "aim_gain": cfg.get("aim_gain", 1.0),
-            "aim_limit": cfg.get("aim_limit", 0.0),
+            "phase_blend": cfg["phase_blend"],
+            # the step settings (pack.STEP_SETTINGS), a file packed before one existed at its default
+            **{k: cfg.get(k, getattr(OMGConfig, k)) for k in STEP_SETTINGS},
             "fps": schema["fps"],
             "training": {"run": f.stem, "commit": tcfg.get("commit") or p.get("commit", ""),
                          "profile": tcfg["profile"], "epochs": tcfg["epochs"], "seed": tcfg["seed"],
