@@ -113,6 +113,7 @@ def adapt(a: Adapt) -> dict:
     from onerig.rigs.importers import import_rig
     from onerig.train.checkpoint import CheckpointError
     from onerig.train.config import TrainConfig
+    from onerig.train.fast import effective_precision
     from onerig.train.loop import train
     from onerig.train.pack import STEP_SETTINGS, pack_run
 
@@ -194,7 +195,9 @@ def adapt(a: Adapt) -> dict:
         shutil.rmtree(runs / was["run"], ignore_errors=True)
     if was is None or (larger and (shortened or was["epochs"] < was["of"])):
         stages.done.pop("export", None)
-        _say(4, "transfer", f"{max(0, left):.0f} s left for it ({precision or tr.resolved().precision})")
+        # the precision it trains in here: bf16 falls back to fp32 on a CPU without it
+        prec = effective_precision(precision or tr.resolved().precision, tr.device)
+        _say(4, "transfer", f"{max(0, left):.0f} s left for it ({prec})")
         try:
             tr_run = train(tr, deadline=max(time.monotonic() + 1.0, deadline - RESERVE_S), threads=cores, fit=True)
         except CheckpointError as e:
