@@ -97,6 +97,16 @@ def test_the_checks_see_a_drifting_a_nonfinite_and_a_stuck_model(manifest):
     r = soak_model(MODELS, manifest, e, 900, 2, 7, run=faulty(manifest, e["id"], stuck))
     assert r["home_returns"] > 0 and "home" in broken(r) and r["home_error_m"]["p50"] > HOME_TOLERANCE, r
 
+    def stuck_late(f, out):  # character 1's left hand held out in front from frame 500 on
+        if f >= 500:
+            j = pos.start + 3 * load_rig("R1").role("left_hand")
+            out[1][1, j:j + 3] = [0.0, 1.2, 0.5]
+
+    r = soak_model(MODELS, manifest, e, 1000, 2, 7, run=faulty(manifest, e["id"], stuck_late))
+    w = r["worst_home"]  # the worst return is named where it happened, to replay it
+    assert (w["character"], w["hand"]) == (1, "left") and 500 <= w["frame"] < 1000, w
+    assert w["m"] == r["home_error_m"]["max"] > HOME_TOLERANCE and f"frame {w['frame']}" in broken(r)["home"]
+
 
 def test_soak_cli_writes_its_table_and_fails_on_bad_input(tmp_path, capsys):
     out = tmp_path / "soak.json"

@@ -31,7 +31,8 @@ Checked (the bounds) and reported per model:
     or explodes). Reported too, not bound: how far any joint got beyond its own chain length
     from the root (a limb the drawn skeleton cannot stretch to);
   - home: at the last frame of every home period, each drawn hand's distance (the pose the
-    page draws, eval.DrawnPose) from its home position, p50 / p95 / max; the max is bound by
+    page draws, eval.DrawnPose) from its home position, p50 / p95 / max, and where the worst
+    one was (frame, character, hand: the seeded loop replays it); the max is bound by
     HOME_TOLERANCE;
   - reach to reachable targets (a sanity number, not a bound): the share the drawn hand came
     within the rig's contact radius of, and the median closest approach.
@@ -193,6 +194,7 @@ class Tally:
         self.furthest = 0.0  # m, the largest distance of any joint from the root
         self.root = 0.0  # m, the root's largest horizontal distance from the origin
         self.home_errors: list[np.ndarray] = []
+        self.worst_home: dict | None = None  # the home return furthest from home: where to replay it
         self.closest = np.full(max_ids, np.inf)  # per hand target id: the drawn hand's closest approach
         self.kind = np.full(max_ids, -1)
         self.first_nonfinite: int | None = None
@@ -224,7 +226,15 @@ class Tally:
         self.kind[ids[rows][near]] = NEAR
         far = (kind == FAR)
         self.kind[ids[far]] = FAR
-        self.home_errors.append(dist[home_end[rows]].ravel())  # home ends: the targets are home
+        home = home_end[rows]
+        self.home_errors.append(dist[home].ravel())  # home ends: the targets are home
+        if home.any():
+            d = dist[home]  # [H, 2]
+            i, h = np.unravel_index(int(np.argmax(d)), d.shape)
+            if self.worst_home is None or d[i, h] > self.worst_home["m"]:
+                c, b = (a[home][i] for a in np.nonzero(rows))
+                self.worst_home = {"m": float(d[i, h]), "frame": f0 + int(c), "character": int(b),
+                                   "hand": ("left", "right")[h]}
 
     def summary(self) -> dict:
         home = np.concatenate(self.home_errors) if self.home_errors else np.zeros(0)
@@ -237,6 +247,7 @@ class Tally:
             "home_returns": int(home.size),
             "home_error_m": {q: float(np.percentile(home, p)) for q, p in (("p50", 50), ("p95", 95), ("max", 100))}
             if home.size else None,
+            "worst_home": self.worst_home,
             "reachable_targets": int(near.sum()), "unreachable_targets": int((self.kind == FAR).sum()),
             "touched": float((closest < self.radius).mean()) if closest.size else None,
             "closest_approach_m": float(np.median(closest)) if closest.size else None,
@@ -256,8 +267,10 @@ def broken(res: dict) -> dict[str, str]:
     if res["root_drift_m"] > ROOT_DRIFT:
         out["root"] = f"the root {res['root_drift_m']:.3f} m from the origin (bound {ROOT_DRIFT} m)"
     if res["home_error_m"] and res["home_error_m"]["max"] > HOME_TOLERANCE:
+        w = res.get("worst_home")  # absent in rows written before it was recorded
+        at = f", the {w['hand']} hand of character {w['character']} at frame {w['frame']}" if w else ""
         out["home"] = (f"a hand {res['home_error_m']['max']:.3f} m from home after a home period "
-                       f"(bound {HOME_TOLERANCE} m)")
+                       f"(bound {HOME_TOLERANCE} m{at})")
     return out
 
 
