@@ -227,9 +227,9 @@ class Tally:
         far = (kind == FAR)
         self.kind[ids[far]] = FAR
         home = home_end[rows]
-        self.home_errors.append(dist[home].ravel())  # home ends: the targets are home
-        if home.any():
-            d = dist[home]  # [H, 2]
+        d = dist[home]  # [H, 2] home ends: the targets are home
+        self.home_errors.append(d.ravel())
+        if d.size:
             i, h = np.unravel_index(int(np.argmax(d)), d.shape)
             if self.worst_home is None or d[i, h] > self.worst_home["m"]:
                 c, b = (a[home][i] for a in np.nonzero(rows))
