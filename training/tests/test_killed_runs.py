@@ -17,6 +17,7 @@ import torch
 
 from onerig.train.checkpoint import CHECKPOINT, KILL_MID_WRITE, PREVIOUS, CheckpointError, load_checkpoint
 from onerig.train.config import TrainConfig
+from onerig import files
 from onerig.train import loop
 from onerig.train.loop import LOCK, TrainError, run_lock, train
 
@@ -216,9 +217,35 @@ def test_checkpoints_are_written_at_most_every_interval_and_always_at_the_end(re
     assert written == [1, 2, 3]
 
 
-def test_a_run_killed_between_its_checkpoint_moves_resumes(ref3, tmp_path):
-    """write_atomic moves the old checkpoint aside, then the new one in: a kill between the two
-    leaves no checkpoint.pt, only the previous one (and the new one, whole, as .tmp)."""
+def test_the_checkpoint_is_never_missing_while_the_next_one_moves_in(tmp_path, monkeypatch):
+    """write_atomic keeps the old checkpoint as previous by a link, not a move: a kill before the
+    new one moves in (here the move fails) still finds checkpoint.pt, the old one, whole."""
+    path, prev = tmp_path / CHECKPOINT, tmp_path / PREVIOUS
+    files.write_atomic(path, b"epoch 1", previous=prev)
+    moves = []
+
+    def replace(src, dst):
+        moves.append(Path(dst).name)
+        if Path(dst) == path:
+            raise KeyboardInterrupt  # killed just before the new file moves in
+        real(src, dst)
+
+    real = os.replace
+    monkeypatch.setattr(files.os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt):
+        files.write_atomic(path, b"epoch 2", previous=prev)
+    assert moves == [PREVIOUS, CHECKPOINT]
+    assert path.read_bytes() == prev.read_bytes() == b"epoch 1"
+    assert (tmp_path / (CHECKPOINT + ".tmp")).read_bytes() == b"epoch 2"
+    monkeypatch.undo()
+    files.write_atomic(path, b"epoch 2", previous=prev)
+    assert path.read_bytes() == b"epoch 2" and prev.read_bytes() == b"epoch 1"
+    assert sorted(f.name for f in tmp_path.iterdir()) == sorted([CHECKPOINT, PREVIOUS])
+
+
+def test_a_run_whose_checkpoint_is_gone_resumes_from_the_previous_one(ref3, tmp_path):
+    """A checkpoint.pt lost after it was written (deleted, a disk that dropped it) leaves the
+    previous one: the run resumes from it."""
     ref, cfg = ref3
     cut = TrainConfig(**cfg, runs=str(tmp_path))
     folder = train(cut, progress=False, stop_after_epoch=2)
