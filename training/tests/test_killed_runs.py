@@ -154,8 +154,11 @@ def test_train_killed_mid_epoch_and_mid_checkpoint_write_ends_as_an_uninterrupte
     k = rng.randint(1, epochs - 2)
     p = subprocess.Popen(train_cmd(data, runs, epochs), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                          text=True)
+    # within the next epoch: a fraction of the shortest epoch the same run took uninterrupted,
+    # so a faster machine does not let the run finish first
+    per = min(h["seconds"] for h in json.loads(load_checkpoint(ref / CHECKPOINT)["history"]))
     assert wait_for(lambda: epochs_done(folder) >= k, p), p.communicate()[1][-2000:]
-    time.sleep(rng.uniform(0.0, 0.3))
+    time.sleep(rng.uniform(0.0, per))
     p.send_signal(signal.SIGKILL)
     p.communicate()
     assert p.returncode == -signal.SIGKILL and not (folder / "metrics.json").exists()
