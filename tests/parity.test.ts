@@ -72,6 +72,8 @@ beforeAll(async () => {
   }
 }, 120_000);
 
+const pushedBy = new Map<string, number>(); // model -> the largest push of its closed loop (m)
+
 describe.each(models.map((m) => [m.id, m] as const))('%s', (id, model) => {
   it('one step matches PyTorch within the fixture tolerances', async () => {
     const fx = readJson(join(FIXTURES, 'steps', `${id}.json`));
@@ -98,8 +100,12 @@ describe.each(models.map((m) => [m.id, m] as const))('%s', (id, model) => {
     const changes: { frame: number; data: number[] }[] = fx.targets;
     const expected: number[][] = fx.key_positions;
     const got = new Float64Array(12);
-    let worst = 0, worstFrame = 0;
+    let worst = 0, worstFrame = 0, worstPush = 0, pushed = 0;
     let next = 0;
+    // the hands' aim integral (web/core/aim.ts) against onerig.eval.aim: the push of every step
+    const pushes: number[][] = fx.aim_push_m;
+    expect(pushes.length, 'the fixture has the push of every step iff the model has the integral')
+      .toBe(model.aim_integral ? fx.frames : 0);
     for (let t = 0; t < fx.frames; t++) {
       // frame t's targets drive the step from frame t to t + 1, as in onerig.eval.closed_loop
       while (next < changes.length && changes[next].frame <= t) roll.setTargets(0, changes[next++].data);
@@ -108,10 +114,30 @@ describe.each(models.map((m) => [m.id, m] as const))('%s', (id, model) => {
         const err = maxAbsDiff(got, expected[t]);
         if (err > worst) [worst, worstFrame] = [err, t];
       }
-      if (t + 1 < fx.frames) await roll.step(run);
+      if (t + 1 < fx.frames) {
+        await roll.step(run);
+        if (roll.aim) {
+          for (let k = 0; k < 2; k++) {
+            const p = roll.aim.push, len = Math.hypot(p[3 * k], p[3 * k + 1], p[3 * k + 2]);
+            worstPush = Math.max(worstPush, Math.abs(len - pushes[t][k]));
+            pushed = Math.max(pushed, len);
+          }
+        }
+      }
     }
     expect(worst, `worst key-joint difference ${worst.toExponential(2)} m at frame ${worstFrame}`)
       .toBeLessThanOrEqual(fx.tolerance_m);
+    expect(worstPush, `worst push difference ${worstPush.toExponential(2)} m`).toBeLessThanOrEqual(fx.tolerance_m);
+    pushedBy.set(id, pushed);
     expect(span(roll.layout.order.targets)).toBe(fx.targets[0].data.length);
+  });
+});
+
+describe('the aim integral in the parity rollouts', () => {
+  it('pushes a stalled hand in some of them, so the comparison above covers it', () => {
+    const withIt = models.filter((m) => m.aim_integral);
+    expect(withIt.length, 'models stepping with the integral').toBeGreaterThan(0);
+    expect(pushedBy.size, 'every closed loop ran').toBe(models.length);
+    expect(withIt.filter((m) => (pushedBy.get(m.id) ?? 0) > 0.01).length).toBeGreaterThan(0);
   });
 });

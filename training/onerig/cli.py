@@ -312,8 +312,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the hands aim past their targets: the network sees their error times G (OMGConfig.aim_gain, 1 off)")
     s.add_argument("--aim-limit", type=float, metavar="M",
                    help="the aim's extra offset is at most M metres long (OMGConfig.aim_limit, 0 no limit)")
+    s.add_argument("--aim-integral", type=float, metavar="K",
+                   help="a stalled hand's target moves on by K of its error a frame (OMGConfig.aim_integral, 0 off)")
     s.add_argument("--packed", nargs="+", metavar="FILE",
-                   help="set --position-blend / --aim-gain / --aim-limit on these packed checkpoints instead of packing runs")
+                   help="set --position-blend / --aim-gain / --aim-limit / --aim-integral on these packed checkpoints "
+                        "instead of packing runs")
     s.set_defaults(func=cmd_pack)
 
     s = sub.add_parser("results", help="evaluate the demo set and write the transfer table (results/)")

@@ -11,8 +11,12 @@
  * A hand target set with setHandTarget (a click, a drag, autoplay, the API) reaches the model
  * moved into the rig's reach volume (clampToReach): `control` keeps the target as set (what is
  * drawn and what contacts are measured against), `modelControl` the one the model is given.
- * Targets from setTargets (the data's) go to the model as they are.
+ * Targets from setTargets (the data's) go to the model as they are. A model with the hands' aim
+ * integral (manifest `aim_integral`, aim.ts) is given each hand's target pushed on along the
+ * hand's error while the hand is stalled short of it: `modelControl` then holds the pushed target
+ * (what the network is given), `goal` the one before the push.
  */
+import { AimIntegral } from './aim';
 import { clampToReach } from './autoplay';
 import { costsFromPose, targetRotation, unpackBlocks } from './features';
 import { matrixTo6d } from './kinematics';
@@ -60,6 +64,10 @@ export class Rollout {
   readonly gating: Float32Array; // [B, E]
   readonly h: Float32Array | null;
   readonly c: Float32Array | null;
+  /** the loop's push on stalled hands (null: the model has none) */
+  readonly aim: AimIntegral | null;
+  /** [B, 2, 3] the hands' targets as the model is given them, before the aim integral's push */
+  readonly goal: Float32Array;
   frame = 0;
   private readonly rig: RigEntry;
   private readonly stateSize: number;
@@ -95,6 +103,8 @@ export class Rollout {
     const state = model.state ? model.state.layers * batch * model.state.hidden : 0;
     this.h = state ? new Float32Array(state) : null;
     this.c = state ? new Float32Array(state) : null;
+    this.aim = model.aim_integral ? new AimIntegral(batch, model.aim_integral, model.fps) : null;
+    this.goal = new Float32Array(batch * 6);
     this.inputs = { batch, phase: this.phase, pose: this.pose, control: this.modelControl };
     if (this.h && this.c) {
       this.inputs.h = this.h;
@@ -109,6 +119,8 @@ export class Rollout {
     this.pose.set(this.startPose, i * this.poseWidth);
     this.control.set(this.home, i * this.controlWidth);
     this.modelControl.set(this.home, i * this.controlWidth);
+    this.keepGoal(i);
+    this.aim?.reset(i);
     if (this.h && this.c) {
       const layers = this.h.length / (this.batch * this.stateSize);
       for (let l = 0; l < layers; l++) {
@@ -123,6 +135,13 @@ export class Rollout {
   setTargets(i: number, targets: ArrayLike<number>, offset = 0): void {
     unpackBlocks(this.layout.order.targets, targets, offset, this.control, i * this.controlWidth);
     unpackBlocks(this.layout.order.targets, targets, offset, this.modelControl, i * this.controlWidth);
+    this.keepGoal(i);
+  }
+
+  /** The hands' targets of character i as the model is given them, into `goal` (before any push). */
+  private keepGoal(i: number): void {
+    const o = i * this.controlWidth + this.layout.control.targetPos.start;
+    for (let a = 0; a < 6; a++) this.goal[6 * i + a] = this.modelControl[o + a];
   }
 
   /**
@@ -134,6 +153,7 @@ export class Rollout {
     clampToReach(this.rig.reach, p, scratchPoint);
     this.writeTarget(this.control, i, hand, p, rot);
     this.writeTarget(this.modelControl, i, hand, scratchPoint, rot);
+    this.keepGoal(i);
   }
 
   private writeTarget(row: Float32Array, i: number, hand: Hand, p: ArrayLike<number>, rot?: ArrayLike<number>): void {
@@ -153,14 +173,23 @@ export class Rollout {
     const p = c.targetPos.start + 3 * hand, r = c.targetRot.start + 6 * hand;
     for (let a = 0; a < 3; a++) this.control[o + p + a] = this.modelControl[o + p + a] = this.home[p + a];
     for (let a = 0; a < 6; a++) this.control[o + r + a] = this.modelControl[o + r + a] = this.home[r + a];
+    this.keepGoal(i);
   }
 
   /** One frame for all characters. */
   async step(run: RunStep): Promise<void> {
     const w = this.poseWidth, cw = this.controlWidth, { costPos, costRot } = this.layout.control;
-    const mc = this.modelControl, ctl = this.control;
+    const mc = this.modelControl, ctl = this.control, aim = this.aim, tp = this.layout.control.targetPos.start;
+    const pos = this.layout.pose.pos.start;
     for (let i = 0; i < this.batch; i++) {
       const o = i * cw;
+      if (aim) {
+        // each hand's target pushed on while it is stalled short of it (onerig.eval.aim.ModelAim)
+        for (let k = 0; k < 2; k++) {
+          const po = aim.update(i, k, this.goal, 6 * i + 3 * k, this.pose, i * w + pos + 3 * this.key[k]);
+          for (let a = 0; a < 3; a++) mc[o + tp + 3 * k + a] = this.goal[6 * i + 3 * k + a] + aim.push[po + a];
+        }
+      }
       costsFromPose(this.pose, i * w, mc, o, this.layout, this.key, mc, o);
       // the costs that drive this step, in the row of the targets as set too
       for (let k = costPos.start; k < costPos.stop; k++) ctl[o + k] = mc[o + k];

@@ -26,6 +26,7 @@ from onerig.data.features import (K, N_COST, N_TARGETS, groups, input_layout, jo
                                   layout)
 from onerig.data.reaching import ReachConfig, TargetSchedule, rig_scale
 from onerig.data.report import FOOT_SKATE_H
+from onerig.eval.aim import AimIntegral, ModelAim
 from onerig.kinematics import Limbs, matrix_to_6d, sixd_to_matrix
 from onerig.models.omg import OMG
 from onerig.rigs import Rig, parse_rig
@@ -35,21 +36,24 @@ LEFT_AFTER = (10, 20, 30)  # frames after a spawn at which the distance still to
 
 
 @torch.no_grad()
-def closed_loop(model: OMG, x: torch.Tensor) -> torch.Tensor:
+def closed_loop(model: OMG, x: torch.Tensor, aim: ModelAim | None = None) -> torch.Tensor:
     """x [N, T, F] ground-truth clips -> the model's own clips [N, T, F] (frame 0 copied).
 
     Only the first phase and pose and each frame's targets are read from x; the costs are
-    recomputed from the model's pose every frame, the first included, as the browser does."""
+    recomputed from the model's pose every frame, the first included, as the browser does.
+    aim: the hands' aim integral to step with (default: the model's own, AimIntegral.of)."""
     model.eval()
     sl = model.sl
+    aim = aim or AimIntegral.of(getattr(model, "cfg", None))  # the loop's push on a stalled hand (None: off)
+    pushed = (lambda v, p: aim.targets(v, p)) if aim else (lambda v, p: v)
     phase, pose = x[:, 0, sl["P"]], x[:, 0, sl["S"]]
-    control = model.control_for(pose, x[:, 0, sl["V"]])
+    control = model.control_for(pose, pushed(x[:, 0, sl["V"]], pose))
     out_x = x.clone()
     state = None
     for t in range(1, x.shape[1]):
         out = model.step(phase, pose, control, state)
         state, phase, pose = out["state"], out["phase"], out["pose"]
-        control = model.control_for(pose, x[:, t, sl["V"]])
+        control = model.control_for(pose, pushed(x[:, t, sl["V"]], pose))
         out_x[:, t, sl["P"]], out_x[:, t, sl["S"]], out_x[:, t, sl["V"]] = phase, pose, control
     return out_x
 
@@ -137,6 +141,7 @@ def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule, 
     hands = [rig.role("left_hand"), rig.role("right_hand")]
     seen = DrawnPose(rig) if drawn else (lambda p: p)
     cols = hand_target_columns(rig) - sl["V"].start  # within X^V
+    aim = AimIntegral.of(getattr(model, "cfg", None))
     phase, pose, targets = x[:, 0, sl["P"]], x[:, 0, sl["S"]], x[:, 0, sl["V"]].clone()
     out_x, state = x.clone(), None
     hand = joint_positions(pose, j)[:, hands]
@@ -149,7 +154,7 @@ def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule, 
         sched.end_frame(t, hand)
         for h in range(2):
             targets[:, cols[h]] = sched.current[:, h]
-        control = model.control_for(pose, targets)
+        control = model.control_for(pose, aim.targets(targets, pose) if aim else targets)
         out_x[:, t, sl["P"]], out_x[:, t, sl["S"]], out_x[:, t, sl["V"]] = phase, pose, control
     return out_x
 
@@ -410,6 +415,7 @@ def stability(model: OMG, data_file: str | Path, frames: int = 10_000, seed: int
     phase, pose = x[:, sl["P"]], x[:, sl["S"]]
     model.eval()
     state, switch, out_block, j = None, 0, False, rig.num_joints
+    aim = AimIntegral.of(getattr(model, "cfg", None))
     hands = [rig.role("left_hand"), rig.role("right_hand")]
     par = rig.parents
     child = np.nonzero(par >= 0)[0]
@@ -422,7 +428,8 @@ def stability(model: OMG, data_file: str | Path, frames: int = 10_000, seed: int
             blocks += out_block
             touching[:] = False
         # costs of the current pose against the current targets, as the browser computes them
-        control = model.control_for(pose, torch.cat([targets, torch.zeros(1, N_COST)], -1))
+        control = torch.cat([targets, torch.zeros(1, N_COST)], -1)
+        control = model.control_for(pose, aim.targets(control, pose) if aim else control)
         out = model.step(phase, pose, control, state)
         state, phase, pose = out["state"], out["phase"], out["pose"]
         if not torch.isfinite(pose).all():

@@ -24,6 +24,7 @@ Velocities are the target pose's frame differences (they are not scored or drawn
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -101,6 +102,9 @@ class Retarget:
         self.limb_of_key = [self.limbs.ends.index(target.role(r)) for r in KEY_ROLES]  # Limbs' order
         self.fps = fps
         self.key_s, self.key_t = source.key_joints, target.key_joints
+        # what the closed loops read of a model's config: the aim's integral, on the target's hands
+        self.cfg = SimpleNamespace(aim_integral=model.cfg.aim_integral, fps=fps, joints=self.jt,
+                                   key=list(target.key_joints))
 
     def eval(self):
         self.model.eval()

@@ -43,6 +43,7 @@ import json
 import math
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -51,6 +52,7 @@ from onerig.data.features import N_COST, N_TARGETS, costs_from_pose, input_layou
 from onerig.data.reaching import clamp_to_reach, target_rotation
 from onerig.errors import OneRigError
 from onerig.eval import DrawnPose
+from onerig.eval.aim import AimIntegral
 from onerig.kinematics import matrix_to_6d
 from onerig.rigs import Rig, parse_rig
 
@@ -298,6 +300,9 @@ def soak_model(models: Path, manifest: dict, entry: dict, frames: int, batch: in
     sched = Schedule(rig_entry, batch, seed)
     tally = Tally(rig, rig_entry["reach"]["contact_radius"], sched.max_ids(frames))
     key = torch.as_tensor(rig.key_joints)
+    # the page's push on a stalled hand (eval.aim; the manifest's setting, absent or 0: off)
+    aim = AimIntegral.of(SimpleNamespace(aim_integral=entry.get("aim_integral") or 0.0, fps=entry.get("fps", 60.0),
+                                         joints=j, key=list(rig.key_joints)))
     buf = {"pose": np.zeros((CHUNK, batch, pose.shape[1]), np.float32), "finite": np.zeros(CHUNK, bool),
            "targets": np.zeros((CHUNK, batch, N_TARGETS), np.float32), "kind": np.zeros((CHUNK, batch, 2), np.int64),
            "ids": np.zeros((CHUNK, batch, 2), np.int64), "home_end": np.zeros((CHUNK, batch), bool)}
@@ -308,6 +313,8 @@ def soak_model(models: Path, manifest: dict, entry: dict, frames: int, batch: in
             for b in sched.due(f):
                 sched.switch(b, f)
             control[:, :N_TARGETS] = sched.model_targets
+            if aim:
+                control[:] = aim.targets(torch.from_numpy(control), torch.from_numpy(pose)).numpy()
             control[:, N_TARGETS:] = costs_from_pose(torch.from_numpy(pose), torch.from_numpy(control), j, key).numpy()
             out = run(outs, {"phase": phase, "pose": pose, "control": control, **state})
             phase, pose = out[0], out[1]

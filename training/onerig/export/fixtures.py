@@ -19,6 +19,7 @@ import torch
 from onerig.data.features import N_TARGETS, costs_from_pose, groups, input_layout, joint_positions, joint_rotations
 from onerig.data.reaching import target_rotation
 from onerig.eval import closed_loop
+from onerig.eval.aim import AimIntegral
 from onerig.export.step_graph import example_inputs, io_names
 from onerig.kinematics import (Limbs, forward_kinematics, local_from_global, matrix_to_6d, matrix_to_quat,
                                quat_to_matrix, root_frame, sixd_to_matrix, to_root_space)
@@ -112,7 +113,10 @@ def rollout_fixture(model: OMG, x_test: np.ndarray, frames: int) -> dict:
     """Closed loop from test clip 0's first frame; targets given as change points."""
     x = torch.from_numpy(rounded(x_test[:1, :frames]))
     sl = model.sl
-    pred = closed_loop(model, x)[0]
+    aim = AimIntegral.of(model.cfg)  # the hands' aim integral, if the model steps with one: its push kept
+    if aim:
+        aim.trace = []
+    pred = closed_loop(model, x, aim)[0]
     tgt = x[0, :, sl["V"]][:, :N_TARGETS]  # target_pos 3K | target_rot 6K per frame (X^V starts with them)
     changes = [0] + [t for t in range(1, frames) if not torch.equal(tgt[t], tgt[t - 1])]
     j = model.cfg.joints
@@ -121,4 +125,6 @@ def rollout_fixture(model: OMG, x_test: np.ndarray, frames: int) -> dict:
     return {"frames": frames, "phase": r(x[0, 0, sl["P"]]), "pose": r(x[0, 0, sl["S"]]),
             "targets": [{"frame": t, "data": r(tgt[t])} for t in changes],
             "key_positions": r(pos.reshape(frames, 3 * len(key))),
+            # the push on each hand every step (m, its length; frame 0's steps frame 1), [] without one
+            "aim_push_m": r(torch.stack(aim.trace)[:, 0].norm(dim=-1)) if aim else [],
             "tolerance_m": ROLLOUT_TOLERANCE_M}

@@ -206,6 +206,7 @@ def _size(limit: int):
 
 AIM_GAIN_MAX = 4.0  # OMGConfig.aim_gain: beyond a few times the error a hand would fling past its target
 AIM_LIMIT_MAX = 10.0  # OMGConfig.aim_limit (m): 0 is no limit; anything near this is as good as none
+AIM_INTEGRAL_MAX = 0.5  # OMGConfig.aim_integral: a share of the error a frame; beyond this the push overshoots
 
 # field -> (test(value, config), what it must be): every field of OMGConfig (a test holds them equal).
 CONFIG_RULES = {
@@ -229,6 +230,7 @@ CONFIG_RULES = {
     "position_blend": (lambda v, cfg: _num(v) and 0 <= v < 1, "a number in [0, 1)"),
     "aim_gain": (lambda v, cfg: _num(v) and 1 <= v <= AIM_GAIN_MAX, f"a number in [1, {AIM_GAIN_MAX:g}]"),
     "aim_limit": (lambda v, cfg: _num(v) and 0 <= v <= AIM_LIMIT_MAX, f"a number of metres in [0, {AIM_LIMIT_MAX:g}]"),
+    "aim_integral": (lambda v, cfg: _num(v) and 0 <= v <= AIM_INTEGRAL_MAX, f"a number in [0, {AIM_INTEGRAL_MAX:g}]"),
 }
 
 

@@ -62,7 +62,7 @@ def pack_run(run: Path, out: Path, **settings) -> Path:
 
 
 # OMGConfig fields that change how a trained model steps, not its weights: settable on packed files
-STEP_SETTINGS = ("position_blend", "aim_gain", "aim_limit")
+STEP_SETTINGS = ("position_blend", "aim_gain", "aim_limit", "aim_integral")
 
 
 def step_settings(**settings) -> dict:
@@ -95,7 +95,7 @@ def pack_cli(args) -> int:
     settings = step_settings(**{k: getattr(args, k, None) for k in STEP_SETTINGS})
     if args.packed:  # only the settings, on files already packed
         if not settings:
-            raise CheckpointError("pack: --packed rewrites the --position-blend, --aim-gain or --aim-limit of packed "
+            raise CheckpointError("pack: --packed rewrites the --position-blend, --aim-gain, --aim-limit or --aim-integral of packed "
                                   "files; give one")
         for f in args.packed:
             set_step_settings(Path(f), **settings)
