@@ -313,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--aim-limit", type=float, metavar="M",
                    help="the aim's extra offset is at most M metres long (OMGConfig.aim_limit, 0 no limit)")
     s.add_argument("--aim-integral", type=float, metavar="K",
-                   help="a stalled hand's target moves on by K of its error a frame (OMGConfig.aim_integral, 0 off)")
+                   help="a hand settled short of its target: its target moves on by K of its error a frame (OMGConfig.aim_integral, 0 off)")
     s.add_argument("--packed", nargs="+", metavar="FILE",
                    help="set --position-blend / --aim-gain / --aim-limit / --aim-integral on these packed checkpoints "
                         "instead of packing runs")

@@ -75,7 +75,7 @@ def test_rollout_fixture_matches_a_loop_over_the_onnx_graph(data_dir):
     m, state, scales = packed_model("fe-moe")
     sess = ort.InferenceSession(export_step(m, state, scales, test[0, :3], test[1, 5:10]),
                                 providers=["CPUExecutionProvider"])
-    fx = rollout_fixture(m, test, 120)
+    fx = rollout_fixture(m, test, 120, None)
     sl, j, key = m.sl, m.cfg.joints, m.cfg.key
     phase, pose = np.array([fx["phase"]], np.float32), np.array([fx["pose"]], np.float32)
     targets = np.zeros((1, 9 * K), np.float32)

@@ -93,7 +93,7 @@ export interface ModelEntry {
   aim_gain?: number;
   /** the aim's extra offset is at most this many metres long (0: no limit); informational */
   aim_limit?: number;
-  /** the hands' aim integral of the loop (web/core/aim.ts): a stalled hand's push grows by this share of its error a frame (0 or absent: off) */
+  /** the hands' aim integral of the loop (web/core/aim.ts): a hand settled short of its target: its push grows by this share of its error a frame (0 or absent: off) */
   aim_integral?: number;
   fps: number;
   training: { run: string; commit: string; profile: string; epochs: number; seed: number; core_from: string | null };

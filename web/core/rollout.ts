@@ -13,8 +13,9 @@
  * drawn and what contacts are measured against), `modelControl` the one the model is given.
  * Targets from setTargets (the data's) go to the model as they are. A model with the hands' aim
  * integral (manifest `aim_integral`, aim.ts) is given each hand's target pushed on along the
- * hand's error while the hand is stalled short of it: `modelControl` then holds the pushed target
- * (what the network is given), `goal` the one before the push.
+ * hand's error once the hand has settled short of it, within the rig's reach volume:
+ * `modelControl` then holds the pushed target (what the network is given), `goal` the one before
+ * the push.
  */
 import { AimIntegral } from './aim';
 import { clampToReach } from './autoplay';
@@ -103,7 +104,7 @@ export class Rollout {
     const state = model.state ? model.state.layers * batch * model.state.hidden : 0;
     this.h = state ? new Float32Array(state) : null;
     this.c = state ? new Float32Array(state) : null;
-    this.aim = model.aim_integral ? new AimIntegral(batch, model.aim_integral, model.fps) : null;
+    this.aim = model.aim_integral ? new AimIntegral(batch, model.aim_integral, model.fps, rig.reach) : null;
     this.goal = new Float32Array(batch * 6);
     this.inputs = { batch, phase: this.phase, pose: this.pose, control: this.modelControl };
     if (this.h && this.c) {
@@ -184,7 +185,7 @@ export class Rollout {
     for (let i = 0; i < this.batch; i++) {
       const o = i * cw;
       if (aim) {
-        // each hand's target pushed on while it is stalled short of it (onerig.eval.aim.ModelAim)
+        // each hand's target pushed on once it has settled short of it (onerig.eval.aim.ModelAim)
         for (let k = 0; k < 2; k++) {
           const po = aim.update(i, k, this.goal, 6 * i + 3 * k, this.pose, i * w + pos + 3 * this.key[k]);
           for (let a = 0; a < 3; a++) mc[o + tp + 3 * k + a] = this.goal[6 * i + 3 * k + a] + aim.push[po + a];

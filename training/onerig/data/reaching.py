@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from onerig.data.ik import IKConfig, ReachIK
-from onerig.kinematics import matrix_to_axis_angle, rotation_between, rotvec_to_matrix
+from onerig.kinematics import matrix_to_axis_angle, root_frame, rotation_between, rotvec_to_matrix, to_root_space
 from onerig.rigs import Rig
 
 REFERENCE_HIPS_HEIGHT = 1.0  # m
@@ -112,7 +112,7 @@ def spawn_point(cfg: ReachConfig, index: int, radius: float, centre: np.ndarray,
 
 
 def clamp_to_reach(p, reach: dict) -> np.ndarray:
-    """A hand target p [3] (root space, m) as the runtime gives it to the model (clampToReach in
+    """A hand target p [..., 3] (root space, m) as the runtime gives it to the model (clampToReach in
     web/core/autoplay.ts): moved into the volume the page's autoplay and off-grid targets come
     from, the front half (+Z) of the cylinder about the hips of radius max(radii) between the
     two heights (reach: a manifest rig's "reach"). A point inside comes back unchanged. One
@@ -126,15 +126,16 @@ def clamp_to_reach(p, reach: dict) -> np.ndarray:
     (a spawn point, an off-grid one) is not moved by its rounding."""
     c, r_max = reach["centre"], max(reach["radii"])
     y0, y1 = reach["height"]
-    x, y, z = (float(v) for v in p)
+    p = np.asarray(p, dtype=np.float64)  # [..., 3]: any number of points at once
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
     dx, dz = x - c[0], z - c[2]
-    d = math.hypot(dx, dz)
-    if dz < -1e-9 or d > r_max + 1e-9:  # (inside, to 1 nm: x and z are returned as they came)
-        if dz < -1e-9:  # behind: the same distance from the axis, to the side
-            dx, dz = (d if dx >= 0 else -d), 0.0
-        s = r_max / d if d > r_max else 1.0
-        x, z = c[0] + dx * s, c[2] + dz * s
-    return np.array([x, min(max(y, y0), y1), z])
+    d = np.hypot(dx, dz)
+    behind = dz < -1e-9
+    out = behind | (d > r_max + 1e-9)  # (inside, to 1 nm: x and z are returned as they came)
+    dx = np.where(behind, np.where(dx >= 0, d, -d), dx)  # behind: the same distance from the axis, to the side
+    dz = np.where(behind, 0.0, dz)
+    s = np.where(d > r_max, r_max / np.maximum(d, 1e-300), 1.0)
+    return np.stack([np.where(out, c[0] + dx * s, x), np.clip(y, y0, y1), np.where(out, c[2] + dz * s, z)], -1)
 
 
 def target_rotation(target: torch.Tensor, shoulder: torch.Tensor, home: torch.Tensor,
@@ -305,6 +306,21 @@ class ReachingGenerator:
         self.home_rot = pref_rot[self.ik.hands]  # [2, 3, 3]
         # gaze when no target is out: ahead and a little down
         self.idle_look = torch.tensor(self.centre + self.scale * np.array([0.0, 0.3, 1.5]))
+
+    def reach_volume(self) -> dict:
+        """The volume targets come from, in root space (the model's and the page's frame: the
+        generator works in world space with the root fixed, its frame that of the rest hips):
+        the cylinder about the hips (centre, radii, heights), its spawn grid, the contact radius
+        and reach timing. A manifest rig's "reach"; clamp_to_reach reads it."""
+        cfg, rig = self.cfg, self.rig
+        rest = torch.tensor(rig.rest_positions())
+        rp, rr = root_frame(rest[rig.role("left_thigh")], rest[rig.role("right_thigh")])
+        centre, _ = to_root_space(torch.tensor(self.centre)[None], None, rp, rr)
+        half = self.scale * cfg.cylinder_height / 2
+        return {"centre": centre[0].tolist(), "radii": [self.scale * r for r in cfg.radii],
+                "height": [float(centre[0, 1] - half), float(centre[0, 1] + half)],
+                "levels": cfg.levels, "points_per_level": cfg.points_per_level,
+                "contact_radius": cfg.contact_radius, "reach_time": list(cfg.reach_time)}
 
     def _targets(self, specs: list[ClipSpec]):
         """Spawned targets per clip, repetition and hand: positions [N, R, 2, 3], rotations."""

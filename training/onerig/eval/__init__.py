@@ -24,7 +24,7 @@ import torch
 from onerig.data.dataset import dataset_path, generator_config, load_dataset, split_indices
 from onerig.data.features import (K, N_COST, N_TARGETS, groups, input_layout, joint_positions, joint_rotations,
                                   layout)
-from onerig.data.reaching import ReachConfig, TargetSchedule, rig_scale
+from onerig.data.reaching import ReachConfig, ReachingGenerator, TargetSchedule, rig_scale
 from onerig.data.report import FOOT_SKATE_H
 from onerig.eval.aim import AimIntegral, ModelAim
 from onerig.kinematics import Limbs, matrix_to_6d, sixd_to_matrix
@@ -129,19 +129,30 @@ def clip_schedule(rig: Rig, x: torch.Tensor, cfg: ReachConfig) -> tuple[TargetSc
     return TargetSchedule(cfg, rig_scale(rig), delay, reps, targets, home), order
 
 
+def loop_aim(model: OMG, rig: Rig, cfg: ReachConfig) -> ModelAim | None:
+    """A fresh aim integral for one closed loop of the model on rig (None: the model has none),
+    keeping pushed targets in the reach volume of the rig's data (cfg: its generator config),
+    the volume the page's manifest gives the browser's loop."""
+    if getattr(getattr(model, "cfg", None), "aim_integral", 0) <= 0:
+        return None
+    return AimIntegral.of(model.cfg, ReachingGenerator(rig, cfg).reach_volume())
+
+
 @torch.no_grad()
-def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule, drawn: bool = False) -> torch.Tensor:
+def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule, drawn: bool = False,
+                  aim: ModelAim | None = None) -> torch.Tensor:
     """Closed loop whose targets react to the model's hands: x [N, T, F] ground-truth clips ->
     the model's clips [N, T, F] (their X^V holds the targets it saw). The clip gives only its
     first frame and its targets (`sched`, from clip_schedule); spawns, holds, despawns and
     give-ups follow the schedule's rule on the decoded hands, and it records when each target
-    spawned and was touched. drawn: the hands that touch are those of the drawn pose (DrawnPose)."""
+    spawned and was touched. drawn: the hands that touch are those of the drawn pose (DrawnPose).
+    aim: the hands' aim integral to step with (loop_aim; default: the model's own, no volume)."""
     model.eval()
     sl, j = model.sl, rig.num_joints
     hands = [rig.role("left_hand"), rig.role("right_hand")]
     seen = DrawnPose(rig) if drawn else (lambda p: p)
     cols = hand_target_columns(rig) - sl["V"].start  # within X^V
-    aim = AimIntegral.of(getattr(model, "cfg", None))
+    aim = aim or AimIntegral.of(getattr(model, "cfg", None))
     phase, pose, targets = x[:, 0, sl["P"]], x[:, 0, sl["S"]], x[:, 0, sl["V"]].clone()
     out_x, state = x.clone(), None
     hand = joint_positions(pose, j)[:, hands]
@@ -163,7 +174,7 @@ def reactive_metrics(rig: Rig, model: OMG, x: np.ndarray, cfg: ReachConfig, draw
     """Contact accuracy of the reactive closed loop over the targets the data spawned, and how
     many frames after its spawn each target was touched (model and data, where both touched)."""
     sched, order = clip_schedule(rig, torch.from_numpy(x), cfg)
-    reactive_loop(model, rig, torch.from_numpy(x), sched, drawn)
+    reactive_loop(model, rig, torch.from_numpy(x), sched, drawn, loop_aim(model, rig, cfg))
     j = rig.num_joints
     hands = [rig.role("left_hand"), rig.role("right_hand")]
     t_pos = joint_positions(x[..., groups(j)["S"]], j)
@@ -387,7 +398,7 @@ def evaluate(model: OMG | None, data_file: str | Path, split: str = "test", max_
     seen = DrawnPose(rig).clips if drawn else (lambda c: c)
     return {"rig": rig.name, "split": split, "eval_version": EVAL_VERSION,
             "pose": "drawn" if drawn else "model",
-            "closed_loop": score(seen(closed_loop(model, xt).numpy())),
+            "closed_loop": score(seen(closed_loop(model, xt, loop_aim(model, rig, cfg)).numpy())),
             "reactive": reactive_metrics(rig, model, x, cfg, drawn),
             "one_step": score(seen(one_step(model, xt).numpy())), **complexity(model)}
 
@@ -415,7 +426,7 @@ def stability(model: OMG, data_file: str | Path, frames: int = 10_000, seed: int
     phase, pose = x[:, sl["P"]], x[:, sl["S"]]
     model.eval()
     state, switch, out_block, j = None, 0, False, rig.num_joints
-    aim = AimIntegral.of(getattr(model, "cfg", None))
+    aim = loop_aim(model, rig, generator_config(d))
     hands = [rig.role("left_hand"), rig.role("right_hand")]
     par = rig.parents
     child = np.nonzero(par >= 0)[0]

@@ -302,7 +302,7 @@ def soak_model(models: Path, manifest: dict, entry: dict, frames: int, batch: in
     key = torch.as_tensor(rig.key_joints)
     # the page's push on a stalled hand (eval.aim; the manifest's setting, absent or 0: off)
     aim = AimIntegral.of(SimpleNamespace(aim_integral=entry.get("aim_integral") or 0.0, fps=entry.get("fps", 60.0),
-                                         joints=j, key=list(rig.key_joints)))
+                                         joints=j, key=list(rig.key_joints)), rig_entry["reach"])
     buf = {"pose": np.zeros((CHUNK, batch, pose.shape[1]), np.float32), "finite": np.zeros(CHUNK, bool),
            "targets": np.zeros((CHUNK, batch, N_TARGETS), np.float32), "kind": np.zeros((CHUNK, batch, 2), np.int64),
            "ids": np.zeros((CHUNK, batch, 2), np.int64), "home_end": np.zeros((CHUNK, batch), bool)}

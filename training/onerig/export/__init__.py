@@ -74,18 +74,15 @@ def rig_entry(rig: Rig, x_test: np.ndarray, schema: dict) -> dict:
     works in world space with the root fixed; its root frame comes from the rest hips), with
     the settings its dataset was generated with (reach cylinder, contact radius, timing)."""
     gen = ReachingGenerator(rig, ReachConfig.from_json(schema["generator"]))
-    cfg = gen.cfg
     rest = torch.tensor(rig.rest_positions())
     hips = [rig.role("left_thigh"), rig.role("right_thigh")]
     rp, rr = root_frame(rest[hips[0]], rest[hips[1]])
     arms = [rig.role("left_upper_arm"), rig.role("right_upper_arm")]
     home, home_rot = to_root_space(gen.home, gen.home_rot, rp, rr)
     sh, _ = to_root_space(torch.tensor(gen.pref_pos[arms]), None, rp, rr)
-    centre, _ = to_root_space(torch.tensor(gen.centre)[None], None, rp, rr)
     lay = layout(rig)
     first = x_test[0, 0]
     v0 = lay["V"][0]
-    half = gen.scale * cfg.cylinder_height / 2
     return {
         "rig": rig.to_json(),
         "joints": rig.num_joints,
@@ -96,10 +93,7 @@ def rig_entry(rig: Rig, x_test: np.ndarray, schema: dict) -> dict:
         # taking (home hand - shoulder) onto (target - shoulder), times the home hand rotation
         "home": {"hand_pos": home.tolist(), "hand_rot": home_rot.reshape(2, 9).tolist(), "shoulder": sh.tolist(),
                  "targets": first[v0:v0 + N_TARGETS].tolist()},
-        "reach": {"centre": centre[0].tolist(), "radii": [gen.scale * r for r in cfg.radii],
-                  "height": [float(centre[0, 1] - half), float(centre[0, 1] + half)],
-                  "levels": cfg.levels, "points_per_level": cfg.points_per_level,
-                  "contact_radius": cfg.contact_radius, "reach_time": list(cfg.reach_time)},
+        "reach": gen.reach_volume(),
         "start": {"phase": first[slice(*lay["P"])].tolist(), "pose": first[slice(*lay["S"])].tolist()},
         "fps": schema["fps"],
     }
@@ -253,7 +247,7 @@ def _export_all(checkpoints, data, out, fixtures, only, workers, stage_models, s
                     json.dumps(feature_fixture(rig, x_test, rigs[rig_name]["home"])))
         if fixtures is not None:
             (stage_fix / "steps" / f"{mid}.json").write_text(json.dumps(step_fixture(model, x_test, STEP_BATCH)))
-            (stage_fix / "rollouts" / f"{mid}.json").write_text(json.dumps(rollout_fixture(model, x_test, ROLLOUT_FRAMES)))
+            (stage_fix / "rollouts" / f"{mid}.json").write_text(json.dumps(rollout_fixture(model, x_test, ROLLOUT_FRAMES, rigs[rig_name]["reach"])))
         key = metrics_key(f, schema)
         was = previous.get(mid, {})
         metrics = was["metrics"] if was.get("metrics_of") == key and was.get("metrics") else None

@@ -109,11 +109,12 @@ def step_fixture(model: OMG, x_test: np.ndarray, batch: int) -> dict:
 
 
 @torch.no_grad()
-def rollout_fixture(model: OMG, x_test: np.ndarray, frames: int) -> dict:
-    """Closed loop from test clip 0's first frame; targets given as change points."""
+def rollout_fixture(model: OMG, x_test: np.ndarray, frames: int, reach: dict | None) -> dict:
+    """Closed loop from test clip 0's first frame; targets given as change points. reach: the
+    rig's reach volume (its manifest entry's), which the aim integral keeps pushed targets in."""
     x = torch.from_numpy(rounded(x_test[:1, :frames]))
     sl = model.sl
-    aim = AimIntegral.of(model.cfg)  # the hands' aim integral, if the model steps with one: its push kept
+    aim = AimIntegral.of(model.cfg, reach)  # the hands' aim integral, if the model steps with one: its push kept
     if aim:
         aim.trace = []
     pred = closed_loop(model, x, aim)[0]

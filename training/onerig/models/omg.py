@@ -64,9 +64,10 @@ class OMGConfig:
     # at 1; the feet's targets are left as they are.
     aim_gain: float = 1.0
     aim_limit: float = 0.0
-    # the hands' aim integral of the closed loop (eval.aim.AimIntegral): while a hand is stalled
+    # the hands' aim integral of the closed loop (eval.aim.AimIntegral): once a hand has settled
     # short of its target, the target it is given moves on along its error by this share of it
-    # each frame (at most eval.aim.LIMIT in all); a loop setting of packed files, 0 off
+    # each frame (at most eval.aim.LIMIT in all, within the reach volume); a loop setting of
+    # packed files, 0 off
     aim_integral: float = 0.0
 
     def to_dict(self) -> dict:
