@@ -4,7 +4,7 @@ import torch
 import numpy as np
 
 from onerig.data.reaching import clamp_to_reach
-from onerig.eval.aim import LIMIT, MIN_ERROR, SETTLE, STALL_SPEED, AimIntegral
+from onerig.eval.aim import LIMIT, MIN_ERROR, RATIO, SETTLE, STALL_SPEED, AimIntegral
 
 FPS = 60.0
 
@@ -70,8 +70,8 @@ def test_a_pushed_target_stays_in_the_reach_volume_and_a_target_outside_keeps_it
 
 
 def test_the_push_brings_a_hand_that_stops_short_onto_its_target():
-    """A toy hand that only moves while its given target is more than 0.15 m away (then 2 cm a
-    frame toward it) stops 0.15 m short without the integral and comes within MIN_ERROR with it."""
+    """A toy hand that only moves while its given target is more than 0.12 m away (then 2 cm a
+    frame toward it) stops 0.12 m short without the integral and comes within MIN_ERROR with it."""
     def run(aim):
         goal = torch.tensor([[[0.5, 1.0, 0.5], [-0.3, 1.0, 0.4]]])
         hand = torch.tensor([[[0.0, 1.0, 0.0], [-0.3, 1.0, 0.4]]])
@@ -79,7 +79,22 @@ def test_the_push_brings_a_hand_that_stops_short_onto_its_target():
             given = goal + (aim(goal, hand) if aim else 0)
             err = given - hand
             d = err.norm(dim=-1, keepdim=True)
-            hand = torch.where(d > 0.15, hand + 0.02 * err / d.clamp_min(1e-9), hand)
+            hand = torch.where(d > 0.12, hand + 0.02 * err / d.clamp_min(1e-9), hand)
         return float((goal - hand)[0, 0].norm())
-    assert abs(run(None) - 0.15) < 0.021
+    assert abs(run(None) - 0.12) < 0.021
     assert run(AimIntegral(0.04, FPS)) < MIN_ERROR
+
+
+def test_the_push_is_at_most_ratio_times_the_error_so_it_fades_on_target():
+    """However long a hand sat still far off, once it is near its target the push is at most
+    RATIO times its error: a hand that comes in is not flung past by a push it wound up."""
+    aim = AimIntegral(0.05, FPS)
+    goal = torch.tensor([[[0.3, 1.0, 0.4], [-0.3, 1.0, 0.4]]])
+    far = goal - torch.tensor([0.0, 0.0, 0.25])
+    for _ in range(300):
+        p = aim(goal, far)
+    assert abs(float(p[0, 0].norm()) - LIMIT) < 1e-6
+    for e in (0.12, 0.08, 0.06, 0.03, 0.0):  # the hand comes in (slowly enough to count as still)
+        for _ in range(5):
+            p = aim(goal, goal - torch.tensor([0.0, 0.0, e]))
+        assert float(p[0, 0].norm()) <= RATIO * e + 1e-6, e

@@ -15,6 +15,7 @@ import type { RigEntry } from './manifest';
 export const STALL_SPEED = 0.1; // m/s: a hand slower than this is stalled (fully below half of it)
 export const MIN_ERROR = 0.05; // m: a hand nearer its target than this gets no push (fully beyond twice it)
 export const LIMIT = 0.3; // m: the push's largest length
+export const RATIO = 2; // the push is at most this many times the hand's error now
 export const SETTLE = 0.5; // s: stalled this long, a hand gets the whole push (half of it: none yet)
 export const WITHIN = 1e-6; // m: a target this near the reach volume is in it (a float32 point on its rim)
 
@@ -70,10 +71,13 @@ export class AimIntegral {
     const stalled = clamp01(2 - (2 * moved) / this.step);
     this.settled[s] = Math.min(Math.max(this.settled[s] + 2 * stalled - 1, 0), this.settleFrames);
     const settled = clamp01((2 * this.settled[s]) / this.settleFrames - 1);
-    const off = clamp01((Math.hypot(ex, ey, ez) - MIN_ERROR) / MIN_ERROR);
+    const dist = Math.hypot(ex, ey, ez), off = clamp01((dist - MIN_ERROR) / MIN_ERROR);
     const w = this.gain * settled * off;
     let px = p[o] + w * ex, py = p[o + 1] + w * ey, pz = p[o + 2] + w * ez;
-    const scale = Math.min(1, LIMIT / Math.max(Math.hypot(px, py, pz), 1e-12));
+    // at most LIMIT and at most RATIO times the error now: no wind-up while the network does not
+    // answer, and a push that fades as the hand comes onto its target
+    const cap = Math.min(LIMIT, RATIO * dist);
+    const scale = Math.min(1, cap / Math.max(Math.hypot(px, py, pz), 1e-12));
     px *= scale; py *= scale; pz *= scale;
     if (this.reach) {
       // the pushed target inside the volume, the push what is left of it (a goal outside keeps its push)

@@ -26,6 +26,7 @@ from onerig.data.reaching import clamp_to_reach
 STALL_SPEED = 0.1  # m/s: a hand slower than this is stalled (fully below half of it)
 MIN_ERROR = 0.05  # m: a hand nearer its target than this gets no push (fully beyond twice it)
 LIMIT = 0.3  # m: the push's largest length
+RATIO = 2.0  # the push is at most this many times the hand's error now
 SETTLE = 0.5  # s: stalled this long, a hand gets the whole push (half of it: none yet)
 WITHIN = 1e-6  # m: a target this near the reach volume is in it (a float32 point on its rim)
 
@@ -62,7 +63,10 @@ class AimIntegral:
         settled = (2 * self.settled / self.settle_frames - 1).clamp(0, 1)  # 0 until SETTLE / 2, 1 at SETTLE
         off = ((err.norm(dim=-1) - MIN_ERROR) / MIN_ERROR).clamp(0, 1)  # 0 within MIN_ERROR, 1 beyond twice it
         p = self.push + self.gain * err * (settled * off)[..., None]
-        p = p * (LIMIT / p.norm(dim=-1, keepdim=True).clamp_min(1e-12)).clamp(max=1)
+        # at most LIMIT and at most RATIO times the error now: no wind-up while the network does
+        # not answer, and a push that fades as the hand comes onto its target
+        cap = (RATIO * err.norm(dim=-1, keepdim=True)).clamp(max=LIMIT)
+        p = p * (cap / p.norm(dim=-1, keepdim=True).clamp_min(1e-12)).clamp(max=1)
         if self.reach is not None:  # the pushed target inside the volume; the push is what is left of it
             g = goal.double().numpy()
             # goals outside (a low home) keep theirs; one on the rim is inside (to float32's rounding)
