@@ -3,9 +3,9 @@
  * (training/onerig/eval/aim.py, the same code and names; docs/hardening.md). Once a hand has
  * been stalled (slower than STALL_SPEED) for SETTLE / 2 seconds while off its target (further
  * than MIN_ERROR), the target the network is given moves on along the hand's error by `gain` of
- * it each frame, up to LIMIT metres in all, and never out of the rig's reach volume (the pushed
- * target is clamped into it, the push is what is left; a target outside the volume, such as a
- * low home, keeps its push unclamped). The stall, the settling and the distance are ramps, so the
+ * it each frame, up to LIMIT metres and RATIO times the error now, and never out of the rig's
+ * reach volume (the pushed target is clamped into it, the push is what is left; a target outside
+ * the volume, such as a low home, keeps its push unclamped). The stall, the settling and the distance are ramps, so the
  * loop stays continuous. A new target starts the push and the settling from zero. The gain is
  * the model's (manifest `aim_integral`, 0 off). Allocates nothing per frame.
  */

@@ -6,7 +6,8 @@ target and stay there (on the robot, a resting hand stuck 0.2-0.3 m off home; do
 The integral is the controller's other half: once a hand has been stalled (moving slower than
 STALL_SPEED) for SETTLE / 2 seconds while off its target (further than MIN_ERROR), the target
 the network is given moves on along the hand's error by `gain` of it each frame, up to LIMIT
-metres in all, and never out of the rig's reach volume (the pushed target is clamped into it and
+metres and RATIO times the error now (so it cannot wind up while the network does not answer,
+and fades as the hand comes in), and never out of the rig's reach volume (the pushed target is clamped into it and
 the push is what is left: no wind-up against the volume's wall, where far targets strand
 hands; a target outside the volume, such as a low home, keeps its push unclamped). The stall, the settling and the distance are ramps, not steps, so a hand near any
 threshold gets part of the push and the loop stays continuous (the browser's loop and this one
