@@ -41,10 +41,10 @@ def closed_loop(model: OMG, x: torch.Tensor, aim: ModelAim | None = None) -> tor
 
     Only the first phase and pose and each frame's targets are read from x; the costs are
     recomputed from the model's pose every frame, the first included, as the browser does.
-    aim: the hands' aim integral to step with (default: the model's own, AimIntegral.of)."""
+    aim: the hands' aim integral to step with (loop_aim: the model's, in its rig's reach volume;
+    None: none)."""
     model.eval()
     sl = model.sl
-    aim = aim or AimIntegral.of(getattr(model, "cfg", None))  # the loop's push on a stalled hand (None: off)
     pushed = (lambda v, p: aim.targets(v, p)) if aim else (lambda v, p: v)
     phase, pose = x[:, 0, sl["P"]], x[:, 0, sl["S"]]
     control = model.control_for(pose, pushed(x[:, 0, sl["V"]], pose))
@@ -146,13 +146,12 @@ def reactive_loop(model: OMG, rig: Rig, x: torch.Tensor, sched: TargetSchedule, 
     first frame and its targets (`sched`, from clip_schedule); spawns, holds, despawns and
     give-ups follow the schedule's rule on the decoded hands, and it records when each target
     spawned and was touched. drawn: the hands that touch are those of the drawn pose (DrawnPose).
-    aim: the hands' aim integral to step with (loop_aim; default: the model's own, no volume)."""
+    aim: the hands' aim integral to step with (loop_aim; None: none)."""
     model.eval()
     sl, j = model.sl, rig.num_joints
     hands = [rig.role("left_hand"), rig.role("right_hand")]
     seen = DrawnPose(rig) if drawn else (lambda p: p)
     cols = hand_target_columns(rig) - sl["V"].start  # within X^V
-    aim = aim or AimIntegral.of(getattr(model, "cfg", None))
     phase, pose, targets = x[:, 0, sl["P"]], x[:, 0, sl["S"]], x[:, 0, sl["V"]].clone()
     out_x, state = x.clone(), None
     hand = joint_positions(pose, j)[:, hands]

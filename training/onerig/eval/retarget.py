@@ -174,7 +174,7 @@ def evaluate_retarget(model: OMG, source_data: str | Path, target_data: str | Pa
     """The kinematic baseline's metrics on the target rig's clips: the same closed loops and
     metrics as eval.evaluate (no teacher-forced one-step: the source model never sees the
     target's true pose)."""
-    from onerig.eval import closed_loop, metrics, reactive_metrics
+    from onerig.eval import closed_loop, loop_aim, metrics, reactive_metrics
     ds, dt_ = load_dataset(source_data), load_dataset(target_data)
     source = parse_rig(ds["schema"]["rig"], str(source_data))
     target = parse_rig(dt_["schema"]["rig"], str(target_data))
@@ -183,7 +183,7 @@ def evaluate_retarget(model: OMG, source_data: str | Path, target_data: str | Pa
     fps, cfg = dt_["schema"]["fps"], generator_config(dt_)
     rt = Retarget(model, source, target, torch.from_numpy(xs[0, 0]), torch.from_numpy(x[0, 0]), fps)
     xt = torch.from_numpy(x)
-    pred = closed_loop(rt, xt).numpy()
+    pred = closed_loop(rt, xt, loop_aim(rt, target, cfg)).numpy()
     return {"rig": target.name, "split": split, "model": "kinematic-retarget", "source_rig": source.name,
             "pose": "drawn",
             "closed_loop": metrics(target, pred, x, fps, dt_["mean"], dt_["std"], cfg.contact_radius),
