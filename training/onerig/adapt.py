@@ -181,8 +181,10 @@ def adapt(a: Adapt) -> dict:
     # the bf16 step pays for its compile (seconds with a warm cache, minutes cold) only with
     # minutes to spend; a short budget trains in float32, which starts at once
     precision = None if left >= BF16_MIN_S else "fp32"
+    # holds=False: the transfer trains on the rig's one dataset (a second, long-hold one would
+    # take a budget's worth of time again)
     tr = TrainConfig(model="fe-moe", rig=rig.name, experiment=a.experiment, profile=a.profile, data=str(data),
-                     runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run), precision=precision)
+                     runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run), precision=precision, holds=False)
     was = stages.done.get("transfer")
     planned = tr.resolved().epochs
     # the transfer's schedule is fitted to the time left (loop.fit_schedule: fewer epochs, the

@@ -60,7 +60,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
                       lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align, window_fraction=args.window_fraction,
                       lr_step=args.lr_step, ema=args.ema, cost_weight=args.cost_weight, window=args.window,
-                      skeleton=args.skeleton, precision=args.precision, device=args.device,
+                      skeleton=args.skeleton, holds=args.holds, precision=args.precision, device=args.device,
                       ar_milestones=tuple(args.ar_milestones or ()), model_overrides={"residual": False} if args.no_residual else {})
     print(f"{train(cfg)}: done")
     return 0
@@ -183,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="target spawn points: the thesis's grid, or held-out points anywhere in the reach volume and "
                         "near the body (e.g. --spawn offgrid --clips 96 --seed 7 --out data/offgrid)")
     s.add_argument("--out", default="data", help="output folder (default: data/)")
+    s.add_argument("--hold-max", type=int, default=0, metavar="FRAMES",
+                   help="hold each reached target a random 5..FRAMES frames instead of the thesis's 5 "
+                        "(long holds and the returns after them, as the page holds a target)")
     s.add_argument("--no-report", action="store_true", help="skip the quality report and plots")
     s.add_argument("--workers", type=int, default=0, help="parallel rig processes (default: CPU count)")
     s.add_argument("--force", action="store_true", help="regenerate rigs whose file already exists")
@@ -219,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "default: the profile's)")
     s.add_argument("--skeleton", action=argparse.BooleanOptionalAction, default=None,
                    help="feed back and score the rig's skeleton posed by the decoded rotations (default: the profile's)")
+    s.add_argument("--holds", action=argparse.BooleanOptionalAction, default=None,
+                   help="train on the rig's long-hold dataset, DATA/holds (`data --hold-max 90 --out DATA/holds`; "
+                        "default: the profile's, on for the default view's E4)")
     s.add_argument("--no-residual", action="store_true", help="MoGen predicts the next latent itself")
     add_precision(s)
     add_device(s)

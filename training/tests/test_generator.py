@@ -123,6 +123,55 @@ def test_target_schedule_follows_the_thesis_rule():
     assert states[168][1] == REACH and states[169][1] == HOME  # despawned; its hand never left home
 
 
+def test_a_target_is_held_as_long_as_its_own_hold_says():
+    """Per-target holds (ReachConfig.hold_frames_max): the scripted left hand of the thesis rule's
+    test, its first target held 40 frames instead of 5, the home rest still 5."""
+    from onerig.data.reaching import HOME, REACH, RETURN, TargetSchedule
+    cfg = ReachConfig()
+    targets = torch.zeros(1, 2, 2, 3, dtype=torch.float64)
+    targets[0, 0, 0] = torch.tensor([0.5, 0, 0])
+    targets[0, 0, 1] = torch.tensor([0, 0.5, 0])
+    holds = torch.tensor([[[40, 5], [5, 5]]])
+    sched = TargetSchedule(cfg, 1.0, torch.tensor([[2, 10 ** 9]]), torch.tensor([[2, 0]]), targets,
+                           torch.zeros(1, 2, 3, dtype=torch.float64), holds)
+    hand = torch.zeros(1, 2, 3, dtype=torch.float64)
+    states = {}
+    for t in range(120):
+        sched.begin_frame(t, hand)
+        if t == 10:
+            hand[0, 0] = targets[0, 0, 0]
+        if t == 60:
+            hand[0, 0] = 0
+        sched.end_frame(t, hand)
+        states[t] = int(sched.state[0, 0])
+    assert states[50] != RETURN and states[51] == RETURN  # held 40 frames (11-50) after contact
+    assert states[60] == HOME and sched.spawn_frame[0, 0].tolist() == [2, 66]  # home 5 frames, as before
+    assert states[66] == REACH
+
+
+def test_long_holds_keep_the_target_where_it_was_reached():
+    """A dataset with hold_frames_max: every reached target stays put for its own drawn hold, some
+    far longer than the thesis's 5 frames, and then goes home."""
+    rig = load_rig("R1")
+    cfg = ReachConfig(clips=6, frames=300, hold_frames_max=60)
+    gen = ReachingGenerator(rig, cfg)
+    clips = gen.generate()
+    home = gen.home.numpy()
+    held = []
+    for c, h, _, spawn, contact in clips.events[:, :5]:
+        if contact < 0:
+            continue
+        tp = clips.target_pos[c, :, h]
+        n = 0
+        while contact + n < cfg.frames and np.allclose(tp[contact + n], tp[contact]):
+            n += 1
+        if contact + n < cfg.frames:  # the clip did not end during the hold
+            assert cfg.hold_frames + 1 <= n <= cfg.hold_frames_max + 1
+            assert np.allclose(tp[contact + n], home[h])
+            held.append(n)
+    assert len(held) >= 6 and max(held) > 3 * cfg.hold_frames  # long holds, not the thesis's 5
+
+
 def test_offgrid_targets_are_held_out_points_of_the_reach_volume_and_near_the_body():
     """spawn="offgrid": no thesis grid point; each target is either in the reach volume (between
     the radii, within the cylinder's heights, in front) or 0.25-0.4 (scaled) m from its resting hand."""

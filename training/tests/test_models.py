@@ -1,7 +1,9 @@
 """OMG models and training (tiny profile): registry, MoE forms, normalisation, freezing, resume."""
 import csv
+import dataclasses
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from onerig.models import REGISTRY, build, parse_name
 from onerig.models.layers import MoE
 from onerig.rigs import load_rig
 from onerig.train.config import TrainConfig
-from onerig.train.checkpoint import CHECKPOINT, load_checkpoint, load_model
+from onerig.train.checkpoint import CHECKPOINT, CheckpointError, load_checkpoint, load_model
 from onerig.train.loop import TrainError, kept_windows, train, windows
 
 
@@ -169,6 +171,15 @@ def test_packed_files_take_step_settings_and_load_with_them(data_dir, tmp_path):
     with pytest.raises(Exception, match="give one"):
         cli()
     assert (load_model(f).cfg.position_blend, load_model(f).cfg.aim_gain) == (0.7, 1.5)
+    # a folder of `train` runs (no train-set summary): its trained runs are packed, with the settings
+    cli(packed=None, runs=str(tmp_path / "runs"), out=str(tmp_path / "ck2"), position_blend=0.6)
+    g = tmp_path / "ck2" / f.name
+    assert load_model(g).cfg.position_blend == 0.6
+    assert all(torch.equal(a, b) for a, b in zip(weights.values(), load_checkpoint(g)["state"].values()))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CheckpointError, match="empty: nothing to pack"):
+        cli(packed=None, runs=str(tmp_path / "empty"), out=str(tmp_path / "ck3"))
+    assert not (tmp_path / "ck3").exists()
 
 
 def _cfg(data_dir, tmp_path, **kw):
@@ -335,6 +346,28 @@ def test_config_differences_names_fields_and_fills_new_ones():
     del stored["ema"]  # a field added after a run was written takes the dataclass's default
     assert config_differences(stored, TrainConfig(epochs=3, window_fraction=1.0)) == ""
     assert config_differences(stored, TrainConfig(epochs=3, window_fraction=1.0, ema=0.999)) == "ema None -> 0.999"
+
+
+def test_the_default_views_transfer_trains_on_the_long_hold_data(data_dir, tmp_path):
+    """The cpu profile's E4 (the default view's R2-R5) reads <data>/holds; every other run the
+    thesis's data; a run written before the field counts as trained on the thesis's data; and a
+    missing long-hold dataset is one line naming the file and the command that makes it."""
+    from onerig.train.loop import TrainError, config_differences
+    e4 = TrainConfig(model="fe-moe", rig="R2", experiment="E4", data="d").resolved()
+    assert e4.holds and e4.dataset_folder == str(Path("d") / "holds")
+    for other in (dict(experiment="E3"), dict(experiment="E2"), dict(experiment="E4", model="fs-moe"),
+                  dict(experiment="E4", profile="tiny"), dict(experiment="E4", holds=False)):
+        cfg = TrainConfig(**{"model": "fe-moe", "rig": "R2", "data": "d", **other}).resolved()
+        assert not cfg.holds and cfg.dataset_folder == "d", other
+    old = {k: v for k, v in e4.to_dict().items() if k != "holds"}
+    assert config_differences(old, e4) == "holds False -> True"
+    assert config_differences(old, dataclasses.replace(e4, holds=False)) == ""
+    cfg = TrainConfig(rig="R1", profile="tiny", holds=True, data=str(data_dir), runs=str(tmp_path / "runs"))
+    with pytest.raises(TrainError, match=re.escape(f"{Path(data_dir) / 'holds' / 'R1.npz'}: no dataset (run "
+                                                   f"`python -m onerig data --rig R1 --hold-max 90 --out "
+                                                   f"{Path(data_dir) / 'holds'}` first)")):
+        train(cfg, progress=False)
+    assert not (tmp_path / "runs").exists()
 
 
 def test_ema_follows_the_trained_weights_and_is_what_a_run_ships(data_dir, tmp_path):

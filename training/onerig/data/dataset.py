@@ -126,6 +126,13 @@ def event_outcomes(events: np.ndarray, frames: int, fps: float, cfg: ReachConfig
     return out
 
 
+# The long-hold datasets that the default view's transfer trains on (TrainConfig.holds): every
+# rig's data again, each reached target held 5-LONG_HOLD frames (ReachConfig.hold_frames_max),
+# in this folder of the data folder: `python -m onerig data --all --hold-max 90 --out data/holds`
+HOLDS_FOLDER = "holds"
+LONG_HOLD = 90
+
+
 def generate_rig(rig: Rig, cfg: ReachConfig, progress=None) -> dict:
     """Generate one rig's clips and features; returns the arrays of the dataset file."""
     t0 = time.time()

@@ -57,6 +57,11 @@ class ReachConfig:
     spawn: str = "grid"
     near_body: float = 0.3
     hold_frames: int = 5
+    # a reached target's hold, per target, uniform in [hold_frames, hold_frames_max] frames when
+    # larger (0: hold_frames, the thesis). The page and the soak hold a target 90-150 frames;
+    # with the thesis's 5, a long hold at the volume's edge and the return after it are states
+    # the model never trained on (docs/hardening.md, "Why a hand does not come home")
+    hold_frames_max: int = 0
     start_delay_frames: int = 15  # each hand starts after a random 0..N frame delay
     reach_time: tuple = (0.40, 0.60)  # T = a + b * distance / scale (s), Fitts-like
     reach_time_max: float = 1.3
@@ -220,8 +225,10 @@ class TargetSchedule:
     """
 
     def __init__(self, cfg: ReachConfig, scale: float, delay: torch.Tensor, reps: torch.Tensor,
-                 targets: torch.Tensor, home: torch.Tensor):
+                 targets: torch.Tensor, home: torch.Tensor, holds: torch.Tensor | None = None):
         self.cfg, self.scale = cfg, scale
+        # [n, 2, R] frames each reached target is held (None: cfg.hold_frames for every one)
+        self.holds = holds
         self.delay, self.reps, self.targets, self.home = delay, reps, targets, home
         n, _, r = targets.shape[:3]
         self.state = torch.full((n, 2), WAIT)
@@ -254,7 +261,8 @@ class TargetSchedule:
             self.spawn_frame[self._b[spawn], self._h[spawn], r_i[spawn]] = t
             state = torch.where(spawn, REACH, state)
         state = torch.where((state == HOME) & (counter >= hold) & (rep >= self.reps), DONE, state)
-        despawn = ((state == HOLD) & (counter >= hold)) | ((state == REACH) & (t > self.deadline))
+        held = hold if self.holds is None else self.holds[self._b, self._h, r_i]
+        despawn = ((state == HOLD) & (counter >= held)) | ((state == REACH) & (t > self.deadline))
         if despawn.any():
             self.current = torch.where(despawn[..., None], self.home, self.current)
             self._deadline(despawn, self.home, hand, t)
@@ -413,8 +421,11 @@ class ReachingGenerator:
         b_idx = torch.arange(n)[:, None].expand(n, 2)
         # the schedule's targets: position | rotation matrix, [n, 2, R, 12]
         goals = torch.cat([torch.tensor(tgt_pos), torch.tensor(tgt_rot).flatten(-2)], -1).transpose(1, 2)
+        holds = None
+        if cfg.hold_frames_max > cfg.hold_frames:  # drawn after the delays: a thesis dataset is unchanged
+            holds = torch.tensor(rng.integers(cfg.hold_frames, cfg.hold_frames_max + 1, goals.shape[:3]))
         sched = TargetSchedule(cfg, self.scale, delay, reps[:, None].expand(n, 2), goals,
-                               torch.cat([home_pos, home_rot.flatten(-2)], -1))
+                               torch.cat([home_pos, home_rot.flatten(-2)], -1), holds)
 
         # static solutions for every repetition (both hands' targets together), up front
         valid = np.arange(tgt_pos.shape[1])[None, :] < np.array([s.reps for s in specs])[:, None]  # [n, R]

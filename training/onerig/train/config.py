@@ -17,6 +17,7 @@ E0-E5 grid (onerig.train.grid) in about 3 hours there; `tiny` is for tests.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from dataclasses import dataclass, field
 
 from onerig.errors import OneRigError
@@ -40,6 +41,7 @@ class Budget:
     precision: str = "bf16"
     # weight of the loss on the costs recomputed from the decoded pose (TrainConfig.cost_weight)
     cost_weight: float = 0.0
+    holds: bool = False  # trains on the rig's long-hold dataset (TrainConfig.holds)
 
 
 PROFILES = {
@@ -57,8 +59,9 @@ PROFILES = {
             # the default view's transfer: five times the E3 steps on the bf16 path, and the
             # loss on the fed-back costs (docs/training.md, "Reaching with the hand you see")
             "E3:fe-moe": Budget(200, (1, 2), window_fraction=0.5, cost_weight=1.0),
-            # the default view's R2-R5: E4 with E3's recipe (the core tuned too, from R1's)
-            "E4:fe-moe": Budget(200, (1, 2), window_fraction=0.5, cost_weight=1.0),
+            # the default view's R2-R5: E4 with E3's recipe (the core tuned too, from R1's), on
+            # the long-hold data (docs/hardening.md: its hands come home after the page's holds)
+            "E4:fe-moe": Budget(200, (1, 2), window_fraction=0.5, cost_weight=1.0, holds=True),
             # the LSTM keeps every window (fewer cost it contact accuracy)
             "E1:fe-lstm": Budget(20, (1, 2))},
     # grid: the whole E0-E5 grid (onerig.train.grid, 218 runs) in about 3 hours on 2 cores, no
@@ -127,6 +130,12 @@ class TrainConfig:
     # the new rig's encoder is pulled to where the source encoder puts the source rig's pose of
     # the same clip frame, and the new decoder learns to decode those source latents
     align_weight: float = 0.0
+    # train on the rig's long-hold dataset, <data>/holds/<rig>.npz (data.dataset.HOLDS_FOLDER):
+    # the same clips with every reached target held 5-90 frames instead of the thesis's 5, so
+    # the long holds of the page and the returns after them are in the training data. Validation
+    # is on its clips too; evaluation stays on the thesis's. None: the profile's (a run written
+    # before the field existed trained on the thesis's data)
+    holds: bool | None = None
     model_overrides: dict = field(default_factory=dict)
     # arithmetic of the training step: "bf16" (onerig.train.fast: bf16 matmuls on float32
     # master weights, compiled) or "fp32" (the float32 step). It says how a run computes, not
@@ -160,8 +169,15 @@ class TrainConfig:
                                    skeleton=self.skeleton if self.skeleton is not None else b.skeleton,
                                    precision=self.precision or b.precision,
                                    cost_weight=self.cost_weight if self.cost_weight is not None else b.cost_weight,
+                                   holds=self.holds if self.holds is not None else b.holds,
                                    ar_milestones=tuple(self.ar_milestones or b.ar_milestones),
                                    max_clips=self.max_clips if self.max_clips is not None else b.max_clips)
+
+    @property
+    def dataset_folder(self) -> str:
+        """The folder of the dataset the run trains and validates on."""
+        from onerig.data.dataset import HOLDS_FOLDER
+        return str(Path(self.data) / HOLDS_FOLDER) if self.holds else self.data
 
     @property
     def clips(self) -> str:

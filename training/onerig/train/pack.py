@@ -91,6 +91,22 @@ def set_step_settings(packed: Path, **settings) -> None:
     os.replace(tmp, packed)
 
 
+def runs_to_pack(runs: Path) -> list[str]:
+    """The run folders of `runs` that pack packs: a train-set's shipped runs (its demo-set.json),
+    else every run there with a checkpoint but the autoencoders' E0 (which ship inside the runs
+    that start from them), e.g. a folder of `train` runs."""
+    summary_file = runs / "demo-set.json"
+    if summary_file.exists():
+        summary = json.loads(summary_file.read_text())
+        return [r for r in summary["runs"] if "fc-cat" not in r or f"fc-cat-{summary['fc_cat_cluster']}-" in r]
+    keep = sorted(d.name for d in runs.glob("*") if (d / CHECKPOINT).exists()
+                  and json.loads(load_checkpoint(d / CHECKPOINT)["config"])["experiment"] != "E0")
+    if not keep:
+        raise CheckpointError(f"{runs}: nothing to pack (no demo-set.json, and no run folder with a {CHECKPOINT} "
+                              "of a trained model)")
+    return keep
+
+
 def pack_cli(args) -> int:
     settings = step_settings(**{k: getattr(args, k, None) for k in STEP_SETTINGS})
     if args.packed:  # only the settings, on files already packed
@@ -102,9 +118,8 @@ def pack_cli(args) -> int:
             print(f"{f}: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in settings.items()))
         return 0
     runs, out = Path(args.runs), Path(args.out)
+    keep = runs_to_pack(runs)
     out.mkdir(parents=True, exist_ok=True)
-    summary = json.loads((runs / "demo-set.json").read_text())
-    keep = [r for r in summary["runs"] if "fc-cat" not in r or f"fc-cat-{summary['fc_cat_cluster']}-" in r]
     total = 0
     for name in keep:
         dst = pack_run(runs / name, out, **settings)
