@@ -149,6 +149,14 @@ def test_a_target_is_held_as_long_as_its_own_hold_says():
     assert states[66] == REACH
 
 
+def test_long_holds_are_a_setting_of_the_dataset_and_off_leaves_its_hash():
+    from onerig.data.dataset import config_hash
+    rig = load_rig("R2")
+    thesis = config_hash(rig, ReachConfig())
+    assert config_hash(rig, ReachConfig(hold_frames_max=5)) == thesis  # nothing drawn: the same data
+    assert config_hash(rig, ReachConfig(hold_frames_max=90)) not in (thesis, config_hash(rig, ReachConfig(hold_frames_max=60)))
+
+
 def test_long_holds_keep_the_target_where_it_was_reached():
     """A dataset with hold_frames_max: every reached target stays put for its own drawn hold, some
     far longer than the thesis's 5 frames, and then goes home."""
