@@ -110,7 +110,7 @@ def train_stats(x: np.ndarray, split: np.ndarray):
 
 def config_hash(rig: Rig, cfg: ReachConfig) -> str:
     settings = dataclasses.asdict(cfg)
-    if settings["hold_frames_max"] <= settings["hold_frames"]:  # off (the thesis): hashed as before the
+    if not cfg.long_holds:  # off (the thesis): hashed as before the
         del settings["hold_frames_max"]  # setting existed, so a thesis dataset's file stays current
     blob = json.dumps([rig.to_json(), settings, SCHEMA_VERSION, GENERATOR_VERSION],
                       sort_keys=True, default=str)

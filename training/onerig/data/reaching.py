@@ -73,6 +73,11 @@ class ReachConfig:
     relax_time: float = 0.3  # s after the path's end to relax fully
     ik: IKConfig = field(default_factory=IKConfig)
 
+    @property
+    def long_holds(self) -> bool:
+        """Whether reached targets are held a drawn number of frames (hold_frames_max)."""
+        return self.hold_frames_max > self.hold_frames
+
     @classmethod
     def from_json(cls, d: dict) -> "ReachConfig":
         """The config a dataset's schema stores (its "generator" entry)."""
@@ -422,7 +427,7 @@ class ReachingGenerator:
         # the schedule's targets: position | rotation matrix, [n, 2, R, 12]
         goals = torch.cat([torch.tensor(tgt_pos), torch.tensor(tgt_rot).flatten(-2)], -1).transpose(1, 2)
         holds = None
-        if cfg.hold_frames_max > cfg.hold_frames:  # drawn after the delays: a thesis dataset is unchanged
+        if cfg.long_holds:  # drawn after the delays: a thesis dataset is unchanged
             holds = torch.tensor(rng.integers(cfg.hold_frames, cfg.hold_frames_max + 1, goals.shape[:3]))
         sched = TargetSchedule(cfg, self.scale, delay, reps[:, None].expand(n, 2), goals,
                                torch.cat([home_pos, home_rot.flatten(-2)], -1), holds)

@@ -36,7 +36,7 @@ import torch
 from torch.nn import functional as F
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from onerig.data.dataset import LONG_HOLD, TRAIN, dataset_path, load_dataset, split_indices
+from onerig.data.dataset import HOLDS_FOLDER, LONG_HOLD, TRAIN, dataset_path, load_dataset, split_indices
 from onerig.errors import OneRigError
 from onerig.files import write_atomic, write_text_atomic
 from onerig.models import build
@@ -53,11 +53,10 @@ class TrainError(OneRigError):
     """A run cannot start or resume (missing data or source run, changed config or source)."""
 
 
-def _dataset_file(data: str, rig: str, holds: bool = False) -> Path:
-    """The dataset file of `rig` in `data` (holds: data is a long-hold folder, TrainConfig.holds)."""
+def _dataset_file(data: str, rig: str) -> Path:
     path = dataset_path(data, rig)
-    if not path.exists():
-        how = f" --hold-max {LONG_HOLD} --out {data}" if holds else ""
+    if not path.exists():  # a long-hold folder (TrainConfig.dataset_folder) says how it is made
+        how = f" --hold-max {LONG_HOLD} --out {data}" if Path(data).name == HOLDS_FOLDER else ""
         raise TrainError(f"{path}: no dataset (run `python -m onerig data --rig {rig}{how}` first)")
     return path
 
@@ -65,11 +64,11 @@ def _dataset_file(data: str, rig: str, holds: bool = False) -> Path:
 _LOADED: dict[tuple, dict] = {}  # (file, size, mtime) -> its dataset: the last two this process loaded
 
 
-def _dataset(data: str, rig: str, holds: bool = False) -> tuple[Path, dict]:
+def _dataset(data: str, rig: str) -> tuple[Path, dict]:
     """The rig's dataset, loaded once per process while its file is unchanged: `adapt` trains
     the autoencoder and then the transfer on the same file, and decompressing a 480-clip file
     takes about 9 s here. Its arrays are read-only (every caller copies the clips it takes)."""
-    path = _dataset_file(data, rig, holds)
+    path = _dataset_file(data, rig)
     st = path.stat()
     key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
     if key not in _LOADED:
@@ -91,7 +90,7 @@ def train_indices(cfg: TrainConfig, d: dict) -> np.ndarray:
 
 def load_clips(cfg: TrainConfig):
     """The rig's dataset: (rig, train clips [N, T, F], val clips, mean, std, the whole dataset)."""
-    path, d = _dataset(cfg.dataset_folder, cfg.rig, bool(cfg.holds))
+    path, d = _dataset(cfg.dataset_folder, cfg.rig)
     val = split_indices(d, "val")[:max(4, (cfg.max_clips or 10 ** 9) // 4)]
     x = d["X"]
     return (parse_rig(d["schema"]["rig"], str(path)), torch.from_numpy(x[train_indices(cfg, d)]),
@@ -102,7 +101,7 @@ def source_pairs(cfg: TrainConfig, mine: dict):
     """For latent alignment: (source model, its rig's poses of cfg's training clips [N, T, 12J']).
     mine: cfg's own rig's dataset (load_dataset), whose clips the source's must pair with."""
     src, src_cfg = load_run(cfg.warm_from)  # a run folder or a packed checkpoint
-    path, d = _dataset(cfg.dataset_folder, src_cfg["rig"], bool(cfg.holds))
+    path, d = _dataset(cfg.dataset_folder, src_cfg["rig"])
     if d["X"].shape[:2] != mine["X"].shape[:2] or not np.array_equal(d["subset16"], mine["subset16"]):
         raise TrainError(f"{path}: {d['X'].shape[0]} clips of {d['X'].shape[1]} frames, {cfg.rig} has "
                          f"{mine['X'].shape[0]} of {mine['X'].shape[1]}; alignment needs datasets generated with the "
@@ -509,7 +508,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after_epoch: int | None 
     like an interruption (a time-budgeted run: `adapt`); with fit, the schedule is first fitted
     to it (fit_schedule). threads: torch's threads for it (None: ONERIG_THREADS, else 1)."""
     cfg = cfg.resolved()
-    _dataset_file(cfg.dataset_folder, cfg.rig, bool(cfg.holds))  # before the run folder is made: a missing dataset leaves none
+    _dataset_file(cfg.dataset_folder, cfg.rig)  # before the run folder is made: a missing dataset leaves none
     device_of(cfg)  # and a missing GPU
     folder = Path(cfg.runs) / cfg.run_name()
     folder.mkdir(parents=True, exist_ok=True)

@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from onerig.train.checkpoint import (CHECKPOINT, CONFIG_RULES, CheckpointError, deployed_state, is_packed, load_checkpoint,
-                                     run_summary, shared_prefixes)
+                                     run_config, run_summary, shared_prefixes)
 
 INT8_MIN_SIZE = 4096  # smaller tensors (biases, gate layers) stay fp16: int8 would save little
 
@@ -93,17 +93,15 @@ def set_step_settings(packed: Path, **settings) -> None:
 
 def runs_to_pack(runs: Path) -> list[str]:
     """The run folders of `runs` that pack packs: a train-set's shipped runs (its demo-set.json),
-    else every run there with a checkpoint but the autoencoders' E0 (which ship inside the runs
-    that start from them), e.g. a folder of `train` runs."""
+    else every finished run there but the autoencoders' E0 (which ship inside the runs that
+    start from them), e.g. a folder of `train` runs."""
     summary_file = runs / "demo-set.json"
     if summary_file.exists():
         summary = json.loads(summary_file.read_text())
         return [r for r in summary["runs"] if "fc-cat" not in r or f"fc-cat-{summary['fc_cat_cluster']}-" in r]
-    keep = sorted(d.name for d in runs.glob("*") if (d / CHECKPOINT).exists()
-                  and json.loads(load_checkpoint(d / CHECKPOINT)["config"])["experiment"] != "E0")
+    keep = sorted(d.name for d in runs.glob("*") if run_summary(d) is not None and run_config(d)["experiment"] != "E0")
     if not keep:
-        raise CheckpointError(f"{runs}: nothing to pack (no demo-set.json, and no run folder with a {CHECKPOINT} "
-                              "of a trained model)")
+        raise CheckpointError(f"{runs}: nothing to pack (no demo-set.json, and no finished run of a trained model)")
     return keep
 
 
