@@ -57,7 +57,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = TrainConfig(model=args.model, rig=args.rig, experiment=args.experiment, profile=args.profile,
                       data=args.data, runs=args.runs, warm_from=args.warm_from, ae_from=args.ae_from, seed=args.seed,
-                      epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
+                      subset=args.subset, epochs=args.epochs or 0, max_clips=args.max_clips, phase_blend=args.phase_blend,
                       lr=args.lr, ae_weight=args.ae_weight, align_weight=args.align, window_fraction=args.window_fraction,
                       lr_step=args.lr_step, ema=args.ema, cost_weight=args.cost_weight, window=args.window,
                       skeleton=args.skeleton, holds=args.holds, precision=args.precision, device=args.device,
@@ -198,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--profile", default="cpu", choices=["paper", "cpu", "grid", "tiny"])
     s.add_argument("--warm-from", help="E3/E4: the source run folder (R1 E1 of the same model)")
     s.add_argument("--ae-from", help="E1-E4: this rig's E0 run folder to start the autoencoder from")
+    s.add_argument("--subset", action="store_true",
+                   help="E0/E1: train on the 16 %% subset (the data an E2-E4 run on the rig has; the run is "
+                        "named -sub16: the E0 that E2-E4 start from)")
     s.add_argument("--data", default="data")
     s.add_argument("--runs", default="runs")
     s.add_argument("--seed", type=int, default=2021)

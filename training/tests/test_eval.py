@@ -115,6 +115,22 @@ def test_eval_cli_on_a_trained_tiny_run(data, tmp_path):
     assert "one_step" in res and res["one_step"]["reconstruction"] < res["closed_loop"]["reconstruction"] * 10
 
 
+def test_train_cli_subset_trains_the_e0_on_the_16_percent_subset(data, tmp_path):
+    """`train --experiment E0 --subset` is the autoencoder an E2-E4 run starts from: its run is
+    named -sub16 and its config says so (without the flag: the whole train split)."""
+    d, rig = data
+    runs = tmp_path / "runs"
+    for extra in ([], ["--subset"]):
+        r = subprocess.run([sys.executable, "-m", "onerig", "train", "--rig", "R4", "--profile", "tiny", "--experiment",
+                            "E0", "--data", str(d), "--runs", str(runs), *extra], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+    names = sorted(p.name for p in runs.iterdir())
+    assert names == ["R4-fe-moe-E0-sub16-tiny-s2021", "R4-fe-moe-E0-tiny-s2021"], names
+    cfg = json.loads((runs / names[0] / "config.json").read_text())["train"]
+    assert cfg["subset"] is True
+    assert json.loads((runs / names[1] / "config.json").read_text())["train"]["subset"] is False
+
+
 def test_flop_count_includes_the_lstm():
     """The FLOP counter must see the LSTM's matmuls (oneDNN's fused kernel hides them): FE-LSTM
     counts at least 2 * 4h * (in + h) per layer plus its output layer."""
