@@ -121,10 +121,10 @@ describe('demo page', () => {
     console.log('off-grid targets reached by the drawn hand:', JSON.stringify(res));
     expect(Object.keys(res).sort()).toEqual(['R1', 'R2', 'R3', 'R4', 'R5', 'robot']);
     // 80 % on every training rig (docs/training.md, "Reaching with the hand you see"); the E4
-    // default view reached 15-16 of 16 on each when this was written. The robot's model is
-    // an adapt run of 200 epochs on 480 clips (docs/characters.md): its floor is below
-    // what it reached when this was written, 6 of 16 (its test clips: reactive 0.301, the data 0.555)
-    const floor: Record<string, number> = { R1: 0.8, R2: 0.8, R3: 0.8, R4: 0.8, R5: 0.8, robot: 0.25 };
+    // default view reached 14-16 of 16 on each when this was written. The robot's data is
+    // harder (a quarter of its targets are out of its reach; docs/characters.md): its floor is
+    // below the 11 of 16 it reached when this was written (its test clips: reactive 0.425, the data 0.493)
+    const floor: Record<string, number> = { R1: 0.8, R2: 0.8, R3: 0.8, R4: 0.8, R5: 0.8, robot: 0.5 };
     for (const [rig, v] of Object.entries(res)) {
       expect(v.hits / v.targets, `${rig} (${v.model}): ${v.hits} of ${v.targets} off-grid targets`).toBeGreaterThanOrEqual(floor[rig]);
     }
