@@ -1,7 +1,8 @@
 """`python -m onerig adapt FILE`: bring your own character onto R1's shipped motion core.
 
     python -m onerig adapt FILE.(bvh|gltf|glb) [--roles ROLES.json] [--name NAME] [--scale M] [--minutes 5]
-                           [--clips 480] [--out public/models/user] [--work adapt] [--core CHECKPOINT]
+                           [--clips 480] [--hold-max FRAMES] [--out public/models/user] [--work adapt]
+                           [--core CHECKPOINT]
 
 The thesis's claim as one command: a core trained once on R1 drives a rig it has never seen
 after a short, cheap training: the rig's own autoencoder, then E4 (warm from R1's shipped core,
@@ -12,6 +13,7 @@ so an interrupted adapt resumes where it stopped (a training stage mid-way resum
 
   1 import    the rig file (rigs.importers; its one-line errors, exit 2)     -> rig.json
   2 data      its IK reaching data (the bundled rigs' generator, --clips)   -> data/NAME.npz + report
+              (new data settings make the stages after it start again)
   3 ae        its autoencoder on the 16 % subset (E0, the cpu profile)      -> runs/NAME-fe-moe-E0-sub16-...
   4 transfer  E4 from R1's core, the default view's recipe, its schedule fitted to the time left
   5 evaluate  its ONNX step graph (checked against PyTorch as `export` does) and the drawn pose
@@ -70,6 +72,7 @@ class Adapt:
     profile: str = "cpu"
     frames: int = 300  # frames per generated clip (the bundled rigs'; tests use fewer)
     experiment: str = "E4"  # the transfer method: E4 (the core tuned too) or E3 (the core frozen)
+    hold_max: int = 0  # each reached target held 5-hold_max frames in the rig's data (0: the thesis's 5)
 
 
 def _digest(path: Path) -> str:
@@ -143,9 +146,14 @@ def adapt(a: Adapt) -> dict:
     data = work / "data"
     data.mkdir(exist_ok=True)
     path = dataset_path(data, rig.name)
-    cfg = ReachConfig(clips=a.clips, frames=a.frames)
+    cfg = ReachConfig(clips=a.clips, frames=a.frames, hold_frames_max=a.hold_max)
     if existing_hash(path) != config_hash(rig, cfg):
         from tqdm import tqdm
+        # new data (a first run, or other --clips, --frames or --hold-max): what was trained on the
+        # old data is stale, so the training and export stages start again
+        shutil.rmtree(work / "runs", ignore_errors=True)
+        for stage in ("ae", "transfer", "export"):
+            stages.done.pop(stage, None)
         # one thread, as the data command's workers: the IK's small batched ops gain nothing from
         # a second thread, and with other work on the cores torch's thread pool made this stage
         # 10-30x slower than `python -m onerig data` (seconds per frame instead of a third of one)
@@ -293,5 +301,5 @@ def merge_user_manifest(out: Path, stage: Path, exported: dict) -> None:
 def adapt_cli(args) -> int:
     adapt(Adapt(file=Path(args.file), roles=Path(args.roles) if args.roles else None, name=args.name, scale=args.scale,
                 minutes=args.minutes, clips=args.clips, out=Path(args.out), work=Path(args.work),
-                core=Path(args.core), profile=args.profile, frames=args.frames))
+                core=Path(args.core), profile=args.profile, frames=args.frames, hold_max=args.hold_max))
     return 0

@@ -92,6 +92,29 @@ def test_a_larger_budget_trains_a_shortened_transfer_again_and_the_same_budget_d
     assert (rec["epochs"], rec["of"], rec["planned"], rec["minutes"]) == (2, 2, 2, a.minutes + 1)
 
 
+def test_new_data_trains_again_and_long_holds_reach_the_data(adapted):
+    """Other data settings (here --hold-max) regenerate the data, and the runs trained on the old
+    data are not kept: the autoencoder and the transfer train again on the new one."""
+    from onerig.data.dataset import config_hash, dataset_path, existing_hash
+    from onerig.data.reaching import ReachConfig
+    a, _ = adapted
+    runs = a.work / "r4" / "runs"
+    before = {p.relative_to(runs): p.stat().st_mtime_ns for p in runs.rglob("checkpoint.pt")}
+    assert len(before) == 2
+    data = dataset_path(a.work / "r4" / "data", "r4")
+    rig = load_rig(str(a.work / "r4" / "rig.json"))
+    held = ReachConfig(clips=FAST["clips"], frames=FAST["frames"], hold_frames_max=40)
+    assert existing_hash(data) != config_hash(rig, held)
+    b = dataclasses.replace(a, hold_max=40)
+    ad.adapt(b)
+    after = {p.relative_to(runs): p.stat().st_mtime_ns for p in runs.rglob("checkpoint.pt")}
+    assert after.keys() == before.keys() and all(after[k] > before[k] for k in before)
+    assert existing_hash(data) == config_hash(rig, held)  # the data of the long holds
+    ad.adapt(b)  # the same settings again: nothing trains
+    assert {p.relative_to(runs): p.stat().st_mtime_ns for p in runs.rglob("checkpoint.pt")} == after
+    ad.adapt(a)  # back to the thesis's holds for the tests after this one
+
+
 def test_a_second_rig_joins_the_user_manifest(adapted, tmp_path):
     a, _ = adapted
     export_bvh(load_rig("R2"), tmp_path / "mine.bvh")
