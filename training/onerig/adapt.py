@@ -127,6 +127,9 @@ def adapt(a: Adapt) -> dict:
     if a.minutes <= 0 or a.clips < 10 or a.frames < 40:
         raise AdaptError(f"--minutes must be positive, --clips at least 10 and --frames at least 40 "
                          f"(got {a.minutes}, {a.clips}, {a.frames})")
+    if a.hold_max and a.hold_max < ReachConfig.hold_frames:
+        raise AdaptError(f"--hold-max must be 0 (the thesis's holds) or at least {ReachConfig.hold_frames} frames "
+                         f"(got {a.hold_max})")
     if a.scale is not None and not 0 < a.scale < float("inf"):
         raise AdaptError(f"--scale must be a positive number of metres per file unit (got {a.scale})")
     if not a.core.is_file():
@@ -189,8 +192,8 @@ def adapt(a: Adapt) -> dict:
     # the bf16 step pays for its compile (seconds with a warm cache, minutes cold) only with
     # minutes to spend; a short budget trains in float32, which starts at once
     precision = None if left >= BF16_MIN_S else "fp32"
-    # holds=False: the transfer trains on the rig's one dataset (a second, long-hold one would
-    # take a budget's worth of time again)
+    # holds=False: the transfer trains on the rig's one dataset, whose holds --hold-max sets (a
+    # second, long-hold dataset beside it would take a budget's worth of time again)
     tr = TrainConfig(model="fe-moe", rig=rig.name, experiment=a.experiment, profile=a.profile, data=str(data),
                      runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run), precision=precision, holds=False)
     was = stages.done.get("transfer")

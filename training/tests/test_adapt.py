@@ -126,13 +126,15 @@ def test_a_second_rig_joins_the_user_manifest(adapted, tmp_path):
     assert all((a.out / m["file"]).is_file() for m in manifest["models"])
 
 
-@pytest.mark.parametrize("bad", ["truncated", "roles"])
+@pytest.mark.parametrize("bad", ["truncated", "roles", "hold"])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, bad):
     export_bvh(load_rig("R4"), tmp_path / "r4.bvh")
     args = [str(tmp_path / "r4.bvh")]
     if bad == "truncated":
         text = (tmp_path / "r4.bvh").read_text()
         (tmp_path / "r4.bvh").write_text(text[:len(text) // 3])
+    elif bad == "hold":  # shorter than the thesis's 5 frames: not a long hold
+        args += ["--hold-max", "3"]
     else:
         (tmp_path / "roles.json").write_text('{"left_hand": "NoSuchJoint"}')
         args += ["--roles", str(tmp_path / "roles.json")]
@@ -140,6 +142,7 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, bad):
                         "--work", str(tmp_path / "work"), "--profile", "tiny"], capture_output=True, text=True)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "r4.bvh" in lines[0] + str(tmp_path / "roles.json")
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    assert ("r4.bvh" in lines[0] + str(tmp_path / "roles.json")) if bad != "hold" else "--hold-max" in lines[0]
     assert ("NoSuchJoint" in lines[0]) if bad == "roles" else True
     assert not (tmp_path / "user").exists() and not (tmp_path / "work").exists()
