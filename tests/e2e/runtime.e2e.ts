@@ -70,7 +70,11 @@ describe('first frame and model loading', () => {
       return st.rendered - n;
     }, ms);
     await page.evaluate(() => (window as any).oneRig.pause());
-    await sleep(800); // the last frames and the camera's damping settle
+    // the frames still in flight and the camera's damping settle: on a loaded machine that takes
+    // longer than on an idle one, so wait (up to 15 s) for a quiet half second; a page that
+    // keeps drawing never gets one and fails here
+    const quietBy = Date.now() + 15_000;
+    while ((await drawn(500)) > 0) expect(Date.now(), 'a paused, untouched page stops drawing within 15 s').toBeLessThan(quietBy);
     expect(await drawn(1500), 'frames drawn in 1.5 s, paused and still').toBe(0);
     const [dx, dy] = await page.evaluate(() => { // a click on the page (the pointer moves over it)
       const r = (window as any).oneRig, [x, y, z] = r.view.rootPosition('c0');
