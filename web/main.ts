@@ -10,6 +10,8 @@
  * wasmbuild=plain|jsep (the onnxruntime-web build of the wasm backend; benchmarks compare them),
  * body=mesh|mannequin (a rig imported with its own skinned mesh, e.g. the robot, is drawn as that
  * mesh or as a capsule mannequin; default mesh),
+ * quality=auto|full|light (drawing: MSAA and a 2048² shadow map, or neither; auto = light on
+ * software WebGL, scene.ts softwareGL),
  * autoplay=1, paused=1, render=0 (no drawing: for benchmarks), faults=1 (the worker honours the
  * e2e suite's fault requests: a test hook, see protocol.ts FaultRequest).
  *
@@ -41,6 +43,7 @@ function toast(message: string, kind: 'error' | 'notice' = 'notice') {
 const base = new URL('./', document.baseURI);
 const body: Body = BODIES.includes(params.get('body') as Body) ? (params.get('body') as Body) : 'mesh';
 if (params.has('body') && params.get('body') !== body) toast(`body must be mesh or mannequin, not ${JSON.stringify(params.get('body'))}: showing the mesh`, 'error');
+if (params.has('quality') && !['auto', 'full', 'light'].includes(params.get('quality')!)) toast(`quality must be auto, full or light, not ${JSON.stringify(params.get('quality'))}: drawing at auto`, 'error');
 const view = new OneRigView(stageEl, {
   body,
   modelsUrl: new URL('models/', base).href,
@@ -48,6 +51,9 @@ const view = new OneRigView(stageEl, {
   backend: (params.get('backend') as BackendChoice) || 'auto',
   preserveDrawingBuffer: true,
   faults: params.get('faults') === '1',
+  ...(['full', 'light'].includes(params.get('quality') ?? '') ? { quality: params.get('quality') as 'full' | 'light' } : {}),
+  // the default and crowd views show the default view's models: the worker fetches them at once
+  ...(params.get('view') === 'single' ? {} : { preload: 'default' as const }),
   ...(params.get('threads') ? { threads: Number(params.get('threads')) } : {}),
   ...(params.get('wasmbuild') === 'jsep' ? { wasmBuild: 'jsep' as const } : {}),
 });

@@ -42,7 +42,7 @@ describe('first frame and model loading', () => {
     });
     await page.goto(`${site.url}?backend=wasm`);
     await page.waitForFunction(() => (window as any).oneRig?.view?.firstPoseAt != null, null, { timeout: 60_000 });
-    const [first, frameIn] = await page.evaluate(() => [(window as any).oneRig.view.firstPoseAt, (window as any).oneRig.view.firstFrameAt] as number[]);
+    const [first, frameIn, quality] = await page.evaluate(() => [(window as any).oneRig.view.firstPoseAt, (window as any).oneRig.view.firstFrameAt, (window as any).oneRig.view.stage.quality] as [number, number, string]);
     const manifest = await page.evaluate(() => (window as any).oneRig.view.catalog.manifest);
     const want = manifest.default_view.map((id: string) => manifest.models.find((m: any) => m.id === id));
     await expect.poll(() => models.length, { timeout: 10_000 }).toBe(want.length);
@@ -50,7 +50,7 @@ describe('first frame and model loading', () => {
     const total = want.reduce((a: number, m: any) => a + m.bytes, 0), sent = models.reduce((a, m) => a + m.sent, 0);
     const parallel = Math.max(...models.map((m) => m.start)) < Math.min(...models.map((m) => m.end));
     console.log(`first drawn pose ${first.toFixed(0)} ms after navigation (the worker's first frame arrived at ${frameIn.toFixed(0)} ms, `
-      + `then ${(first - frameIn).toFixed(0)} ms to the next animation frame; wall ${Date.now() - t0} ms to see it here); `
+      + `then ${(first - frameIn).toFixed(0)} ms to the next animation frame; wall ${Date.now() - t0} ms to see it here; drawing quality ${quality}); `
       + `the default view loads ${models.length} models, ${(total / 1e6).toFixed(2)} MB (${(sent / 1e6).toFixed(2)} MB sent, ${models[0].encoding}), `
       + `${parallel ? 'in parallel' : 'one after another'}; `
       + `Cache-Control "${models[0].cache}", ETag ${models[0].etag ? 'yes' : 'no'}`);

@@ -25,7 +25,7 @@ import { CrowdMannequins } from '../render/crowd';
 import { Mannequin } from '../render/mannequin';
 import { loadSkin, SkinnedCharacter } from '../render/skinned';
 import { nearestCharacter, pickTarget } from '../render/picking';
-import { createStage, gridPlacements, placements, type Stage } from '../render/scene';
+import { createStage, gridPlacements, placements, type Quality, type Stage } from '../render/scene';
 import { TargetGizmos } from '../render/targets';
 import { SimClient } from '../runtime/client';
 import type { OrtBuild } from '../runtime/ort';
@@ -96,6 +96,11 @@ export interface ViewOptions {
   preserveDrawingBuffer?: boolean;
   /** what draws a rig that has its own skinned mesh (default 'mesh'); setBody changes it */
   body?: Body;
+  /** drawing quality (scene.ts StageOptions.quality; default 'auto': light on software WebGL) */
+  quality?: Quality | 'auto';
+  /** 'default': the worker loads the default view's models as soon as it has the manifest
+   * (protocol.ts, InitRequest.preload), before setModels asks for them */
+  preload?: 'default';
 }
 
 type Events = {
@@ -181,7 +186,10 @@ export class OneRigView {
   constructor(readonly container: HTMLElement, readonly options: ViewOptions) {
     this.bodyKind = options.body ?? 'mesh';
     this.client = options.client ?? workerClient();
-    this.stage = createStage(container, { preserveDrawingBuffer: options.preserveDrawingBuffer, renderOnDemand: true });
+    // the worker's init (its runtime, the manifest, preloaded models) first: the stage's WebGL
+    // context and first draw take the main thread for a while, the worker need not wait for it
+    this.ready = this.init();
+    this.stage = createStage(container, { preserveDrawingBuffer: options.preserveDrawingBuffer, renderOnDemand: true, quality: options.quality });
     this.offs.push(this.client.on('frame', (m) => this.onFrame(m)));
     this.offs.push(this.client.on('notice', (m) => this.emit('notice', { message: m.message })));
     this.offs.push(this.client.on('error', (m) => this.onError(m)));
@@ -207,7 +215,6 @@ export class OneRigView {
       if (this.stage.willRender) this.emit('render', { time });
     }));
     if (options.interactive !== false) this.bindPointer();
-    this.ready = this.init();
     this.stage.start();
   }
 
@@ -222,6 +229,7 @@ export class OneRigView {
         reply: this.client.request({
           type: 'init', modelsUrl, ortUrl: this.options.ortUrl, backend: this.options.backend ?? 'auto', threads,
           faults: this.options.faults ?? false, ...(this.options.wasmBuild ? { wasmBuild: this.options.wasmBuild } : {}),
+          ...(this.options.preload ? { preload: this.options.preload } : {}),
         }),
       };
       inits.set(this.client, (init = mine));

@@ -50,6 +50,8 @@ export interface Stage {
   stop(): void;
   /** Render one frame now (callbacks not run). */
   render(): void;
+  /** the drawing quality in use (StageOptions.quality; 'auto' resolved) */
+  readonly quality: Quality;
   /** Match the canvas to the container (also called by the ResizeObserver). */
   resize(): void;
   dispose(): void;
@@ -66,7 +68,30 @@ export interface StageOptions {
   preserveDrawingBuffer?: boolean;
   /** draw only when invalidated, the camera moved or the canvas resized (default false: every frame) */
   renderOnDemand?: boolean;
+  /** 'full' (MSAA, a 2048² shadow map, up to 2x pixels), 'light' (no MSAA, 1024², 1x), or
+   * 'auto' (the default): light where WebGL is a software rasteriser, full otherwise */
+  quality?: Quality | 'auto';
 }
+
+export type Quality = 'full' | 'light';
+
+/**
+ * Whether this browser's WebGL is a software rasteriser (SwiftShader, llvmpipe, WARP), from a
+ * throwaway context's renderer string. There a frame costs hundreds of milliseconds of CPU,
+ * most of it multisampling and the shadow map (1280 x 720: 1.3 frames/s full, 2.5 light), and
+ * the first pose waits behind those frames; a GPU draws either in a millisecond. The probe is
+ * cheap once the GPU process is up (the real context's start-up is paid by either).
+ */
+export function softwareGL(): boolean {
+  const gl = document.createElement('canvas').getContext('webgl2');
+  if (!gl) return false;
+  const info = gl.getExtension('WEBGL_debug_renderer_info');
+  const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+  gl.getExtension('WEBGL_lose_context')?.loseContext();
+  return /swiftshader|llvmpipe|softpipe|software|basic render|warp/i.test(name);
+}
+
+let softwareKnown: boolean | null = null; // probed once per page
 
 /** x offsets of n characters `spacing` apart, centred on 0 (e.g. 3, 1.6 -> [-1.6, 0, 1.6]). */
 export function placements(n: number, spacing = 1.6): number[] {
@@ -157,10 +182,13 @@ export function createStage(container: HTMLElement, options: StageOptions = {}):
   const horizon = new Color(options.horizon ?? '#eceae5');
   const groundColour = new Color(options.ground ?? '#e4e2dc');
 
+  const wanted = options.quality ?? 'auto';
+  const quality: Quality = wanted !== 'auto' ? wanted : (softwareKnown ??= softwareGL()) ? 'light' : 'full';
+  const full = quality === 'full';
   const renderer = new WebGLRenderer({
-    antialias: true, preserveDrawingBuffer: options.preserveDrawingBuffer ?? false,
+    antialias: full, preserveDrawingBuffer: options.preserveDrawingBuffer ?? false,
   });
-  renderer.setPixelRatio(options.pixelRatio ?? Math.min(window.devicePixelRatio, 2));
+  renderer.setPixelRatio(options.pixelRatio ?? (full ? Math.min(window.devicePixelRatio, 2) : 1));
   renderer.outputColorSpace = SRGBColorSpace;
   renderer.toneMapping = ACESFilmicToneMapping;
   renderer.toneMappingExposure = 1.0;
@@ -222,7 +250,7 @@ export function createStage(container: HTMLElement, options: StageOptions = {}):
   sun.position.set(2, 8, 4);
   sun.target.position.set(0, 0.8, 0);
   sun.castShadow = true;
-  sun.shadow.mapSize.set(2048, 2048);
+  sun.shadow.mapSize.setScalar(full ? 2048 : 1024);
   sun.shadow.radius = 6;
   sun.shadow.intensity = 0.85;
   sun.shadow.bias = -0.0004;
@@ -327,6 +355,7 @@ export function createStage(container: HTMLElement, options: StageOptions = {}):
     },
     frame,
     invalidate,
+    quality,
     get willRender() {
       return invalid;
     },

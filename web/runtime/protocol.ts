@@ -30,6 +30,12 @@ export interface InitRequest {
   wasmBuild?: OrtBuild;
   /** test hook: honour FaultRequest (the demo page's ?faults=1); off otherwise */
   faults?: boolean;
+  /**
+   * 'default': start loading the manifest's default view models as soon as the manifest is read
+   * (the demo's default and crowd views show them): the files come while the page still builds
+   * its stage, and a later preload or addGroup finds them loading. Absent: nothing until asked.
+   */
+  preload?: 'default';
 }
 export interface AddGroupRequest { type: 'addGroup'; group: string; model: string; count: number }
 /**

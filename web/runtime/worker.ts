@@ -64,6 +64,10 @@ let init: InitRequest | null = null;
 let backend: Backend | null = null;
 let build: OrtBuild | null = null; // the build the last session was made on
 const sessions = new Map<string, Promise<{ session: Ort.InferenceSession; run: RunStep }>>();
+/** the last session creation asked for: sessions are made in the order they were asked for
+ * (one thread makes them one at a time), so the first character's comes first, not whichever
+ * file happened to arrive first */
+let creating: Promise<void> = Promise.resolve();
 const groups = new Map<string, Group>();
 /** the groups in insertion order, as an array (the per-frame loops index it: no iterators) */
 let groupList: Group[] = [];
@@ -76,6 +80,7 @@ let stepCount = 0;
 const STATS_EVERY = 30;
 let events = 0, hits = 0; // reach events closed (touched, or replaced untouched) and touched
 let busy: Promise<void> = Promise.resolve();
+let requests: Promise<void> = Promise.resolve(); // the last request from the page, handled or failed
 let inFlight = 0; // frame messages the page has not handed back yet
 /** contacts since the last frame that went out: events from contactPool, reused */
 const contacts: ContactEvent[] = [];
@@ -150,26 +155,43 @@ async function runtime(b: Backend) {
 function session(model: ModelEntry) {
   let s = sessions.get(model.id);
   if (!s) {
+    const before = creating;
+    let done!: () => void;
+    creating = new Promise<void>((r) => (done = r));
     s = (async () => {
-      const bytes = await fetchBytes(new URL(model.file, init!.modelsUrl).href, model.file);
-      await checkBytes(bytes, model);
-      let ort = await runtime(backend!);
-      let sess: Ort.InferenceSession;
       try {
-        sess = await ort.InferenceSession.create(bytes, { executionProviders: [backend!] });
-      } catch (e) {
-        if (backend !== 'webgpu') throw new SessionError(`${model.file}: session failed: ${(e as Error).message}`);
-        post({ type: 'notice', message: `WebGPU failed for ${model.file} (${(e as Error).message}): falling back to wasm` });
-        backend = 'wasm';
-        ort = await runtime('wasm');
-        sess = await ort.InferenceSession.create(bytes, { executionProviders: ['wasm'] });
+        const bytes = await fetchBytes(new URL(model.file, init!.modelsUrl).href, model.file);
+        await checkBytes(bytes, model);
+        await before; // the files download in parallel; the sessions are made in order,
+        await new Promise((r) => setTimeout(r, 0)); // each after a due frame of those already running
+        let ort = await runtime(backend!);
+        let sess: Ort.InferenceSession;
+        try {
+          sess = await ort.InferenceSession.create(bytes, { executionProviders: [backend!] });
+        } catch (e) {
+          if (backend !== 'webgpu') throw new SessionError(`${model.file}: session failed: ${(e as Error).message}`);
+          post({ type: 'notice', message: `WebGPU failed for ${model.file} (${(e as Error).message}): falling back to wasm` });
+          backend = 'wasm';
+          ort = await runtime('wasm');
+          sess = await ort.InferenceSession.create(bytes, { executionProviders: ['wasm'] });
+        }
+        return { session: sess, run: stepRunner(ort, sess, model) };
+      } finally {
+        done();
       }
-      return { session: sess, run: stepRunner(ort, sess, model) };
     })();
     sessions.set(model.id, s);
     s.catch(() => sessions.delete(model.id));
   }
   return s;
+}
+
+/** Start loading these models (fetched in parallel, sessions made in this order). */
+function preload(ids: readonly string[]): void {
+  for (const id of ids) {
+    const model = catalog!.models.get(id);
+    if (model) void session(model).catch(() => undefined); // unknown or failing: its addGroup says why
+  }
 }
 
 async function releaseSessions(): Promise<void> {
@@ -218,6 +240,7 @@ async function doInit(r: InitRequest): Promise<Replies['init']> {
   catalog = parseManifestText(await res.text(), 'manifest.json');
   catalog = await withUserRigs(catalog, r.modelsUrl);
   backend = await chosen;
+  if (r.preload === 'default') preload(catalog.manifest.default_view);
   return { backend, manifest: catalog.manifest };
 }
 
@@ -472,10 +495,7 @@ const handlers: { [T in RequestType]: (r: RequestOf<T>) => Promise<Replies[T]> |
   addGroup: (r) => addGroup(r.group, r.model, r.count),
   preload: (r) => {
     if (!catalog) throw new Error('not initialised');
-    for (const id of r.models) {
-      const model = catalog.models.get(id);
-      if (model) void session(model).catch(() => undefined); // unknown or failing: its addGroup says why
-    }
+    preload(r.models);
     return null;
   },
   removeGroup: async (r) => {
@@ -590,7 +610,13 @@ self.onmessage = (e: MessageEvent) => {
     return;
   }
   const r = msg as Request;
-  serial(() => handle(r.type, r)).then(
+  // Requests are handled in order. An addGroup first waits for its model outside the frame
+  // chain: the characters already added keep stepping while the later models still load.
+  const model = r.type === 'addGroup' ? catalog?.models.get(r.model) : undefined;
+  const loaded = model ? session(model).catch(settled) : null;
+  const handled = requests.then(() => loaded).then(() => serial(() => handle(r.type, r)));
+  requests = handled.then(settled, settled);
+  handled.then(
     (result) => post({ type: 'reply', id: r.id, ok: true, result }),
     (err) => post({ type: 'reply', id: r.id, ok: false, error: String((err as Error).message ?? err) }),
   );
