@@ -71,8 +71,23 @@ view.on('notice', (e) => {
   notices.push(e.message);
   toast(e.message);
 });
+// the files' progress, summed, written at most every 200 ms: every chunk of six parallel
+// downloads would redraw the card ~150 times, each a composited frame the GPU must draw
+// before the first pose's (a software rasteriser's frames cost 100+ ms)
+const loads = new Map<string, { loaded: number; total: number }>();
+let progressShown = 0;
 view.on('progress', (p) => {
-  loading.textContent = `Loading ${p.what}… ${p.total ? Math.round((100 * p.loaded) / p.total) : Math.round(p.loaded / 1e3)}${p.total ? ' %' : ' kB'}`;
+  loads.set(p.what, { loaded: p.loaded, total: p.total });
+  const now = performance.now();
+  if (now - progressShown < 200 && p.loaded !== p.total) return;
+  progressShown = now;
+  let loaded = 0, total = 0;
+  for (const f of loads.values()) {
+    loaded += f.loaded;
+    total += f.total;
+  }
+  const files = loads.size === 1 ? p.what : `${loads.size} models`;
+  loading.textContent = `Loading ${files}… ${total ? `${Math.round((100 * loaded) / total)} %` : `${Math.round(loaded / 1e3)} kB`}`;
 });
 
 // ---- panel --------------------------------------------------------------------------------
