@@ -1,0 +1,90 @@
+// Time from navigation to the demo's first drawn pose, and the frames drawn per second after it,
+// for a few page variants in one run:
+//
+//   vite build && node benchmarks/bench_first_pose.mjs [--loads N] [--cases Q1,Q2,...]
+//                                                       [--dists DIR,DIR] [--size WxH]
+//
+// Each load is a new browser context (nothing cached) on `vite preview` of a built dist/, at
+// 640 x 360 (--size), `?backend=wasm&` + the case's query. The cases (default
+// "quality=full,quality=light": the stage's drawing with and without MSAA and the 2048² shadow
+// map) and the dists (default this checkout's dist/; give two to compare builds, e.g. a clone
+// of the commit before) alternate load by load, so a change in the machine's load hits all of
+// them. Per variant it prints the loads' first drawn pose (view.firstPoseAt) and the worker's
+// first frame (view.firstFrameAt), in ms after navigation, their medians, and the frames drawn
+// per second at 1280 x 720 with the default view playing (one load, after it is ready). The
+// last line is the ratio of the first variant's median first pose to each other's.
+//
+// Starts the system Chromium (CHROMIUM=...), software WebGL here (SwiftShader): a floor for the
+// drawing, not a user's figure.
+import { execFileSync } from 'node:child_process';
+import { loadavg } from 'node:os';
+import { resolve } from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { chromium } from 'playwright-core';
+import { preview } from 'vite';
+
+const ROOT = fileURLToPath(new URL('..', import.meta.url));
+const arg = (n, d) => { const i = process.argv.indexOf(`--${n}`); return i > 0 ? process.argv[i + 1] : d; };
+const loads = Number(arg('loads', '6'));
+const cases = arg('cases', 'quality=full,quality=light').split(',');
+const dists = arg('dists', ROOT).split(',').map((d) => resolve(d));
+const [w, h] = arg('size', '640x360').split('x').map(Number);
+if (!(loads >= 1) || !(w > 0) || !(h > 0)) throw new Error('bench_first_pose: --loads must be >= 1 and --size WxH positive');
+const median = (xs) => [...xs].sort((a, b) => a - b)[xs.length >> 1];
+const load = () => loadavg().map((x) => x.toFixed(2)).join(' ');
+
+process.env.ONERIG_USER_MODELS = resolve(ROOT, 'test-results', 'no-user-models'); // bundled rigs only
+const executablePath = process.env.CHROMIUM ?? execFileSync('sh', ['-c', 'command -v chromium || command -v chromium-browser'], { encoding: 'utf8' }).trim();
+const browser = await chromium.launch({ executablePath, args: ['--no-sandbox', '--disable-quic', '--no-first-run',
+  '--disable-background-networking', '--disable-component-update', '--disable-sync', '--use-angle=swiftshader', '--enable-unsafe-swiftshader'] });
+const servers = [];
+for (const root of dists) {
+  const s = await preview({ root, base: '/', logLevel: 'error', preview: { host: '127.0.0.1', port: 0, strictPort: false, open: false } });
+  servers.push({ s, url: `http://127.0.0.1:${s.httpServer.address().port}/` });
+}
+const variants = servers.flatMap((sv, k) => cases.map((q) => ({ name: `${dists.length > 1 ? `${dists[k]} ` : ''}${q}`, url: `${sv.url}?backend=wasm&${q}` })));
+console.log(`load average at start: ${load()}; ${loads} loads of ${variants.length} variants, ${w} x ${h}`);
+
+async function open(url, size) {
+  const ctx = await browser.newContext({ viewport: size });
+  const page = await ctx.newPage();
+  await page.goto(url);
+  await page.waitForFunction(() => window.oneRig?.view?.firstPoseAt != null, null, { timeout: 60_000 });
+  return { ctx, page };
+}
+
+const got = variants.map(() => ({ pose: [], frame: [] }));
+for (let i = 0; i < loads; i++) {
+  for (let k = 0; k < variants.length; k++) {
+    const { ctx, page } = await open(variants[k].url, { width: w, height: h });
+    const [pose, frame] = await page.evaluate(() => [window.oneRig.view.firstPoseAt, window.oneRig.view.firstFrameAt]);
+    got[k].pose.push(pose);
+    got[k].frame.push(frame);
+    await page.evaluate(() => window.oneRig.ready); // a load left half-done would slow the next
+    await ctx.close();
+  }
+  process.stdout.write(`\rload ${i + 1}/${loads}`);
+}
+process.stdout.write('\n');
+const fps = [];
+for (const v of variants) {
+  const { ctx, page } = await open(v.url, { width: 1280, height: 720 });
+  await page.evaluate(() => window.oneRig.ready);
+  await new Promise((r) => setTimeout(r, 3000)); // the first frames' shader work done
+  fps.push(await page.evaluate(async () => {
+    const st = window.oneRig.view.stage, n = st.rendered, t = performance.now();
+    await new Promise((r) => setTimeout(r, 8000));
+    return { fps: (st.rendered - n) / ((performance.now() - t) / 1000), quality: st.quality };
+  }));
+  await ctx.close();
+}
+const ms = (xs) => xs.map((x) => x.toFixed(0)).join(' ');
+variants.forEach((v, k) => {
+  console.log(`${v.name} (drawing ${fps[k].quality}): first drawn pose ${ms(got[k].pose)} ms, median ${median(got[k].pose).toFixed(0)}; `
+    + `worker's first frame ${ms(got[k].frame)} ms, median ${median(got[k].frame).toFixed(0)}; 1280 x 720 playing: ${fps[k].fps.toFixed(1)} frames drawn/s`);
+});
+console.log(`load average at end: ${load()}`);
+const base = median(got[0].pose);
+console.log(variants.slice(1).map((v, k) => `first pose ${variants[0].name} / ${v.name} = ${(base / median(got[k + 1].pose)).toFixed(2)}x`).join('; '));
+for (const { s } of servers) await s.close();
+await browser.close();
