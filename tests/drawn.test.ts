@@ -14,6 +14,7 @@ import { afterAll, beforeAll, describe, expect, it, vi } from 'vitest';
 import type { OneRigView as View } from '../web/app/view';
 import { parseManifest } from '../web/core/manifest';
 import type { SimClient as Client } from '../web/runtime/client';
+import { page, workerSelf } from './inprocess';
 
 /** render callbacks the view registers on its stage; the test calls them to draw a frame */
 const stage = vi.hoisted(() => ({ renders: [] as ((dt: number, time: number) => void)[] }));
@@ -41,27 +42,7 @@ const ids = [...catalog.models.keys()];
 const FRAMES = 60;
 const TOL = 1e-5; // m
 
-type Message = { data: unknown };
 type Vec3 = [number, number, number];
-
-/** The page's end of the worker and the worker's `self`, joined in this process. A message is
- * copied when posted, its transfer list moved, as postMessage does (the worker reuses its objects). */
-const page = {
-  onmessage: null as ((e: Message) => void) | null,
-  onerror: null as ((e: unknown) => void) | null,
-  postMessage(m: unknown, transfer: Transferable[] = []) {
-    const copy = structuredClone(m, { transfer });
-    queueMicrotask(() => workerSelf.onmessage?.({ data: copy }));
-  },
-  terminate() {},
-};
-const workerSelf = {
-  onmessage: null as ((e: Message) => void) | null,
-  postMessage(m: unknown, transfer: Transferable[] = []) {
-    const copy = structuredClone(m, { transfer });
-    queueMicrotask(() => page.onmessage?.({ data: copy }));
-  },
-};
 
 const realFetch = globalThis.fetch;
 let view: View;

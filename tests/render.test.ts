@@ -11,7 +11,7 @@ import { parseRig, type Rig } from '../web/rig';
 import { Mannequin } from '../web/render/mannequin';
 import { nearestCharacter, pickTarget, type Reach } from '../web/render/picking';
 import { CrowdMannequins } from '../web/render/crowd';
-import { gridPlacements, placements } from '../web/render/scene';
+import { gridPlacements, placements, softwareRenderer } from '../web/render/scene';
 import { TargetGizmos, TRAIL_LENGTH } from '../web/render/targets';
 
 const RIG_DIR = fileURLToPath(new URL('../training/onerig/rigs/', import.meta.url));
@@ -393,5 +393,28 @@ describe('CrowdMannequins', () => {
     crowd.hide(1);
     expect(headMesh.getMatrixAt(1, new Matrix4()).determinant()).toBe(0);
     crowd.dispose();
+  });
+});
+
+// ---- drawing quality -------------------------------------------------------------------
+describe('softwareRenderer', () => {
+  it('names the software rasterisers by their renderer strings, and no GPU', () => {
+    const software = [
+      'ANGLE (Google, Vulkan 1.3.0 (SwiftShader Device (Subzero) (0x0000C0DE)), SwiftShader driver)', // this Chromium, headless
+      'Google SwiftShader',
+      'llvmpipe (LLVM 15.0.6, 256 bits)', // Mesa's CPU rasteriser (Linux without a GPU driver)
+      'ANGLE (Microsoft, Microsoft Basic Render Driver Direct3D11 vs_5_0 ps_5_0, D3D11)', // WARP
+      'softpipe',
+    ];
+    const gpus = [
+      'ANGLE (NVIDIA, NVIDIA GeForce RTX 3080 Direct3D11 vs_5_0 ps_5_0, D3D11)',
+      'ANGLE (Intel, Mesa Intel(R) UHD Graphics 620 (KBL GT2), OpenGL 4.6)',
+      'Apple M1',
+      'ANGLE (AMD, AMD Radeon Pro 5500M OpenGL Engine, OpenGL 4.1)',
+      'Adreno (TM) 640',
+      'Mali-G78', // no "warp" inside a word either
+    ];
+    expect(software.filter((n) => !softwareRenderer(n))).toEqual([]);
+    expect(gpus.filter((n) => softwareRenderer(n))).toEqual([]);
   });
 });

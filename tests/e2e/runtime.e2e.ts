@@ -59,6 +59,7 @@ describe('first frame and model loading', () => {
     for (const m of models) expect([m.cache, m.etag !== ''], m.file).toEqual(['no-cache', true]); // kept, revalidated on reload
     expect(first, 'first drawn pose (ms after navigation; 2 s is the aim on an unloaded machine)').toBeLessThan(20_000);
     expect(frameIn, 'the first frame arrives before its pose is drawn').toBeLessThanOrEqual(first);
+    expect(quality, 'software WebGL (SwiftShader, this browser\'s) draws light').toBe('light');
 
     // on demand: paused and untouched, nothing is drawn; a new target draws it again; playing draws.
     // First the whole view is loaded (the first pose can come while later models, the robot's

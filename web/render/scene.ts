@@ -88,7 +88,12 @@ export function softwareGL(): boolean {
   const info = gl.getExtension('WEBGL_debug_renderer_info');
   const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
   gl.getExtension('WEBGL_lose_context')?.loseContext();
-  return /swiftshader|llvmpipe|softpipe|software|basic render|warp/i.test(name);
+  return softwareRenderer(name);
+}
+
+/** Whether a WebGL renderer string (UNMASKED_RENDERER_WEBGL) names a software rasteriser. */
+export function softwareRenderer(name: string): boolean {
+  return /swiftshader|llvmpipe|softpipe|software|basic render|\bwarp\b/i.test(name);
 }
 
 let softwareKnown: boolean | null = null; // probed once per page
