@@ -179,6 +179,9 @@ export class OneRigView {
   private lastFrameAt = -Infinity; // performance.now() of the last frame from the worker
   /** performance.now() when a pose from the worker was first drawn: ms since the page's navigation started */
   firstPoseAt: number | null = null;
+  /** settled when the first pose is drawn (firstPoseAt set) */
+  private firstPoseSeen!: () => void;
+  private readonly firstPose = new Promise<void>((r) => (this.firstPoseSeen = r));
   /** performance.now() when the worker's first frame arrived (the pose it carries is drawn at the next animation frame) */
   firstFrameAt: number | null = null;
   private lastStats: Stats | null = null;
@@ -210,7 +213,10 @@ export class OneRigView {
         if (live) s.gizmos?.update(time);
       }
       if (drew) for (const c of this.crowds.values()) c.body.commit();
-      if (drew && this.firstPoseAt === null && this.lastFrameAt > -Infinity) this.firstPoseAt = performance.now();
+      if (drew && this.firstPoseAt === null && this.lastFrameAt > -Infinity) {
+        this.firstPoseAt = performance.now();
+        this.firstPoseSeen();
+      }
       if (live || drew) this.stage.invalidate();
       if (this.stage.willRender) this.emit('render', { time });
     }));
@@ -293,6 +299,9 @@ export class OneRigView {
         root.updateMatrix(); // never in the scene: its matrix places the crowd's instances
       } else {
         mannequin = new Mannequin(rig);
+        // a rig drawn as its own mesh shows nothing until the mesh is on (loadSkin), not a
+        // mannequin that turns into it
+        mannequin.visible = !(this.bodyKind === 'mesh' && entry.mesh && fileSource(rig));
         gizmos = new TargetGizmos({ radius: 0.035, contactRadius: entry.reach.contact_radius });
         gizmos.setTrailVisible(this.trails);
         root.add(mannequin.group, gizmos.group);
@@ -311,7 +320,12 @@ export class OneRigView {
     });
     this.slots = slots;
     this.indexGroups();
-    const skins = grid ? [] : slots.filter((s) => s.entry.mesh && fileSource(s.rig)).map((s) => this.loadSkin(s, gen));
+    // The meshes load now and go on after the first drawn pose, or once every model is in
+    // (a paused page draws no pose): a mesh's first draw costs a software rasteriser about a
+    // second of shader work, which would hold the first pose behind it (docs/runtime.md)
+    let modelsIn!: () => void;
+    const later = Promise.race([this.firstPose, new Promise<void>((r) => (modelsIn = r))]);
+    const skins = grid ? [] : slots.filter((s) => s.entry.mesh && fileSource(s.rig)).map((s) => this.loadSkin(s, gen, later));
     await this.client.request({ type: 'preload', models: [...byModel.keys()] }); // fetched in parallel
     for (const [mid, count] of byModel) {
       const group = `${this.prefix}-${gen}-${mid}`;
@@ -325,6 +339,7 @@ export class OneRigView {
         }
       }
     }
+    modelsIn();
     await Promise.all(skins);
     if (this.autoplayOn) await this.autoplay(true);
     // a crowd casts no shadows (CrowdMannequins): the ground then skips its shadow lookups too
@@ -340,16 +355,18 @@ export class OneRigView {
    * on the stage in place of its mannequin (per body). A mesh that fails to load leaves the
    * mannequin, with a notice; the character runs on either way.
    */
-  private async loadSkin(s: Slot, gen: number): Promise<void> {
+  private async loadSkin(s: Slot, gen: number, after: Promise<void>): Promise<void> {
     const url = new URL(s.entry.mesh!.file, this.options.modelsUrl).href;
     try {
       const loaded = await loadSkin(url);
+      await after;
       if (gen !== this.generation || !this.slots.includes(s)) return; // replaced meanwhile
       s.skin = new SkinnedCharacter(s.rig, loaded);
       s.root.add(s.skin.group);
       this.showBody(s);
     } catch (e) {
       this.emit('notice', { message: `${s.model.rig}: its mesh did not load, drawing its mannequin (${String((e as Error).message ?? e)})` });
+      if (gen === this.generation && this.slots.includes(s)) this.showBody(s);
     }
   }
 
