@@ -1,7 +1,7 @@
 """`python -m onerig adapt FILE`: bring your own character onto R1's shipped motion core.
 
     python -m onerig adapt FILE.(bvh|gltf|glb) [--roles ROLES.json] [--name NAME] [--scale M] [--minutes 5]
-                           [--clips 480] [--hold-max FRAMES] [--out public/models/user] [--work adapt]
+                           [--clips N] [--hold-max FRAMES] [--out public/models/user] [--work adapt]
                            [--core CHECKPOINT]
 
 The thesis's claim as one command: a core trained once on R1 drives a rig it has never seen
@@ -20,6 +20,11 @@ so an interrupted adapt resumes where it stopped (a training stage mid-way resum
               on held-out test clips against the data's own contact: one table
   6 export    the graph and its manifest entries (rig and model) merged into OUT/manifest.json
               (the bundled manifest is never touched)
+
+The data follow the budget unless --clips / --hold-max say otherwise (recipe()): under
+LONG_MINUTES, 480 clips with the thesis's holds; from it on, the bundled rigs' own data, 960
+clips with long holds (--hold-max 90), which the rigs with the hardest data need to reach 80 %
+of their data's contact (docs/characters.md).
 
 --minutes is the budget of the whole command: the transfer ends early enough to leave the
 evaluation and export their measured share. Where its recipe's epochs do not all fit, its
@@ -52,6 +57,20 @@ STATE = "adapt.json"
 # covers (the issue's line: the budget plus a minute)
 RESERVE_S = 25.0
 BF16_MIN_S = 240.0  # the transfer trains on the bf16 path only with at least this long left
+# From this budget on, adapt's data are the bundled rigs' (train-set's): twice the clips and
+# long holds. Measured (docs/characters.md): in 5 minutes the mannequin and the robot reach 44 %
+# and 55 % of their data's contact on 480 thesis clips; with 960 clips and long holds in an
+# 18-minute budget 96 % and 81 %. The data take ~2 minutes then, so a short budget keeps 480.
+LONG_MINUTES = 15.0
+SHORT_DATA = {"clips": 480, "hold_max": 0}
+LONG_DATA = {"clips": 960, "hold_max": 90}
+
+
+def recipe(minutes: float, clips: int | None = None, hold_max: int | None = None) -> dict:
+    """The data settings of a budget: --clips and --hold-max where given, else the budget's."""
+    base = LONG_DATA if minutes >= LONG_MINUTES else SHORT_DATA
+    return {"clips": base["clips"] if clips is None else clips,
+            "hold_max": base["hold_max"] if hold_max is None else hold_max}
 
 
 class AdaptError(OneRigError):
@@ -65,14 +84,14 @@ class Adapt:
     name: str | None = None
     scale: float | None = None  # metres per file unit (None: the importer's guess; glTF is metres)
     minutes: float = 5.0
-    clips: int = 480
+    clips: int | None = None  # reaching clips to generate (None: the budget's, recipe())
     out: Path = Path("public/models/user")
     work: Path = Path("adapt")
     core: Path = CORE
     profile: str = "cpu"
     frames: int = 300  # frames per generated clip (the bundled rigs'; tests use fewer)
     experiment: str = "E4"  # the transfer method: E4 (the core tuned too) or E3 (the core frozen)
-    hold_max: int = 0  # each reached target held 5-hold_max frames in the rig's data (0: the thesis's 5)
+    hold_max: int | None = None  # each reached target held 5-hold_max frames (0: the thesis's 5; None: recipe())
 
 
 def _digest(path: Path) -> str:
@@ -122,6 +141,7 @@ def adapt(a: Adapt) -> dict:
 
     t0 = time.monotonic()
     deadline = t0 + 60.0 * a.minutes
+    a = dataclasses.replace(a, **recipe(a.minutes, a.clips, a.hold_max))
     if not a.file.is_file():
         raise AdaptError(f"{a.file}: no such file")
     if a.minutes <= 0 or a.clips < 10 or a.frames < 40:

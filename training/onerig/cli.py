@@ -164,10 +164,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--name", help="rig name (default: the file's stem)")
     add_scale(s)
     s.add_argument("--minutes", type=float, default=5.0, help="time budget of the whole command (default 5)")
-    s.add_argument("--clips", type=int, default=480, help="reaching clips to generate (default 480)")
+    s.add_argument("--clips", type=int, default=None,
+                   help="reaching clips to generate (default 480; 960 from a 15-minute --minutes)")
     s.add_argument("--frames", type=int, default=300, help="frames per clip (default 300, the bundled rigs')")
-    s.add_argument("--hold-max", type=int, default=0, metavar="FRAMES",
-                   help="hold each reached target of the rig's data a random 5..FRAMES frames (0: the thesis's 5)")
+    s.add_argument("--hold-max", type=int, default=None, metavar="FRAMES",
+                   help="hold each reached target of the rig's data a random 5..FRAMES frames "
+                        "(0: the thesis's 5; default 0, and 90 from a 15-minute --minutes)")
     s.add_argument("--out", default="public/models/user", help="models folder the page reads (default: public/models/user)")
     s.add_argument("--work", default="adapt", help="work folder, one subfolder per rig (default: adapt/)")
     from onerig.adapt import CORE

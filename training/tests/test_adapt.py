@@ -146,3 +146,18 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, bad):
     assert ("r4.bvh" in lines[0] + str(tmp_path / "roles.json")) if bad != "hold" else "--hold-max" in lines[0]
     assert ("NoSuchJoint" in lines[0]) if bad == "roles" else True
     assert not (tmp_path / "user").exists() and not (tmp_path / "work").exists()
+
+
+def test_the_data_follow_the_budget_unless_given():
+    """Under LONG_MINUTES, 480 thesis clips; from it on, the bundled rigs' 960 clips with long
+    holds (what the mannequin and the robot need for 80 %); --clips / --hold-max always win."""
+    assert ad.recipe(5) == {"clips": 480, "hold_max": 0}
+    assert ad.recipe(ad.LONG_MINUTES - 0.5) == {"clips": 480, "hold_max": 0}
+    assert ad.recipe(ad.LONG_MINUTES) == ad.recipe(18) == {"clips": 960, "hold_max": 90}
+    assert ad.recipe(18, clips=300) == {"clips": 300, "hold_max": 90}
+    assert ad.recipe(18, hold_max=0) == {"clips": 960, "hold_max": 0}
+    assert ad.recipe(5, clips=960, hold_max=90) == {"clips": 960, "hold_max": 90}
+    # the CLI leaves both unset, so the budget decides
+    from onerig.cli import build_parser
+    args = build_parser().parse_args(["adapt", "x.bvh", "--minutes", "18"])
+    assert (args.clips, args.hold_max) == (None, None)
