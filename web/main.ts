@@ -18,13 +18,16 @@
  * Errors show as toasts (role="alert"); a character whose model stopped running keeps its
  * caption, marked failed; one whose model did not load leaves the stage.
  */
+import { simOptions } from './boot'; // first: it starts the worker (its graph has no three.js)
 import GUI from 'lil-gui';
 import uPlot from 'uplot';
 import 'uplot/dist/uPlot.min.css';
 import type { ModelEntry, Start } from './core/manifest';
-import { BODIES, type Body, OneRigView, type Vec3 } from './app/view';
+import type { Body, Vec3 } from './app/view';
 import type { BackendChoice, HandName } from './runtime/protocol';
-import { HAND_COLORS } from './render/targets';
+
+// the rendering code (three.js and the view, most of the page's script) after the worker is off
+const [{ BODIES, OneRigView }, { HAND_COLORS }] = await Promise.all([import('./app/view'), import('./render/targets')]);
 
 const params = new URLSearchParams(location.search);
 const $ = <T extends HTMLElement>(sel: string) => document.querySelector(sel) as T;
@@ -40,22 +43,14 @@ function toast(message: string, kind: 'error' | 'notice' = 'notice') {
   else el.addEventListener('click', () => el.remove());
 }
 
-const base = new URL('./', document.baseURI);
 const body: Body = BODIES.includes(params.get('body') as Body) ? (params.get('body') as Body) : 'mesh';
 if (params.has('body') && params.get('body') !== body) toast(`body must be mesh or mannequin, not ${JSON.stringify(params.get('body'))}: showing the mesh`, 'error');
 if (params.has('quality') && !['auto', 'full', 'light'].includes(params.get('quality')!)) toast(`quality must be auto, full or light, not ${JSON.stringify(params.get('quality'))}: drawing at auto`, 'error');
 const view = new OneRigView(stageEl, {
+  ...simOptions, // the worker's (boot.ts started it before this script had loaded)
   body,
-  modelsUrl: new URL('models/', base).href,
-  ortUrl: new URL('ort/', base).href,
-  backend: (params.get('backend') as BackendChoice) || 'auto',
   preserveDrawingBuffer: true,
-  faults: params.get('faults') === '1',
   ...(['full', 'light'].includes(params.get('quality') ?? '') ? { quality: params.get('quality') as 'full' | 'light' } : {}),
-  // the default and crowd views show the default view's models: the worker fetches them at once
-  ...(params.get('view') === 'single' ? {} : { preload: 'default' as const }),
-  ...(params.get('threads') ? { threads: Number(params.get('threads')) } : {}),
-  ...(params.get('wasmbuild') === 'jsep' ? { wasmBuild: 'jsep' as const } : {}),
 });
 view.on('error', (e) => {
   toast(e.message, 'error');

@@ -27,8 +27,8 @@ import { loadSkin, SkinnedCharacter } from '../render/skinned';
 import { nearestCharacter, pickTarget } from '../render/picking';
 import { createStage, gridPlacements, placements, type Quality, type Stage } from '../render/scene';
 import { TargetGizmos } from '../render/targets';
-import { SimClient } from '../runtime/client';
-import type { OrtBuild } from '../runtime/ort';
+import type { SimClient } from '../runtime/client';
+import { initSim, type SimOptions, workerClient } from './sim';
 import {
   frameLayout, HANDS, isFrames, isTarget, MAX_STEP, MAX_TARGET_M, type BackendChoice, type ErrorMessage, type FrameMessage,
   type HandName, type Replies, type Stats,
@@ -79,17 +79,9 @@ interface Slot {
 export type Body = 'mesh' | 'mannequin';
 export const BODIES: readonly Body[] = ['mesh', 'mannequin'];
 
-export interface ViewOptions {
-  modelsUrl: string;
-  ortUrl: string;
-  backend?: BackendChoice;
-  threads?: number;
-  /** onnxruntime-web build of the wasm backend (protocol.ts, InitRequest.wasmBuild; default plain) */
-  wasmBuild?: OrtBuild;
+export interface ViewOptions extends SimOptions {
   /** shared simulation (several views on one page use one worker) */
   client?: SimClient;
-  /** test hook: let the worker honour `fault` requests (protocol.ts, FaultRequest) */
-  faults?: boolean;
   catalog?: Catalog;
   interactive?: boolean;
   spacing?: number;
@@ -98,9 +90,6 @@ export interface ViewOptions {
   body?: Body;
   /** drawing quality (scene.ts StageOptions.quality; default 'auto': light on software WebGL) */
   quality?: Quality | 'auto';
-  /** 'default': the worker loads the default view's models as soon as it has the manifest
-   * (protocol.ts, InitRequest.preload), before setModels asks for them */
-  preload?: 'default';
 }
 
 type Events = {
@@ -114,18 +103,6 @@ type Events = {
 };
 
 let viewCounter = 0;
-
-/** One worker per page unless told otherwise. */
-let sharedClient: SimClient | null = null;
-/** Per client: the models it was initialised with and that init (views on one client share it). */
-const inits = new WeakMap<SimClient, { modelsUrl: string; reply: Promise<Replies['init']> }>();
-
-export function workerClient(): SimClient {
-  if (!sharedClient) {
-    sharedClient = new SimClient(new Worker(new URL('../runtime/worker.ts', import.meta.url), { type: 'module' }));
-  }
-  return sharedClient;
-}
 
 /** dst[0..n) = src[from..from+n) (a loop: no subarray view per call) */
 function copyRow(src: Float32Array, from: number, dst: Float32Array, n: number): void {
@@ -226,24 +203,7 @@ export class OneRigView {
 
   /** Init the client unless it already was with these models (a failed init is tried again). */
   private async init(): Promise<void> {
-    const { modelsUrl } = this.options;
-    let init = inits.get(this.client);
-    if (init?.modelsUrl !== modelsUrl) {
-      const threads = this.options.threads ?? (globalThis.crossOriginIsolated ? Math.min(4, navigator.hardwareConcurrency || 1) : 1);
-      const mine = {
-        modelsUrl,
-        reply: this.client.request({
-          type: 'init', modelsUrl, ortUrl: this.options.ortUrl, backend: this.options.backend ?? 'auto', threads,
-          faults: this.options.faults ?? false, ...(this.options.wasmBuild ? { wasmBuild: this.options.wasmBuild } : {}),
-          ...(this.options.preload ? { preload: this.options.preload } : {}),
-        }),
-      };
-      inits.set(this.client, (init = mine));
-      mine.reply.catch(() => {
-        if (inits.get(this.client) === mine) inits.delete(this.client);
-      });
-    }
-    const { manifest } = await init.reply;
+    const { manifest } = await initSim(this.client, this.options);
     this.catalog = this.options.catalog ?? parseManifest(manifest);
   }
 

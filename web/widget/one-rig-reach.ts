@@ -27,7 +27,8 @@
  * (nothing leaks in or out, and a strict CSP without 'unsafe-inline' allows it).
  */
 import type { Start } from '../core/manifest';
-import { BODIES, type Body, OneRigView, workerClient, type Vec3 } from '../app/view';
+import { BODIES, type Body, OneRigView, type Vec3 } from '../app/view';
+import { workerClient } from '../app/sim';
 import type { HandName } from '../runtime/protocol';
 
 const BASE = import.meta.env.DEV ? new URL('./', document.baseURI) : new URL('./', import.meta.url);
