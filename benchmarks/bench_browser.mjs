@@ -36,7 +36,7 @@ import { loadavg, tmpdir } from 'node:os';
 import { join } from 'node:path';
 import { fileURLToPath } from 'node:url';
 import * as ort from 'onnxruntime-web';
-import { chromium } from 'playwright-core';
+import { launchChromium } from './browser.mjs';
 import { createServer, preview } from 'vite';
 
 const ROOT = fileURLToPath(new URL('..', import.meta.url));
@@ -61,9 +61,7 @@ const median = (xs) => [...xs].sort((a, b) => a - b)[xs.length >> 1];
 console.log(`load average (1, 5, 15 min) at start: ${load()}`);
 const server = await preview({ logLevel: 'error', preview: { host: '127.0.0.1', port: 0 } });
 const url = `http://127.0.0.1:${server.httpServer.address().port}/`;
-const exe = process.env.CHROMIUM ?? execFileSync('sh', ['-c', 'command -v chromium'], { encoding: 'utf8' }).trim();
-const browser = await chromium.launch({ executablePath: exe, args: ['--no-sandbox', '--disable-quic', '--no-first-run',
-  '--disable-background-networking', '--disable-component-update', '--disable-sync', '--use-angle=swiftshader', '--enable-unsafe-swiftshader'] });
+const browser = await launchChromium();
 console.log(`Chromium ${browser.version()}, Node ${process.version}, onnxruntime-web ${ort.env.versions.web}; model ${model}`);
 
 /** The demo paused with rendering off; `query` adds parameters; `bytes` replace the model's graph. */

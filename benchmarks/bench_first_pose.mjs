@@ -16,12 +16,11 @@
 //
 // Starts the system Chromium (CHROMIUM=...), software WebGL here (SwiftShader): a floor for the
 // drawing, not a user's figure.
-import { execFileSync } from 'node:child_process';
 import { loadavg } from 'node:os';
 import { resolve } from 'node:path';
 import { fileURLToPath } from 'node:url';
-import { chromium } from 'playwright-core';
 import { preview } from 'vite';
+import { launchChromium } from './browser.mjs';
 
 const ROOT = fileURLToPath(new URL('..', import.meta.url));
 const arg = (n, d) => { const i = process.argv.indexOf(`--${n}`); return i > 0 ? process.argv[i + 1] : d; };
@@ -34,9 +33,7 @@ const median = (xs) => [...xs].sort((a, b) => a - b)[xs.length >> 1];
 const load = () => loadavg().map((x) => x.toFixed(2)).join(' ');
 
 process.env.ONERIG_USER_MODELS = resolve(ROOT, 'test-results', 'no-user-models'); // bundled rigs only
-const executablePath = process.env.CHROMIUM ?? execFileSync('sh', ['-c', 'command -v chromium || command -v chromium-browser'], { encoding: 'utf8' }).trim();
-const browser = await chromium.launch({ executablePath, args: ['--no-sandbox', '--disable-quic', '--no-first-run',
-  '--disable-background-networking', '--disable-component-update', '--disable-sync', '--use-angle=swiftshader', '--enable-unsafe-swiftshader'] });
+const browser = await launchChromium();
 const servers = [];
 for (const root of dists) {
   const s = await preview({ root, base: '/', logLevel: 'error', preview: { host: '127.0.0.1', port: 0, strictPort: false, open: false } });

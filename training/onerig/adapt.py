@@ -62,15 +62,17 @@ BF16_MIN_S = 240.0  # the transfer trains on the bf16 path only with at least th
 # and 55 % of their data's contact on 480 thesis clips; with 960 clips and long holds in an
 # 18-minute budget 96 % and 81 %. The data take ~2 minutes then, so a short budget keeps 480.
 LONG_MINUTES = 15.0
-SHORT_DATA = {"clips": 480, "hold_max": 0}
-LONG_DATA = {"clips": 960, "hold_max": 90}
+SHORT_CLIPS = 480  # under LONG_MINUTES, with the thesis's holds
 
 
 def recipe(minutes: float, clips: int | None = None, hold_max: int | None = None) -> dict:
-    """The data settings of a budget: --clips and --hold-max where given, else the budget's."""
-    base = LONG_DATA if minutes >= LONG_MINUTES else SHORT_DATA
-    return {"clips": base["clips"] if clips is None else clips,
-            "hold_max": base["hold_max"] if hold_max is None else hold_max}
+    """The data settings of a budget: --clips and --hold-max where given, else the budget's
+    (from LONG_MINUTES on the bundled rigs': ReachConfig's clips, dataset.LONG_HOLD)."""
+    from onerig.data.dataset import LONG_HOLD
+    from onerig.data.reaching import ReachConfig
+    long = minutes >= LONG_MINUTES
+    return {"clips": (ReachConfig.clips if long else SHORT_CLIPS) if clips is None else clips,
+            "hold_max": (LONG_HOLD if long else 0) if hold_max is None else hold_max}
 
 
 class AdaptError(OneRigError):
@@ -147,9 +149,8 @@ def adapt(a: Adapt) -> dict:
     if a.minutes <= 0 or a.clips < 10 or a.frames < 40:
         raise AdaptError(f"--minutes must be positive, --clips at least 10 and --frames at least 40 "
                          f"(got {a.minutes}, {a.clips}, {a.frames})")
-    if a.hold_max and a.hold_max < ReachConfig.hold_frames:
-        raise AdaptError(f"--hold-max must be 0 (the thesis's holds) or at least {ReachConfig.hold_frames} frames "
-                         f"(got {a.hold_max})")
+    if problem := ReachConfig.hold_max_problem(a.hold_max):
+        raise AdaptError(f"--hold-max {problem}")
     if a.scale is not None and not 0 < a.scale < float("inf"):
         raise AdaptError(f"--scale must be a positive number of metres per file unit (got {a.scale})")
     if not a.core.is_file():

@@ -286,20 +286,23 @@ export class OneRigView {
     let modelsIn!: () => void;
     const later = Promise.race([this.firstPose, new Promise<void>((r) => (modelsIn = r))]);
     const skins = grid ? [] : slots.filter((s) => s.entry.mesh && fileSource(s.rig)).map((s) => this.loadSkin(s, gen, later));
-    await this.client.request({ type: 'preload', models: [...byModel.keys()] }); // fetched in parallel
-    for (const [mid, count] of byModel) {
-      const group = `${this.prefix}-${gen}-${mid}`;
-      try {
-        await this.client.request({ type: 'addGroup', group, model: mid, count });
-      } catch (e) { // this model's characters leave the stage; the others load on
-        const message = String((e as Error).message ?? e);
-        for (const s of this.slots.filter((x) => x.group === group)) {
-          this.remove(s);
-          this.emit('error', { message, id: s.id });
+    try {
+      await this.client.request({ type: 'preload', models: [...byModel.keys()] }); // fetched in parallel
+      for (const [mid, count] of byModel) {
+        const group = `${this.prefix}-${gen}-${mid}`;
+        try {
+          await this.client.request({ type: 'addGroup', group, model: mid, count });
+        } catch (e) { // this model's characters leave the stage; the others load on
+          const message = String((e as Error).message ?? e);
+          for (const s of this.slots.filter((x) => x.group === group)) {
+            this.remove(s);
+            this.emit('error', { message, id: s.id });
+          }
         }
       }
+    } finally {
+      modelsIn(); // a failed preload too: the meshes do not wait for a pose that may not come
     }
-    modelsIn();
     await Promise.all(skins);
     if (this.autoplayOn) await this.autoplay(true);
     // a crowd casts no shadows (CrowdMannequins): the ground then skips its shadow lookups too

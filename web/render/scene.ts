@@ -78,7 +78,7 @@ export type Quality = 'full' | 'light';
 /**
  * Whether this browser's WebGL is a software rasteriser (SwiftShader, llvmpipe, WARP), from a
  * throwaway context's renderer string. There a frame costs hundreds of milliseconds of CPU,
- * most of it multisampling and the shadow map (1280 x 720: 1.3 frames/s full, 2.5 light), and
+ * most of it multisampling and the shadow map (1280 x 720: 1.5 frames/s full, 2.0 light), and
  * the first pose waits behind those frames; a GPU draws either in a millisecond. The probe is
  * cheap once the GPU process is up (the real context's start-up is paid by either).
  */

@@ -59,8 +59,8 @@ def generate_cli(args) -> int:
         raise RigError(f"--clips: must be at least 1 (got {args.clips})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    if args.hold_max and args.hold_max < ReachConfig.hold_frames:
-        raise RigError(f"--hold-max: must be at least {ReachConfig.hold_frames} frames (got {args.hold_max})")
+    if problem := ReachConfig.hold_max_problem(args.hold_max):
+        raise RigError(f"--hold-max: {problem}")
     cfg = ReachConfig(clips=args.clips, seed=args.seed, spawn=args.spawn, hold_frames_max=args.hold_max)
     workers = args.workers or min(len(names), os.cpu_count() or 1)
     t0 = time.time()

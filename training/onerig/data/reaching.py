@@ -73,6 +73,13 @@ class ReachConfig:
     relax_time: float = 0.3  # s after the path's end to relax fully
     ik: IKConfig = field(default_factory=IKConfig)
 
+    @classmethod
+    def hold_max_problem(cls, frames: int) -> str | None:
+        """What is wrong with a --hold-max of `frames` (None: fine; 0 is the thesis's holds)."""
+        if frames and frames < cls.hold_frames:
+            return f"must be 0 (the thesis's holds) or at least {cls.hold_frames} frames (got {frames})"
+        return None
+
     @property
     def long_holds(self) -> bool:
         """Whether reached targets are held a drawn number of frames (hold_frames_max)."""
