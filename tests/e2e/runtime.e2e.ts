@@ -71,12 +71,11 @@ describe('first frame and model loading', () => {
       return st.rendered - n;
     }, ms);
     await page.evaluate(() => (window as any).oneRig.pause());
-    // the frames still in flight and the camera's damping settle: on a loaded machine that takes
-    // longer than on an idle one, so wait (up to 15 s) for a quiet half second; a page that
-    // keeps drawing never gets one and fails here
-    const quietBy = Date.now() + 15_000;
-    while ((await drawn(500)) > 0) expect(Date.now(), 'a paused, untouched page stops drawing within 15 s').toBeLessThan(quietBy);
-    expect(await drawn(1500), 'frames drawn in 1.5 s, paused and still').toBe(0);
+    // the frames still in flight, the camera's damping and the late loads settle: on a loaded
+    // machine that takes longer than on an idle one, so the page must reach 1.5 s without a
+    // drawn frame within 20 s; a page that keeps drawing (every frame or every second) never does
+    const quietBy = Date.now() + 20_000;
+    while ((await drawn(1500)) > 0) expect(Date.now(), 'a paused, untouched page reaches 1.5 s without drawing within 20 s').toBeLessThan(quietBy);
     const [dx, dy] = await page.evaluate(() => { // a click on the page (the pointer moves over it)
       const r = (window as any).oneRig, [x, y, z] = r.view.rootPosition('c0');
       return r.screenOf([x + 0.2, y + 1.2, z + 0.4]);

@@ -16,6 +16,8 @@ export class SimClient {
   private nextId = 1;
   private readonly waiting = new Map<number, { resolve: (v: unknown) => void; reject: (e: Error) => void }>();
   private readonly listeners = new Map<string, Set<(m: never) => void>>();
+  /** notices and errors pushed while nothing listened for their type, kept for the first listener */
+  private readonly early = new Map<string, Pushed[]>();
   /** the recycle message and its transfer list, reused for every frame (postMessage copies them) */
   private readonly recycle: RecycleMessage = { type: 'recycle', buffers: [] };
   private readonly recycleTransfer: Transferable[] = [];
@@ -42,6 +44,13 @@ export class SimClient {
     let set = this.listeners.get(type);
     if (!set) this.listeners.set(type, (set = new Set()));
     set.add(fn as (m: never) => void);
+    // notices and errors that came before anyone listened (the worker starts before the page's
+    // views exist: boot.ts) go to the first listener of their type
+    const early = this.early.get(type);
+    if (early) {
+      this.early.delete(type);
+      for (const m of early) (fn as (x: Pushed) => void)(m);
+    }
     return () => set!.delete(fn as (m: never) => void);
   }
 
@@ -57,7 +66,12 @@ export class SimClient {
 
   private emit(m: Pushed): void {
     const set = this.listeners.get(m.type);
-    if (set) for (const fn of set) (fn as (x: Pushed) => void)(m);
+    if (set?.size) for (const fn of set) (fn as (x: Pushed) => void)(m);
+    else if (m.type === 'notice' || m.type === 'error') {
+      const kept = this.early.get(m.type) ?? [];
+      if (kept.length < 32) kept.push(m); // bounded: a page that never listens keeps only the first
+      this.early.set(m.type, kept);
+    }
   }
 
   private receive(m: WorkerMessage): void {
