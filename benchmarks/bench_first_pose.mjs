@@ -10,7 +10,8 @@
 // map) and the dists (default this checkout's dist/; give two to compare builds, e.g. a clone
 // of the commit before) alternate load by load, so a change in the machine's load hits all of
 // them. Per variant it prints the loads' first drawn pose (view.firstPoseAt) and the worker's
-// first frame (view.firstFrameAt), in ms after navigation, their medians, and the frames drawn
+// first frame (view.firstFrameAt), in ms after navigation, their medians, the medians of the
+// worker's start-up marks (runtime up, first model file, its session, first frame), and the frames drawn
 // per second at 1280 x 720 with the default view playing (one load, after it is ready). The
 // last line is the ratio of the first variant's median first pose to each other's.
 //
@@ -50,13 +51,28 @@ async function open(url, size) {
   return { ctx, page };
 }
 
-const got = variants.map(() => ({ pose: [], frame: [] }));
+/** The worker's start-up marks (worker.ts, `mark`) in ms after the page's navigation: the
+ * runtime up, the first model's file in, its session made, the first frame posted. */
+async function workerSteps(page, origin) {
+  // the simulation worker, not onnxruntime's thread workers (blocked in wasm, they never answer)
+  const w = page.workers().find((x) => !x.url().includes('/ort/'));
+  if (!w) return null;
+  return w.evaluate(([o]) => {
+    const at = (prefix) => performance.getEntriesByType('mark').find((m) => m.name.startsWith(prefix))?.startTime;
+    const shift = performance.timeOrigin - o;
+    return Object.fromEntries([['runtime up', 'onerig:runtime-up'], ['first file', 'onerig:file:'],
+      ['first session', 'onerig:session:'], ['first frame', 'onerig:first-frame']].map(([k, m]) => [k, (at(m) ?? NaN) + shift]));
+  }, [origin]);
+}
+
+const got = variants.map(() => ({ pose: [], frame: [], steps: [] }));
 for (let i = 0; i < loads; i++) {
   for (let k = 0; k < variants.length; k++) {
     const { ctx, page } = await open(variants[k].url, { width: w, height: h });
-    const [pose, frame] = await page.evaluate(() => [window.oneRig.view.firstPoseAt, window.oneRig.view.firstFrameAt]);
+    const [pose, frame, origin] = await page.evaluate(() => [window.oneRig.view.firstPoseAt, window.oneRig.view.firstFrameAt, performance.timeOrigin]);
     got[k].pose.push(pose);
     got[k].frame.push(frame);
+    got[k].steps.push(await workerSteps(page, origin));
     await page.evaluate(() => window.oneRig.ready); // a load left half-done would slow the next
     await ctx.close();
   }
@@ -79,6 +95,10 @@ const ms = (xs) => xs.map((x) => x.toFixed(0)).join(' ');
 variants.forEach((v, k) => {
   console.log(`${v.name} (drawing ${fps[k].quality}): first drawn pose ${ms(got[k].pose)} ms, median ${median(got[k].pose).toFixed(0)}; `
     + `worker's first frame ${ms(got[k].frame)} ms, median ${median(got[k].frame).toFixed(0)}; 1280 x 720 playing: ${fps[k].fps.toFixed(1)} frames drawn/s`);
+  const steps = got[k].steps.filter(Boolean);
+  if (steps.length) {
+    console.log(`  in the worker, medians (ms after navigation): ${Object.keys(steps[0]).map((s) => `${s} ${median(steps.map((x) => x[s])).toFixed(0)}`).join(', ')}`);
+  }
 });
 console.log(`load average at end: ${load()}`);
 const base = median(got[0].pose);

@@ -2,8 +2,9 @@
  * The worker's start-up order (docs/runtime.md, Startup), with the real simulation worker run in
  * this process (onnxruntime-web, wasm) and the model files served from public/models/ by a fetch
  * stub that can hold a file back:
- * - an init with `preload: 'default'` fetches the default view's models at once, in its order,
- *   before the page asks for any model;
+ * - an init with `preload: 'default'` fetches the default view's models in its order before the
+ *   page asks for any model: the first at once, the others once the runtime is up (its wasm
+ *   downloads alone beside the first model; ort.ts's warmUp is held back here to show it);
  * - a model that is still downloading holds back neither the frames of the characters already
  *   added nor their requests' replies; its own addGroup answers once it is in.
  */
@@ -15,6 +16,13 @@ import { parseManifest } from '../web/core/manifest';
 import type { SimClient as Client } from '../web/runtime/client';
 import type { FrameMessage } from '../web/runtime/protocol';
 import { page, workerSelf } from './inprocess';
+
+let runtimeUp!: () => void; // releases the worker's warmUp: the runtime is up
+const runtimeHeld = new Promise<void>((r) => (runtimeUp = r));
+vi.mock('../web/runtime/ort', async (importOriginal) => {
+  const ort = await importOriginal<typeof import('../web/runtime/ort')>();
+  return { ...ort, warmUp: async (...a: Parameters<typeof ort.warmUp>) => { await runtimeHeld; return ort.warmUp(...a); } };
+});
 
 const ROOT = fileURLToPath(new URL('..', import.meta.url));
 const MODELS = join(ROOT, 'public', 'models');
@@ -47,6 +55,7 @@ beforeAll(async () => {
 }, 60_000);
 
 afterAll(async () => {
+  runtimeUp();
   for (const release of held.values()) release();
   // the worker's loop runs on in this process: stop it before its `self` goes
   for (const group of ['first', 'slow']) await client?.request({ type: 'removeGroup', group }).catch(() => undefined);
@@ -55,9 +64,13 @@ afterAll(async () => {
 });
 
 describe('worker start-up', () => {
-  it("init with preload 'default' fetches the default view's models at once, in its order", async () => {
+  it("init with preload 'default' fetches the default view's first model at once, the others once the runtime is up", async () => {
     await client.request({ type: 'init', modelsUrl: MODELS_URL, ortUrl: '', backend: 'wasm', threads: 1, preload: 'default' });
     expect(defaults.length).toBeGreaterThan(1);
+    await expect.poll(() => fetched.slice(), { timeout: 10_000 }).toEqual([fileOf(defaults[0])]);
+    await sleep(500);
+    expect(fetched, 'nothing else downloads beside the runtime').toEqual([fileOf(defaults[0])]);
+    runtimeUp();
     await expect.poll(() => fetched.slice(), { timeout: 10_000 }).toEqual(defaults.map(fileOf));
   }, 60_000);
 

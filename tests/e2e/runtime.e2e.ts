@@ -26,7 +26,7 @@ async function withPage(viewport: { width: number; height: number }, body: (page
 }
 
 describe('first frame and model loading', () => {
-  it('draws the default view\'s first pose, its models fetched in parallel with cache validators; draws nothing while paused and still', async () => {
+  it('draws the default view\'s first pose, its models fetched (the first beside the runtime, then the others in parallel) with cache validators; draws nothing while paused and still', async () => {
     await withPage({ width: 640, height: 360 }, async (page) => {
     const problems = watch(page);
     const models: { file: string; start: number; end: number; sent: number; encoding: string; cache: string; etag: string }[] = [];
@@ -46,16 +46,19 @@ describe('first frame and model loading', () => {
     const manifest = await page.evaluate(() => (window as any).oneRig.view.catalog.manifest);
     const want = manifest.default_view.map((id: string) => manifest.models.find((m: any) => m.id === id));
     await expect.poll(() => models.length, { timeout: 10_000 }).toBe(want.length);
+    // the first character's model downloads beside the runtime's wasm; the others together once
+    // the runtime is up (worker.ts, runtimeUp)
+    const firstFile = want[0].file, rest = models.filter((m) => m.file !== firstFile);
     models.sort((a, b) => a.file.localeCompare(b.file));
     const total = want.reduce((a: number, m: any) => a + m.bytes, 0), sent = models.reduce((a, m) => a + m.sent, 0);
-    const parallel = Math.max(...models.map((m) => m.start)) < Math.min(...models.map((m) => m.end));
+    const parallel = Math.max(...rest.map((m) => m.start)) < Math.min(...rest.map((m) => m.end));
     console.log(`first drawn pose ${first.toFixed(0)} ms after navigation (the worker's first frame arrived at ${frameIn.toFixed(0)} ms, `
       + `then ${(first - frameIn).toFixed(0)} ms to the next animation frame; wall ${Date.now() - t0} ms to see it here; drawing quality ${quality}); `
       + `the default view loads ${models.length} models, ${(total / 1e6).toFixed(2)} MB (${(sent / 1e6).toFixed(2)} MB sent, ${models[0].encoding}), `
-      + `${parallel ? 'in parallel' : 'one after another'}; `
+      + `the first beside the runtime, the other ${rest.length} ${parallel ? 'in parallel' : 'one after another'} once it is up; `
       + `Cache-Control "${models[0].cache}", ETag ${models[0].etag ? 'yes' : 'no'}`);
     expect(models.map((m) => m.file)).toEqual(want.map((m: any) => m.file).sort()); // each once (the worker checks size and sha256)
-    expect(parallel, 'every model requested before the first one is in').toBe(true);
+    expect(parallel, 'every model after the first requested before any of them is in').toBe(true);
     for (const m of models) expect([m.cache, m.etag !== ''], m.file).toEqual(['no-cache', true]); // kept, revalidated on reload
     expect(first, 'first drawn pose (ms after navigation; 2 s is the aim on an unloaded machine)').toBeLessThan(20_000);
     expect(frameIn, 'the first frame arrives before its pose is drawn').toBeLessThanOrEqual(first);

@@ -68,6 +68,21 @@ const sessions = new Map<string, Promise<{ session: Ort.InferenceSession; run: R
  * (one thread makes them one at a time), so the first character's comes first, not whichever
  * file happened to arrive first */
 let creating: Promise<void> = Promise.resolve();
+/**
+ * Settled when the runtime is up (its wasm fetched and compiled, its threads started: warmUp) or
+ * failed to come up. Every model file after the first waits for it: on one server, five model
+ * downloads beside the runtime's 15 MB wasm made the wasm take 1.2 s instead of 0.16 s, and the
+ * first pose waits for the wasm, not for the later characters' files.
+ */
+let runtimeUp: Promise<void> = Promise.resolve();
+let files = 0; // model files asked for since init
+/**
+ * Start-up marks (User Timing, in the worker's timeline: DevTools' performance panel shows them,
+ * benchmarks/bench_first_pose.mjs reads them): 'onerig:init', 'onerig:runtime-up',
+ * 'onerig:file:ID' and 'onerig:session:ID' per model, 'onerig:first-frame'. One-off, not per frame.
+ */
+const mark = (name: string) => performance.mark(`onerig:${name}`);
+let firstFrameMarked = false;
 const groups = new Map<string, Group>();
 /** the groups in insertion order, as an array (the per-frame loops index it: no iterators) */
 let groupList: Group[] = [];
@@ -160,7 +175,9 @@ function session(model: ModelEntry) {
     creating = new Promise<void>((r) => (done = r));
     s = (async () => {
       try {
+        if (files++ > 0) await runtimeUp;
         const bytes = await fetchBytes(new URL(model.file, init!.modelsUrl).href, model.file);
+        mark(`file:${model.id}`);
         await checkBytes(bytes, model);
         await before; // the files download in parallel; the sessions are made in order,
         await new Promise((r) => setTimeout(r, 0)); // each after a due frame of those already running
@@ -175,6 +192,7 @@ function session(model: ModelEntry) {
           ort = await runtime('wasm');
           sess = await ort.InferenceSession.create(bytes, { executionProviders: ['wasm'] });
         }
+        mark(`session:${model.id}`);
         return { session: sess, run: stepRunner(ort, sess, model) };
       } finally {
         done();
@@ -226,12 +244,15 @@ async function withUserRigs(bundled: Catalog, modelsUrl: string): Promise<Catalo
 
 async function doInit(r: InitRequest): Promise<Replies['init']> {
   init = r;
+  mark('init');
   // The backend is chosen, and its onnxruntime-web build (ort.ts: its .mjs, its wasm compiled,
   // its threads started by a trivial session) starts loading, while the manifest downloads:
   // the runtime is the first pose's long pole, the manifest only says which models to fetch.
-  // A failure of the runtime shows at the first model.
+  // A failure of the runtime shows at the first model. The model files after the first wait
+  // for it (runtimeUp).
+  files = 0;
   const chosen = chooseBackend(r.backend).then((b) => {
-    void runtime(b).then((ort) => warmUp(ort, b)).catch(() => undefined);
+    runtimeUp = runtime(b).then((ort) => warmUp(ort, b)).then(() => void mark('runtime-up'), () => undefined);
     return b;
   });
   const url = new URL('manifest.json', r.modelsUrl).href;
@@ -424,6 +445,10 @@ const transfer: Transferable[] = []; // the buffers of frameGroups, in order
 const frameMessage: FrameMessage = { type: 'frame', frame: 0, groups: frameGroups, contacts, stats: frameStats };
 
 function postFrame() {
+  if (!firstFrameMarked) {
+    mark('first-frame');
+    firstFrameMarked = true;
+  }
   for (let k = 0; k < groupList.length; k++) {
     const g = groupList[k], r = g.rollout, lay = g.frame;
     const buf = g.pool.pop() ?? new Float32Array(lay.size); // none in the pool: the page is behind or a buffer was lost
