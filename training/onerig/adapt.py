@@ -21,10 +21,11 @@ so an interrupted adapt resumes where it stopped (a training stage mid-way resum
   6 export    the graph and its manifest entries (rig and model) merged into OUT/manifest.json
               (the bundled manifest is never touched)
 
-The data follow the budget unless --clips / --hold-max say otherwise (recipe()): under
-LONG_MINUTES, 480 clips with the thesis's holds; from it on, the bundled rigs' own data, 960
-clips with long holds (--hold-max 90), which the rigs with the hardest data need to reach 80 %
-of their data's contact (docs/characters.md).
+The data follow the budget unless --clips / --hold-max / --spawn say otherwise (recipe()): under
+LONG_MINUTES, 480 clips with the thesis's holds on the thesis's grid; from it on, 960 clips with
+long holds (--hold-max 90), which the rigs with the hardest data need to reach 80 % of their
+data's contact, half of them with targets off the grid (--spawn mixed), which the robot's file
+needs to reach 80 % of it where a user places targets (docs/characters.md).
 
 --minutes is the budget of the whole command: the transfer ends early enough to leave the
 evaluation and export their measured share. Where its recipe's epochs do not all fit, its
@@ -57,22 +58,25 @@ STATE = "adapt.json"
 # covers (the issue's line: the budget plus a minute)
 RESERVE_S = 25.0
 BF16_MIN_S = 240.0  # the transfer trains on the bf16 path only with at least this long left
-# From this budget on, adapt's data are the bundled rigs' (train-set's): twice the clips and
-# long holds. Measured (docs/characters.md): in 5 minutes the mannequin and the robot reach 44 %
-# and 55 % of their data's contact on 480 thesis clips; with 960 clips and long holds in an
-# 18-minute budget 96 % and 81 %. The data take ~2 minutes then, so a short budget keeps 480.
+# From this budget on, adapt's data are twice the clips, with long holds, and half of them with
+# targets anywhere in the reach volume. Measured (docs/characters.md): in 5 minutes the mannequin
+# and the robot reach 44 % and 55 % of their data's contact on 480 thesis clips; with 960 clips
+# and long holds in an 18-minute budget 96 % and 81 %, the robot 68 % off the grid, and with
+# half the clips off the grid (spawn "mixed") it reaches 85 % and 97 %. The data take ~2
+# minutes then, so a short budget keeps 480.
 LONG_MINUTES = 15.0
 SHORT_CLIPS = 480  # under LONG_MINUTES, with the thesis's holds
 
 
-def recipe(minutes: float, clips: int | None = None, hold_max: int | None = None) -> dict:
-    """The data settings of a budget: --clips and --hold-max where given, else the budget's
-    (from LONG_MINUTES on the bundled rigs': ReachConfig's clips, dataset.LONG_HOLD)."""
+def recipe(minutes: float, clips: int | None = None, hold_max: int | None = None, spawn: str | None = None) -> dict:
+    """The data settings of a budget: --clips, --hold-max and --spawn where given, else the
+    budget's (from LONG_MINUTES on the bundled rigs': ReachConfig's clips, dataset.LONG_HOLD)."""
     from onerig.data.dataset import LONG_HOLD
     from onerig.data.reaching import ReachConfig
     long = minutes >= LONG_MINUTES
     return {"clips": (ReachConfig.clips if long else SHORT_CLIPS) if clips is None else clips,
-            "hold_max": (LONG_HOLD if long else 0) if hold_max is None else hold_max}
+            "hold_max": (LONG_HOLD if long else 0) if hold_max is None else hold_max,
+            "spawn": ("mixed" if long else "grid") if spawn is None else spawn}
 
 
 class AdaptError(OneRigError):
@@ -94,6 +98,7 @@ class Adapt:
     frames: int = 300  # frames per generated clip (the bundled rigs'; tests use fewer)
     experiment: str = "E4"  # the transfer method: E4 (the core tuned too) or E3 (the core frozen)
     hold_max: int | None = None  # each reached target held 5-hold_max frames (0: the thesis's 5; None: recipe())
+    spawn: str | None = None  # where the data's targets spawn (reaching.SPAWNS; None: recipe())
 
 
 def _digest(path: Path) -> str:
@@ -131,7 +136,7 @@ def adapt(a: Adapt) -> dict:
     import torch
 
     from onerig.data.dataset import config_hash, dataset_path, existing_hash, generate_rig, save_dataset
-    from onerig.data.reaching import ReachConfig
+    from onerig.data.reaching import SPAWNS, ReachConfig
     from onerig.data.report import write_report
     from onerig.export import export_all, model_id
     from onerig.rigs.importers import import_rig
@@ -143,7 +148,9 @@ def adapt(a: Adapt) -> dict:
 
     t0 = time.monotonic()
     deadline = t0 + 60.0 * a.minutes
-    a = dataclasses.replace(a, **recipe(a.minutes, a.clips, a.hold_max))
+    a = dataclasses.replace(a, **recipe(a.minutes, a.clips, a.hold_max, a.spawn))
+    if a.spawn not in SPAWNS:
+        raise AdaptError(f"--spawn must be one of {', '.join(SPAWNS)} (got {a.spawn!r})")
     if not a.file.is_file():
         raise AdaptError(f"{a.file}: no such file")
     if a.minutes <= 0 or a.clips < 10 or a.frames < 40:
@@ -170,7 +177,7 @@ def adapt(a: Adapt) -> dict:
     data = work / "data"
     data.mkdir(exist_ok=True)
     path = dataset_path(data, rig.name)
-    cfg = ReachConfig(clips=a.clips, frames=a.frames, hold_frames_max=a.hold_max)
+    cfg = ReachConfig(clips=a.clips, frames=a.frames, hold_frames_max=a.hold_max, spawn=a.spawn)
     if existing_hash(path) != config_hash(rig, cfg):
         from tqdm import tqdm
         # new data (a first run, or other --clips, --frames or --hold-max): what was trained on the
@@ -325,5 +332,6 @@ def merge_user_manifest(out: Path, stage: Path, exported: dict) -> None:
 def adapt_cli(args) -> int:
     adapt(Adapt(file=Path(args.file), roles=Path(args.roles) if args.roles else None, name=args.name, scale=args.scale,
                 minutes=args.minutes, clips=args.clips, out=Path(args.out), work=Path(args.work),
-                core=Path(args.core), profile=args.profile, frames=args.frames, hold_max=args.hold_max))
+                core=Path(args.core), profile=args.profile, frames=args.frames, hold_max=args.hold_max,
+                spawn=args.spawn))
     return 0

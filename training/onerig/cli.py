@@ -170,6 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--hold-max", type=int, default=None, metavar="FRAMES",
                    help="hold each reached target of the rig's data a random 5..FRAMES frames "
                         "(0: the thesis's 5; default 0, and 90 from a 15-minute --minutes)")
+    s.add_argument("--spawn", default=None, choices=["grid", "offgrid", "mixed"],
+                   help="where the data's targets spawn (see `data --spawn`; default grid, and mixed from a 15-minute --minutes)")
     s.add_argument("--out", default="public/models/user", help="models folder the page reads (default: public/models/user)")
     s.add_argument("--work", default="adapt", help="work folder, one subfolder per rig (default: adapt/)")
     from onerig.adapt import CORE
@@ -183,9 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--all", action="store_true", help="all built-in rigs R1..R5")
     s.add_argument("--clips", type=int, default=960, help="clips per rig (default 960)")
     s.add_argument("--seed", type=int, default=2021)
-    s.add_argument("--spawn", default="grid", choices=["grid", "offgrid"],
-                   help="target spawn points: the thesis's grid, or held-out points anywhere in the reach volume and "
-                        "near the body (e.g. --spawn offgrid --clips 96 --seed 7 --out data/offgrid)")
+    s.add_argument("--spawn", default="grid", choices=["grid", "offgrid", "mixed"],  # reaching.SPAWNS (torch-free here)
+                   help="target spawn points: the thesis's grid; held-out points anywhere in the reach volume and "
+                        "near the body (e.g. --spawn offgrid --clips 96 --seed 7 --out data/offgrid); or mixed, "
+                        "half the clips of each")
     s.add_argument("--out", default="data", help="output folder (default: data/)")
     s.add_argument("--hold-max", type=int, default=0, metavar="FRAMES",
                    help="hold each reached target a random 5..FRAMES frames instead of the thesis's 5 "

@@ -4,6 +4,7 @@ import hashlib
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -149,15 +150,18 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, bad):
 
 
 def test_the_data_follow_the_budget_unless_given():
-    """Under LONG_MINUTES, 480 thesis clips; from it on, the bundled rigs' 960 clips with long
-    holds (what the mannequin and the robot need for 80 %); --clips / --hold-max always win."""
-    assert ad.recipe(5) == {"clips": 480, "hold_max": 0}
-    assert ad.recipe(ad.LONG_MINUTES - 0.5) == {"clips": 480, "hold_max": 0}
-    assert ad.recipe(ad.LONG_MINUTES) == ad.recipe(18) == {"clips": 960, "hold_max": 90}
-    assert ad.recipe(18, clips=300) == {"clips": 300, "hold_max": 90}
-    assert ad.recipe(18, hold_max=0) == {"clips": 960, "hold_max": 0}
-    assert ad.recipe(5, clips=960, hold_max=90) == {"clips": 960, "hold_max": 90}
+    """Under LONG_MINUTES, 480 thesis clips on the grid; from it on, 960 clips with long holds
+    (what the mannequin and the robot need for 80 %), half of them off the grid (what the robot
+    needs for 80 % there); --clips / --hold-max / --spawn always win."""
+    assert ad.recipe(5) == {"clips": 480, "hold_max": 0, "spawn": "grid"}
+    assert ad.recipe(ad.LONG_MINUTES - 0.5) == {"clips": 480, "hold_max": 0, "spawn": "grid"}
+    assert ad.recipe(ad.LONG_MINUTES) == ad.recipe(18) == {"clips": 960, "hold_max": 90, "spawn": "mixed"}
+    assert ad.recipe(18, clips=300) == {"clips": 300, "hold_max": 90, "spawn": "mixed"}
+    assert ad.recipe(18, hold_max=0, spawn="grid") == {"clips": 960, "hold_max": 0, "spawn": "grid"}
+    assert ad.recipe(5, clips=960, hold_max=90, spawn="mixed") == {"clips": 960, "hold_max": 90, "spawn": "mixed"}
+    with pytest.raises(ad.AdaptError, match="--spawn"):
+        ad.adapt(ad.Adapt(file=Path("x.bvh"), spawn="anywhere"))
     # the CLI leaves both unset, so the budget decides
     from onerig.cli import build_parser
     args = build_parser().parse_args(["adapt", "x.bvh", "--minutes", "18"])
-    assert (args.clips, args.hold_max) == (None, None)
+    assert (args.clips, args.hold_max, args.spawn) == (None, None, None)

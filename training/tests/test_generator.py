@@ -208,3 +208,23 @@ def test_offgrid_targets_are_held_out_points_of_the_reach_volume_and_near_the_bo
     assert (g[2][valid] >= 0).all()
     with pytest.raises(ValueError, match="unknown spawn"):
         ReachingGenerator(rig, ReachConfig(spawn="anywhere"))
+
+
+def test_mixed_targets_put_a_share_of_the_clips_off_the_grid_and_keep_the_others_points():
+    """spawn="mixed" (training data for targets anywhere): each clip is either wholly off the
+    grid or wholly on it, about mixed_offgrid of them off; a grid clip's points are those the
+    same clip has in the thesis's data."""
+    rig = load_rig("R3")
+    cfg = ReachConfig(clips=96, frames=300, spawn="mixed")
+    specs = clip_specs(cfg)
+    pos, _, point = ReachingGenerator(rig, cfg)._targets(specs)
+    grid_pos, _, grid_point = ReachingGenerator(rig, ReachConfig(clips=96, frames=300))._targets(specs)
+    valid = np.arange(pos.shape[1])[None, :] < np.array([s.reps for s in specs])[:, None]
+    off = np.array([(point[c][valid[c]] == -1).all() for c in range(len(specs))])
+    on = np.array([(point[c][valid[c]] >= 0).all() for c in range(len(specs))])
+    assert (off | on).all()  # no clip half on the grid
+    assert 0.35 < off.mean() < 0.65
+    assert np.array_equal(point[on], grid_point[on]) and np.allclose(pos[on][valid[on]], grid_pos[on][valid[on]])
+    assert np.abs(pos[off][valid[off]] - grid_pos[off][valid[off]]).max() > 0.05  # the others moved
+    none = ReachingGenerator(rig, ReachConfig(clips=96, frames=300, spawn="mixed", mixed_offgrid=0.0))._targets(specs)
+    assert (none[2][valid] >= 0).all()

@@ -34,7 +34,7 @@ from onerig.rigs import Rig
 REFERENCE_HIPS_HEIGHT = 1.0  # m
 SETTINGS = [(reps, rot, radius, mode)
             for reps in (1, 2, 3) for rot in (False, True) for radius in (0.7, 0.35) for mode in ("adjacent", "opposite")]
-SPAWNS = ("grid", "offgrid")
+SPAWNS = ("grid", "offgrid", "mixed")
 # hand state machine
 WAIT, REACH, HOLD, RETURN, HOME, DONE = range(6)
 
@@ -53,9 +53,12 @@ class ReachConfig:
     # where targets spawn: "grid", the thesis's cylinder points (levels x points_per_level on two
     # radii); "offgrid", held-out targets anywhere a user might click: random points of the
     # reach volume (between and on both radii, heights of the cylinder, front +-90 degrees) and,
-    # with probability near_body, points 0.25-0.4 (scaled) metres from the resting hand
+    # with probability near_body, points 0.25-0.4 (scaled) metres from the resting hand; "mixed",
+    # training data for targets anywhere: each clip's targets off the grid with probability
+    # mixed_offgrid (a draw of its own per clip), else the thesis's clip settings
     spawn: str = "grid"
     near_body: float = 0.3
+    mixed_offgrid: float = 0.5
     hold_frames: int = 5
     # a reached target's hold, per target, uniform in [hold_frames, hold_frames_max] frames when
     # larger (0: hold_frames, the thesis). The page and the soak hold a target 90-150 frames;
@@ -350,9 +353,14 @@ class ReachingGenerator:
         pos = np.zeros((n, rmax, 2, 3))
         rot = np.tile(np.eye(3), (n, rmax, 2, 1, 1))
         point = np.zeros((n, rmax, 2), dtype=np.int64)
+        # which clips are off the grid: all ("offgrid"), none ("grid"), or a share ("mixed"),
+        # drawn from a generator of their own so that the grid clips' points stay the thesis's
+        off = np.full(n, cfg.spawn == "offgrid")
+        if cfg.spawn == "mixed":
+            off = np.random.default_rng(cfg.seed + 2).uniform(size=n) < cfg.mixed_offgrid
         for c, s in enumerate(specs):
             for r, (a, b) in enumerate(s.points):
-                if cfg.spawn == "offgrid":  # index -1: not a grid point
+                if off[c]:  # index -1: not a grid point
                     (pa, a), (pb, b) = (self._offgrid_point(rng, 0), -1), (self._offgrid_point(rng, 1), -1)
                 else:
                     pa = spawn_point(cfg, a, s.radius, self.centre, self.scale)
