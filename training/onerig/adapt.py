@@ -66,6 +66,32 @@ BF16_MIN_S = 240.0  # the transfer trains on the bf16 path only with at least th
 # minutes then, so a short budget keeps 480.
 LONG_MINUTES = 15.0
 SHORT_CLIPS = 480  # under LONG_MINUTES, with the thesis's holds
+# Under LONG_MINUTES the transfer's schedule is fitted to a few dozen of its 200 epochs on a CPU
+# without bf16 (loop.fit_schedule), so the budget's training buys steps: the autoencoder's E0
+# trains half its profile's epochs (20 of 40) and gives their time to the transfer, and the
+# transfer ships the moving average of its weights (decay SHORT_EMA per step). Measured on the
+# bundled R4 in 5 minutes (docs/training.md, "The 5-minute adaptation"): 63 epochs and 83.5 % of
+# the ground truth on the validation clips without, 88 and 83.8 % with (test clips 82 and 86 %).
+SHORT_AE_SHARE = 0.5
+SHORT_EMA = 0.99
+
+
+def training_recipe(minutes: float, ae_epochs: int) -> dict:
+    """The training settings of a budget, given the profile's E0 epochs: TrainConfig fields of
+    the autoencoder's run ("ae") and of the transfer ("transfer"); empty above LONG_MINUTES."""
+    if minutes >= LONG_MINUTES:
+        return {"ae": {}, "transfer": {}}
+    return {"ae": {"epochs": max(1, round(SHORT_AE_SHARE * ae_epochs))}, "transfer": {"ema": SHORT_EMA}}
+
+
+def _started(run: Path, keys: dict) -> dict:
+    """keys as a run that has started (its config.json) has them: a rerun with another budget
+    goes on with the settings the run started with (its resume refuses others)."""
+    try:
+        stored = json.loads((run / "config.json").read_text())["train"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return keys
+    return {k: stored.get(k, v) for k, v in keys.items()}
 
 
 def recipe(minutes: float, clips: int | None = None, hold_max: int | None = None, spawn: str | None = None) -> dict:
@@ -213,6 +239,8 @@ def adapt(a: Adapt) -> dict:
     runs = work / "runs"
     ae = TrainConfig(model="fe-moe", rig=rig.name, experiment="E0", subset=True, profile=a.profile,
                      data=str(data), runs=str(runs))
+    budget = training_recipe(a.minutes, ae.resolved().epochs)
+    ae = dataclasses.replace(ae, **_started(runs / ae.run_name(), budget["ae"]))
     ae_run = train(ae, threads=cores)
     stages.finish("ae", {"run": ae_run.name})
     _say(3, "ae", f"{ae_run.name} ({time.monotonic() - t0:.0f} s so far)")
@@ -234,6 +262,7 @@ def adapt(a: Adapt) -> dict:
     shortened = was is not None and was["of"] < was.get("planned", was["of"])
     if larger and shortened:
         shutil.rmtree(runs / was["run"], ignore_errors=True)
+    tr = dataclasses.replace(tr, **_started(runs / tr.run_name(), budget["transfer"]))
     if was is None or (larger and (shortened or was["epochs"] < was["of"])):
         stages.done.pop("export", None)
         # the precision it trains in here: bf16 falls back to fp32 on a CPU without it

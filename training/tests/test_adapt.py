@@ -38,6 +38,11 @@ def test_adapt_writes_a_model_the_page_loads(adapted):
     assert (m["experiment"], m["start"], m["training"]["core_from"]) == ("E4", "warm-tuned", None)
     run = json.loads((a.work / "r4" / "runs" / m["training"]["run"] / "config.json").read_text())["train"]
     assert run["warm_from"] == str(ad.CORE) and run["experiment"] == "E4"
+    # a budget under LONG_MINUTES: the transfer ships its weights' moving average, and the
+    # autoencoder trained half the profile's E0 epochs (the tiny profile's 2: 1)
+    assert a.minutes < ad.LONG_MINUTES and run["ema"] == ad.SHORT_EMA
+    (e0,) = (a.work / "r4" / "runs").glob("*-E0-sub16-*")
+    assert json.loads((e0 / "config.json").read_text())["train"]["epochs"] == 1
     assert manifest["rigs"]["r4"]["rig"]["roles"]["chest"] == "Spine"  # the roles file was applied
     assert 0 <= m["metrics"]["reactive_contact_accuracy"] <= 1 and m["metrics"]["contact_accuracy_ground_truth"] > 0
     assert m["metrics_of"]["pose"] == "drawn"
@@ -70,6 +75,20 @@ def test_adapt_resumes_without_redoing_finished_stages(adapted, monkeypatch):
     assert {p: p.stat().st_mtime_ns for p in run.rglob("checkpoint.pt")} == before
     assert onnx.stat().st_mtime_ns > t
     assert [m["id"] for m in json.loads((a.out / "manifest.json").read_text())["models"]] == ["r4-fe-moe-E4"]
+
+
+def test_the_training_recipe_of_a_budget(tmp_path):
+    """Short budgets give the transfer the E0's time and average its weights; from LONG_MINUTES
+    on the profile's settings stand. A run that has started goes on with its own settings."""
+    assert ad.training_recipe(5, 40) == {"ae": {"epochs": 20}, "transfer": {"ema": ad.SHORT_EMA}}
+    assert ad.training_recipe(5, 1) == {"ae": {"epochs": 1}, "transfer": {"ema": ad.SHORT_EMA}}
+    assert ad.training_recipe(ad.LONG_MINUTES, 40) == {"ae": {}, "transfer": {}}
+    run = tmp_path / "r-fe-moe-E4-cpu-s2021"
+    assert ad._started(run, {"ema": 0.99}) == {"ema": 0.99}  # not started: the budget's
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"train": {"ema": 0.0, "epochs": 40}, "model": {}}))
+    assert ad._started(run, {"ema": 0.99}) == {"ema": 0.0}
+    assert ad._started(run, {}) == {}
 
 
 def test_a_larger_budget_trains_a_shortened_transfer_again_and_the_same_budget_does_not(adapted):
