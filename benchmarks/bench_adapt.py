@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 from onerig.adapt import training_recipe
-from onerig.data.dataset import dataset_path
+from onerig.data.dataset import HOLDS_FOLDER, dataset_path
 from onerig.eval import evaluate
 from onerig.files import write_text_atomic
 from onerig.train.checkpoint import load_run
@@ -75,13 +75,14 @@ def adapt_rig(rig: str, minutes: float, data: str, runs: Path, seed: int) -> dic
     ck = torch.load(tr_run / "checkpoint.pt", map_location="cpu", weights_only=True)
     fitted = json.loads(ck["config"])
     (runs / "packed").mkdir(parents=True, exist_ok=True)
-    packed = pack_run(tr_run, runs / "packed", **shipped_settings(rig))
+    settings = shipped_settings(rig)
+    packed = pack_run(tr_run, runs / "packed", **settings)
     model, train_cfg = load_run(packed)
     row = {"rig": rig, "seed": seed, "minutes": minutes, "cores": cores,
            "precision": effective_precision(tr.resolved().precision), "recipe": recipe,
            "ae_seconds": round(t_ae, 1), "seconds": round(whole, 1), "epochs": int(ck["epoch"]),
            "epochs_fitted": int(fitted["epochs"]), "epochs_planned": tr.resolved().epochs,
-           "step_settings": shipped_settings(rig)}
+           "step_settings": settings}
     for split in ("val", "test"):
         res = evaluate(model, dataset_path(data, train_cfg["rig"]), split, drawn=True)
         reactive, truth = share(res)
@@ -103,11 +104,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=2021)
     ap.add_argument("--force", action="store_true", help="measure rigs already in --out again")
     args = ap.parse_args()
-    for rig in args.rigs:
-        for folder in (args.data, f"{args.data}/holds"):  # E0 and evaluation on the thesis's data, E4 on the long holds
+    for rig in args.rigs:  # E0 and the evaluation on the thesis's data, the transfer on the long holds
+        holds = str(Path(args.data) / HOLDS_FOLDER)
+        for folder, extra in ((args.data, ""), (holds, f" --hold-max 90 --out {holds}")):
             if not dataset_path(folder, rig).is_file():
-                print(f"error: {dataset_path(folder, rig)}: missing; generate it with `python -m onerig data "
-                      f"--rig {rig}{' --hold-max 90 --out ' + folder if folder.endswith('holds') else ''}`", file=sys.stderr)
+                print(f"error: {dataset_path(folder, rig)}: missing; generate it with "
+                      f"`python -m onerig data --rig {rig}{extra}`", file=sys.stderr)
                 return 2
     rows = json.loads(args.out.read_text())["rows"] if args.out.is_file() else []
     if args.force:

@@ -70,8 +70,9 @@ SHORT_CLIPS = 480  # under LONG_MINUTES, with the thesis's holds
 # without bf16 (loop.fit_schedule), so the budget's training buys steps: the autoencoder's E0
 # trains half its profile's epochs (20 of 40) and gives their time to the transfer, and the
 # transfer ships the moving average of its weights (decay SHORT_EMA per step). Measured on the
-# bundled R4 in 5 minutes (docs/training.md, "The 5-minute adaptation"): 63 epochs and 83.5 % of
-# the ground truth on the validation clips without, 88 and 83.8 % with (test clips 82 and 86 %).
+# bundled R4 in 5 minutes (docs/training.md, "The 5-minute adaptation with a budget's own
+# training recipe"; long-hold data either way): 63 transfer epochs and 83.5 % of the ground truth
+# on the validation clips without these two, 88 and 83.8 % with them (test clips 82 and 86 %).
 SHORT_AE_SHARE = 0.5
 SHORT_EMA = 0.99
 

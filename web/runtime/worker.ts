@@ -251,10 +251,9 @@ async function doInit(r: InitRequest): Promise<Replies['init']> {
   // A failure of the runtime shows at the first model. The model files after the first wait
   // for it (runtimeUp).
   files = 0;
-  const chosen = chooseBackend(r.backend).then((b) => {
-    runtimeUp = runtime(b).then((ort) => warmUp(ort, b)).then(() => void mark('runtime-up'), () => undefined);
-    return b;
-  });
+  const chosen = chooseBackend(r.backend);
+  // set now, not once the backend is chosen: a model file asked for before that must wait too
+  runtimeUp = chosen.then(async (b) => warmUp(await runtime(b), b)).then(() => void mark('runtime-up'), () => undefined);
   const url = new URL('manifest.json', r.modelsUrl).href;
   const res = await fetch(url);
   if (!res.ok) throw new Error(`${url}: HTTP ${res.status}`);
