@@ -30,8 +30,9 @@ needs to reach 80 % of it where a user places targets (docs/characters.md).
 --minutes is the budget of the whole command: the transfer ends early enough to leave the
 evaluation and export their measured share. Where its recipe's epochs do not all fit, its
 schedule is fitted to the ones that do (train.loop.fit_schedule: after three epochs, from their
-time; the learning-rate decay scaled with them, so the shorter run ends its schedule instead of
-being cut in its middle), and it still stops at its deadline if the machine slows down. Run it
+time, and again at half the epochs fitted, from the time of those since; the learning-rate decay
+scaled with them, so the shorter run ends its schedule instead of being cut in its middle), and
+it still stops at its deadline if the machine slows down. Run it
 again with a larger --minutes and a transfer that was shortened trains again, fitted to the new
 budget; one its deadline stopped trains on.
 """

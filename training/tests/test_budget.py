@@ -63,3 +63,26 @@ def test_a_run_whose_epochs_all_fit_keeps_its_schedule(data, tmp_path):
     run = train(cfg, progress=False, deadline=time.monotonic() + 1e6, fit=True)
     stored = json.loads(load_checkpoint(run / CHECKPOINT)["config"])
     assert (stored["epochs"], stored["lr_step"]) == (5, 80)
+
+
+def test_a_budgeted_run_is_refitted_at_half_its_fitted_epochs(data, tmp_path, monkeypatch, capfd):
+    # the fit and the refit are given their time left: 7 epochs after epoch 3, then 9 after epoch 5
+    calls, real = [], loop.fit_schedule
+
+    def fit(cfg, done, seconds_per_epoch, seconds_left):
+        calls.append((done, cfg.epochs, cfg.lr_step))
+        return real(cfg, done, 1.0, 7 * FIT_MARGIN if len(calls) == 1 else 9 * FIT_MARGIN)
+
+    monkeypatch.setattr(loop, "fit_schedule", fit)
+    cfg = TrainConfig(rig="R1", profile="tiny", epochs=20, data=str(data), runs=str(tmp_path))
+    run = train(cfg, progress=False, deadline=time.monotonic() + 1e6, fit=True)
+    # both from the profile's schedule (20 epochs, a decay every 80 steps), the refit at half of the 10 first fitted
+    assert calls == [(3, 20, 80), (5, 20, 80)]
+    err = capfd.readouterr().err
+    assert "10 of its 20 epochs fit in the time left; its schedule is fitted" in err
+    assert "14 of its 20 epochs fit in the time left; its schedule is refitted" in err
+    ck = load_checkpoint(run / CHECKPOINT)
+    stored = json.loads(ck["config"])
+    assert ck["epoch"] == 14 and (stored["epochs"], stored["lr_step"]) == (14, 56)
+    assert [h["epoch"] for h in json.loads(ck["history"])] == list(range(1, 15))
+    assert ck["sched"]["step_size"] == 56

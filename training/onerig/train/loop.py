@@ -433,6 +433,12 @@ def batches_per_epoch(cfg: TrainConfig, train_x: torch.Tensor) -> int:
 # The fitted schedule is the run's config from then on: it is checkpointed with it and resumes
 # with it (train(..., fit=True) takes a stored shorter schedule over the profile's).
 FIT_AFTER = 3
+# ... and refitted once, at REFIT_AT of the fitted epochs, from the mean time of the epochs since
+# the first fit: three epochs are a short measure on a shared machine (R2 and R3 ended 34-44 s
+# early in 5-minute runs whose first epochs were slow; a run that slows down instead ends its
+# schedule rather than being stopped at its deadline). Refitted from the profile's schedule, the
+# milestones passed kept, the decay from then on at the new interval.
+REFIT_AT = 0.5
 # an epoch is reckoned this much longer than measured. 1: epochs vary by +-15 % here, so an
 # estimate from two of them is as often long as short; a short one leaves time unused (R3 on two
 # threads: 5.0 s measured, then 4.4 s on average, 37 s of a 5-minute budget left over with 1.05),
@@ -528,6 +534,7 @@ def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadl
     # torch's threads: one by default, as `train-set` and `grid` run several runs side by side
     torch.set_num_threads(threads or int(os.environ.get("ONERIG_THREADS", "1")))
     ck = resume_checkpoint(Path(cfg.runs) / cfg.run_name())  # loaded once: its precision, then its state
+    profile = cfg  # the schedule a budget is fitted from
     if fit and ck is not None:  # a run fitted to an earlier budget resumes on the schedule it was fitted to
         stored = json.loads(ck["config"])
         if stored.get("epochs", cfg.epochs) < cfg.epochs:
@@ -541,6 +548,7 @@ def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadl
     plotted = saved = time.monotonic()  # when loss.png was last drawn, the checkpoint last written
     last = False  # this call trained the final epoch and wrote its curves (else, resumed at its end, it writes them)
     took: list[float] = []  # seconds of each epoch this call trained (fit_schedule's measure)
+    refit = None  # the epoch at which the schedule is fitted again (set by the first fit)
     with tqdm(total=cfg.epochs * batches, initial=r.epoch * batches, disable=not progress, desc=cfg.run_name(),
               unit="batch") as bar:
         while r.epoch < cfg.epochs:
@@ -549,13 +557,18 @@ def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadl
             r.history.append(train_epoch(r, bar, validate_now))
             r.epoch += 1
             took.append(time.monotonic() - began)
-            if fit and deadline is not None and r.epoch == FIT_AFTER < cfg.epochs:
-                per = sum(took[1:]) / len(took[1:]) if len(took) > 1 else took[0]
-                fitted = fit_schedule(cfg, r.epoch, per, deadline - time.monotonic())
-                if fitted is not cfg:
-                    print(f"{cfg.run_name()}: {fitted.epochs} of its {cfg.epochs} epochs fit in the time left; its "
-                          f"schedule is fitted to them (learning rate x{cfg.lr_gamma} every {fitted.lr_step} steps, "
-                          f"not {cfg.lr_step})", file=sys.stderr)
+            first = r.epoch == FIT_AFTER < cfg.epochs
+            if fit and deadline is not None and (first or r.epoch == refit < cfg.epochs):
+                # the epochs after this call's first (which carries the warm-up); at the refit, those since the first fit
+                measured = (took[1:] or took) if first else took[-(r.epoch - FIT_AFTER):]
+                base = dataclasses.replace(cfg, **{k: getattr(profile, k) for k in SCHEDULE})
+                fitted = fit_schedule(base, r.epoch, sum(measured) / len(measured), deadline - time.monotonic())
+                if first:
+                    refit = max(r.epoch + 1, round(REFIT_AT * fitted.epochs))
+                if (fitted.epochs, fitted.lr_step, fitted.ar_milestones) != (cfg.epochs, cfg.lr_step, cfg.ar_milestones):
+                    print(f"{cfg.run_name()}: {fitted.epochs} of its {base.epochs} epochs fit in the time left; its "
+                          f"schedule is {'fitted' if first else 'refitted'} to them (learning rate x{cfg.lr_gamma} "
+                          f"every {fitted.lr_step} steps, not {cfg.lr_step})", file=sys.stderr)
                     cfg = r.cfg = fitted
                     r.sched.step_size = cfg.lr_step
                     _write_config(r)
