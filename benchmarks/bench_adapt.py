@@ -58,10 +58,9 @@ def share(res: dict) -> tuple[float, float]:
 def adapt_rig(rig: str, minutes: float, data: str, runs: Path, seed: int) -> dict:
     cores = os.cpu_count() or 1
     ae = TrainConfig(model="fe-moe", rig=rig, experiment="E0", subset=True, data=data, runs=str(runs), seed=seed)
-    recipe = training_recipe(minutes, ae.resolved().epochs)
-    ae = dataclasses.replace(ae, **recipe["ae"])
-    tr = TrainConfig(model="fe-moe", rig=rig, experiment="E4", data=data, runs=str(runs), seed=seed,
-                     warm_from=str(CORE), **recipe["transfer"])
+    tr = TrainConfig(model="fe-moe", rig=rig, experiment="E4", data=data, runs=str(runs), seed=seed, warm_from=str(CORE))
+    recipe = training_recipe(minutes, ae, tr)
+    ae, tr = dataclasses.replace(ae, **recipe["ae"]), dataclasses.replace(tr, **recipe["transfer"])
     for cfg in (ae, tr):
         shutil.rmtree(runs / cfg.run_name(), ignore_errors=True)
     t0 = time.monotonic()

@@ -76,14 +76,28 @@ SHORT_CLIPS = 480  # under LONG_MINUTES, with the thesis's holds
 # on the validation clips without these two, 88 and 83.8 % with them (test clips 82 and 86 %).
 SHORT_AE_SHARE = 0.5
 SHORT_EMA = 0.99
+# ... and each of its optimiser steps trains a quarter of its batch's windows, not the profile's
+# half: about 1.5x the steps in the same time (an epoch 1.7-2.0 s against 2.6-2.9 s on 2 cores).
+# Measured at equal time (88 epochs of a half, 131-138 of a quarter; docs/training.md):
+# validation share R2 93.4 -> 91.8, R3 85.0 -> 89.3, R4 84.4 -> 87.0, R5 89.4 -> 87.3 %, the
+# worst rig 84.4 -> 87.0 %. Its schedule is the profile's over as many windows: twice the epochs,
+# the decay every twice the steps, so the epochs fitted to a budget and their decay are the same
+# as with the profile's schedule, and a small rig whose every epoch fits still trains the whole
+# budget (the 24-joint figure: 200 epochs of a quarter in 174 s of a 300 s budget).
+SHORT_WINDOWS = 0.25
 
 
-def training_recipe(minutes: float, ae_epochs: int) -> dict:
-    """The training settings of a budget, given the profile's E0 epochs: TrainConfig fields of
-    the autoencoder's run ("ae") and of the transfer ("transfer"); empty above LONG_MINUTES."""
+def training_recipe(minutes: float, ae: TrainConfig, transfer: TrainConfig) -> dict:
+    """The training settings of a budget, given the autoencoder's and the transfer's configs (their
+    profile's budgets are read): TrainConfig fields of the autoencoder's run ("ae") and of the
+    transfer ("transfer"); empty from LONG_MINUTES on."""
     if minutes >= LONG_MINUTES:
         return {"ae": {}, "transfer": {}}
-    return {"ae": {"epochs": max(1, round(SHORT_AE_SHARE * ae_epochs))}, "transfer": {"ema": SHORT_EMA}}
+    ae, tr = ae.resolved(), transfer.resolved()
+    k = max(1.0, tr.window_fraction / SHORT_WINDOWS)  # the profile's windows over the run: k times its epochs
+    return {"ae": {"epochs": max(1, round(SHORT_AE_SHARE * ae.epochs))},
+            "transfer": {"ema": SHORT_EMA, "window_fraction": min(SHORT_WINDOWS, tr.window_fraction),
+                         "epochs": round(k * tr.epochs), "lr_step": round(k * tr.lr_step)}}
 
 
 def _started(run: Path, keys: dict) -> dict:
@@ -171,7 +185,7 @@ def adapt(a: Adapt) -> dict:
     from onerig.train.checkpoint import CheckpointError
     from onerig.train.config import TrainConfig
     from onerig.train.fast import effective_precision
-    from onerig.train.loop import train
+    from onerig.train.loop import SCHEDULE, train
     from onerig.train.pack import STEP_SETTINGS, pack_run
 
     t0 = time.monotonic()
@@ -241,7 +255,7 @@ def adapt(a: Adapt) -> dict:
     runs = work / "runs"
     ae = TrainConfig(model="fe-moe", rig=rig.name, experiment="E0", subset=True, profile=a.profile,
                      data=str(data), runs=str(runs))
-    budget = training_recipe(a.minutes, ae.resolved().epochs)
+    budget = training_recipe(a.minutes, ae, TrainConfig(rig=rig.name, experiment=a.experiment, profile=a.profile))
     ae = dataclasses.replace(ae, **_started(runs / ae.run_name(), budget["ae"]))
     ae_run = train(ae, threads=cores)
     stages.finish("ae", {"run": ae_run.name})
@@ -255,7 +269,6 @@ def adapt(a: Adapt) -> dict:
     tr = TrainConfig(model="fe-moe", rig=rig.name, experiment=a.experiment, profile=a.profile, data=str(data),
                      runs=str(runs), warm_from=str(a.core), ae_from=str(ae_run), precision=precision, holds=False)
     was = stages.done.get("transfer")
-    planned = tr.resolved().epochs
     # the transfer's schedule is fitted to the time left (loop.fit_schedule: fewer epochs, the
     # learning-rate decay scaled with them). A rerun with a larger budget goes on training a
     # transfer that its deadline stopped early, and trains a shortened one again from its start,
@@ -264,7 +277,11 @@ def adapt(a: Adapt) -> dict:
     shortened = was is not None and was["of"] < was.get("planned", was["of"])
     if larger and shortened:
         shutil.rmtree(runs / was["run"], ignore_errors=True)
-    tr = dataclasses.replace(tr, **_started(runs / tr.run_name(), budget["transfer"]))
+    # the recipe's settings as the run started with them; its schedule the recipe's (a started run
+    # resumes on its own fitted one, train(..., fit=True))
+    kept = {k: v for k, v in budget["transfer"].items() if k not in SCHEDULE}
+    tr = dataclasses.replace(tr, **{**budget["transfer"], **_started(runs / tr.run_name(), kept)})
+    planned = tr.resolved().epochs
     if was is None or (larger and (shortened or was["epochs"] < was["of"])):
         stages.done.pop("export", None)
         # the precision it trains in here: bf16 falls back to fp32 on a CPU without it

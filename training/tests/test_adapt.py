@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from onerig import adapt as ad
+from onerig.train.config import TrainConfig
 from onerig.export import validate_manifest
 from onerig.rigs import load_rig
 from onerig.rigs.exporters import export_bvh
@@ -40,7 +41,7 @@ def test_adapt_writes_a_model_the_page_loads(adapted):
     assert run["warm_from"] == str(ad.CORE) and run["experiment"] == "E4"
     # a budget under LONG_MINUTES: the transfer ships its weights' moving average, and the
     # autoencoder trained half the profile's E0 epochs (the tiny profile's 2: 1)
-    assert a.minutes < ad.LONG_MINUTES and run["ema"] == ad.SHORT_EMA
+    assert a.minutes < ad.LONG_MINUTES and run["ema"] == ad.SHORT_EMA and run["window_fraction"] == ad.SHORT_WINDOWS
     (e0,) = (a.work / "r4" / "runs").glob("*-E0-sub16-*")
     assert json.loads((e0 / "config.json").read_text())["train"]["epochs"] == 1
     assert manifest["rigs"]["r4"]["rig"]["roles"]["chest"] == "Spine"  # the roles file was applied
@@ -80,9 +81,14 @@ def test_adapt_resumes_without_redoing_finished_stages(adapted, monkeypatch):
 def test_the_training_recipe_of_a_budget(tmp_path):
     """Short budgets give the transfer the E0's time and average its weights; from LONG_MINUTES
     on the profile's settings stand. A run that has started goes on with its own settings."""
-    assert ad.training_recipe(5, 40) == {"ae": {"epochs": 20}, "transfer": {"ema": ad.SHORT_EMA}}
-    assert ad.training_recipe(5, 1) == {"ae": {"epochs": 1}, "transfer": {"ema": ad.SHORT_EMA}}
-    assert ad.training_recipe(ad.LONG_MINUTES, 40) == {"ae": {}, "transfer": {}}
+    ae, tr = TrainConfig(rig="R4", experiment="E0", subset=True), TrainConfig(rig="R4", experiment="E4")
+    assert (ae.resolved().epochs, tr.resolved().epochs, tr.resolved().lr_step, tr.resolved().window_fraction) == (40, 200, 80, 0.5)
+    # a quarter of the windows over twice the epochs, the decay every twice the steps: the profile's windows and decay
+    short = {"ema": ad.SHORT_EMA, "window_fraction": ad.SHORT_WINDOWS, "epochs": 400, "lr_step": 160}
+    assert ad.training_recipe(5, ae, tr) == {"ae": {"epochs": 20}, "transfer": short}
+    tiny = ad.training_recipe(5, dataclasses.replace(ae, profile="tiny"), dataclasses.replace(tr, profile="tiny"))
+    assert tiny["ae"] == {"epochs": 1} and tiny["transfer"]["window_fraction"] == ad.SHORT_WINDOWS
+    assert ad.training_recipe(ad.LONG_MINUTES, ae, tr) == {"ae": {}, "transfer": {}}
     run = tmp_path / "r-fe-moe-E4-cpu-s2021"
     assert ad._started(run, {"ema": 0.99}) == {"ema": 0.99}  # not started: the budget's
     run.mkdir()
@@ -92,14 +98,14 @@ def test_the_training_recipe_of_a_budget(tmp_path):
 
 
 def test_a_larger_budget_trains_a_shortened_transfer_again_and_the_same_budget_does_not(adapted):
-    """The transfer's schedule is fitted to the budget (loop.fit_schedule); the tiny profile's two
-    epochs always fit, so the stage record says what a 5-minute run on a slow CPU leaves: 40 of
-    200 epochs, complete."""
+    """The transfer's schedule is fitted to the budget (loop.fit_schedule); the tiny profile's
+    epochs always fit (its 2 over a quarter of its windows: 8, adapt.training_recipe), so the stage
+    record says what a 5-minute run on a slow CPU leaves: 40 of 200 epochs, complete."""
     a, _ = adapted
     state_file = a.work / "r4" / ad.STATE
     state = json.loads(state_file.read_text())
     rec = state["done"]["transfer"]
-    assert (rec["epochs"], rec["of"], rec["planned"], rec["minutes"]) == (2, 2, 2, a.minutes)
+    assert (rec["epochs"], rec["of"], rec["planned"], rec["minutes"]) == (8, 8, 8, a.minutes)
     run = a.work / "r4" / "runs" / rec["run"] / "checkpoint.pt"
     t = run.stat().st_mtime_ns
     state["done"]["transfer"] = {**rec, "planned": 200}  # shortened to its budget
@@ -109,7 +115,7 @@ def test_a_larger_budget_trains_a_shortened_transfer_again_and_the_same_budget_d
     ad.adapt(dataclasses.replace(a, minutes=a.minutes + 1))  # a larger one: trained again from its start
     assert run.stat().st_mtime_ns > t
     rec = json.loads(state_file.read_text())["done"]["transfer"]
-    assert (rec["epochs"], rec["of"], rec["planned"], rec["minutes"]) == (2, 2, 2, a.minutes + 1)
+    assert (rec["epochs"], rec["of"], rec["planned"], rec["minutes"]) == (8, 8, 8, a.minutes + 1)
 
 
 def test_new_data_trains_again_and_long_holds_reach_the_data(adapted):

@@ -568,7 +568,8 @@ def _train(cfg: TrainConfig, progress: bool, stop_after_epoch: int | None, deadl
                 if (fitted.epochs, fitted.lr_step, fitted.ar_milestones) != (cfg.epochs, cfg.lr_step, cfg.ar_milestones):
                     print(f"{cfg.run_name()}: {fitted.epochs} of its {base.epochs} epochs fit in the time left; its "
                           f"schedule is {'fitted' if first else 'refitted'} to them (learning rate x{cfg.lr_gamma} "
-                          f"every {fitted.lr_step} steps, not {cfg.lr_step})", file=sys.stderr)
+                          f"every {fitted.lr_step} steps{'' if fitted.lr_step == cfg.lr_step else f', not {cfg.lr_step}'})",
+                          file=sys.stderr)
                     cfg = r.cfg = fitted
                     r.sched.step_size = cfg.lr_step
                     _write_config(r)
