@@ -255,7 +255,9 @@ def adapt(a: Adapt) -> dict:
     runs = work / "runs"
     ae = TrainConfig(model="fe-moe", rig=rig.name, experiment="E0", subset=True, profile=a.profile,
                      data=str(data), runs=str(runs))
-    budget = training_recipe(a.minutes, ae, TrainConfig(rig=rig.name, experiment=a.experiment, profile=a.profile))
+    # the recipe reads the transfer's profile budget (the transfer's config itself needs the E0 run)
+    budget = training_recipe(a.minutes, ae, TrainConfig(model="fe-moe", rig=rig.name, experiment=a.experiment,
+                                                        profile=a.profile))
     ae = dataclasses.replace(ae, **_started(runs / ae.run_name(), budget["ae"]))
     ae_run = train(ae, threads=cores)
     stages.finish("ae", {"run": ae_run.name})
