@@ -14,7 +14,7 @@ import { afterAll, beforeAll, describe, expect, it, vi } from 'vitest';
 import type { OneRigView as View } from '../web/app/view';
 import { parseManifest } from '../web/core/manifest';
 import type { SimClient as Client } from '../web/runtime/client';
-import { page, workerSelf } from './inprocess';
+import { page, serveModels } from './inprocess';
 
 /** render callbacks the view registers on its stage; the test calls them to draw a frame */
 const stage = vi.hoisted(() => ({ renders: [] as ((dt: number, time: number) => void)[] }));
@@ -44,16 +44,10 @@ const TOL = 1e-5; // m
 
 type Vec3 = [number, number, number];
 
-const realFetch = globalThis.fetch;
 let view: View;
 
 beforeAll(async () => {
-  vi.stubGlobal('self', workerSelf);
-  vi.stubGlobal('fetch', async (url: string | URL, init?: RequestInit) => {
-    const u = String(url);
-    if (!u.startsWith(MODELS_URL)) return realFetch(url, init);
-    return new Response(readFileSync(join(MODELS, u.slice(MODELS_URL.length))));
-  });
+  serveModels(MODELS_URL, MODELS, vi.stubGlobal);
   await import('../web/runtime/worker');
   const { OneRigView } = await import('../web/app/view');
   const { SimClient } = await import('../web/runtime/client');

@@ -4,6 +4,9 @@
  * its transfer list moved, as postMessage does (the worker reuses its objects). Stub `self` with
  * `workerSelf` (vi.stubGlobal) before importing web/runtime/worker.
  */
+import { readFileSync } from 'node:fs';
+import { join } from 'node:path';
+
 type Message = { data: unknown };
 
 export const page = {
@@ -23,3 +26,17 @@ export const workerSelf = {
     queueMicrotask(() => page.onmessage?.({ data: copy }));
   },
 };
+
+/**
+ * Stub `self` (workerSelf) and `fetch` for the in-process worker: URLs under `url` are answered
+ * with the files of the folder `dir`, anything else goes to the real fetch.
+ */
+export function serveModels(url: string, dir: string, stub: (name: string, value: unknown) => void): void {
+  const realFetch = globalThis.fetch;
+  stub('self', workerSelf);
+  stub('fetch', async (u: string | URL, init?: RequestInit) => {
+    const s = String(u);
+    if (!s.startsWith(url)) return realFetch(u, init);
+    return new Response(readFileSync(join(dir, s.slice(url.length))));
+  });
+}

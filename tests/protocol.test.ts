@@ -53,7 +53,7 @@ describe('checkRequest', () => {
 describe('SimClient.request', () => {
   it('is typed by the reply of its request (checked by tsc) and settles by id', async () => {
     const replies: Partial<Replies> = { stats: { backend: 'wasm', build: 'plain', msPerStep: { p50: 1, p95: 2 }, framesStepped: 3,
-      contactAccuracy: null, groups: 0, characters: 0, sessions: 0 }, step: { frame: 7 }, backend: { backend: 'wasm' }, hold: null };
+      contactAccuracy: null, groups: 0, characters: 0, sessions: 0, graphSteps: 0 }, step: { frame: 7 }, backend: { backend: 'wasm' }, hold: null };
     const worker = {
       onmessage: null as ((e: { data: unknown }) => void) | null,
       postMessage(m: { id: number; type: keyof Replies }) {

@@ -134,7 +134,7 @@ describe('OneRigView frames', () => {
     const group = worker.sent.find((m) => m.type === 'addGroup')!.group as string;
     const frame: FrameMessage = {
       type: 'frame', frame: 1, groups: [{ group, ...shape, data }], contacts: [],
-      stats: { backend: 'wasm', build: 'plain', msPerStep: { p50: 0, p95: 0 }, framesStepped: 1, contactAccuracy: null, groups: 1, characters: 1, sessions: 1 },
+      stats: { backend: 'wasm', build: 'plain', msPerStep: { p50: 0, p95: 0 }, framesStepped: 1, contactAccuracy: null, groups: 1, characters: 1, sessions: 1, graphSteps: 0 },
     };
     worker.onmessage?.({ data: frame });
     near(view.targets('c0'), [left, right]);

@@ -20,6 +20,7 @@ export const simOptions: SimOptions = {
   ...(params.get('view') === 'single' ? {} : { preload: 'default' as const }),
   ...(params.get('threads') ? { threads: Number(params.get('threads')) } : {}),
   ...(params.get('wasmbuild') === 'jsep' ? { wasmBuild: 'jsep' as const } : {}),
+  ...(params.get('graphfirst') === '0' ? { graphFirst: false } : {}),
 };
 
 // a failure shows where the view awaits the same init (its error reaches the page there)

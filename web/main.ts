@@ -8,6 +8,8 @@
  * start=reference|cold|warm-frozen|warm-tuned, compare=none|cold|warm-frozen|warm-tuned|reference,
  * backend=auto|wasm|webgpu, threads=N (wasm threads; default: up to 4 when cross-origin isolated),
  * wasmbuild=plain|jsep (the onnxruntime-web build of the wasm backend; benchmarks compare them),
+ * graphfirst=0 (the first frames wait for onnxruntime instead of stepping on the graph
+ * interpreter while it starts: runtime/graph.ts; benchmarks compare them),
  * body=mesh|mannequin (a rig imported with its own skinned mesh, e.g. the robot, is drawn as that
  * mesh or as a capsule mannequin; default mesh),
  * quality=auto|full|light (drawing: MSAA and a 2048² shadow map, or neither; auto = light on

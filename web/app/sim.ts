@@ -14,6 +14,8 @@ export interface SimOptions {
   threads?: number;
   /** onnxruntime-web build of the wasm backend (protocol.ts, InitRequest.wasmBuild; default plain) */
   wasmBuild?: OrtBuild;
+  /** false: no first frames on the graph interpreter (protocol.ts, InitRequest.graphFirst) */
+  graphFirst?: boolean;
   /** test hook: let the worker honour `fault` requests (protocol.ts, FaultRequest) */
   faults?: boolean;
   /** 'default': the worker loads the default view's models as soon as it has the manifest
@@ -44,6 +46,7 @@ export function initSim(client: SimClient, o: SimOptions): Promise<Replies['init
     reply: client.request({
       type: 'init', modelsUrl: o.modelsUrl, ortUrl: o.ortUrl, backend: o.backend ?? 'auto', threads,
       faults: o.faults ?? false, ...(o.wasmBuild ? { wasmBuild: o.wasmBuild } : {}),
+      ...(o.graphFirst === false ? { graphFirst: false } : {}),
       ...(o.preload ? { preload: o.preload } : {}),
     }),
   };

@@ -41,6 +41,24 @@ export function loadOrt(build: OrtBuild, config: OrtConfig): Promise<OrtModule> 
   return m;
 }
 
+/** The wasm binary a build's runtime instantiates (in wasmPaths). */
+export const WASM_FILE: Record<OrtBuild, string> = { plain: 'ort-wasm-simd-threaded.wasm', jsep: 'ort-wasm-simd-threaded.jsep.wasm' };
+
+/**
+ * Download a build's wasm now and give it to the build's runtime when it starts (env.wasm.wasmBinary:
+ * onnxruntime then compiles these bytes instead of fetching): for a start that is put off (the
+ * worker's graph interpreter steps the first frames), so the download is not put off with it.
+ * A failed download leaves the runtime to fetch the file itself.
+ */
+export async function prefetchWasm(ort: OrtModule, build: OrtBuild, config: OrtConfig): Promise<void> {
+  try {
+    const res = await fetch(new URL(WASM_FILE[build], new URL(config.wasmPaths || './', globalThis.location?.href)).href);
+    if (res.ok) ort.env.wasm.wasmBinary = new Uint8Array(await res.arrayBuffer());
+  } catch {
+    // the runtime's own fetch will say what is wrong
+  }
+}
+
 /** y = x + 1 on a [1, 1] float tensor, opset 17 (made with onnx.helper): the cheapest session there is. */
 export const ADD_ONE = 'CAg6UgoQCgF4CgNvbmUSAXkiA0FkZBIDYWRkKg8IARABIgQAAIA/QgNvbmVaEwoBeBIOCgwIARIICgIIAQoCCAFiEwoBeRIOCgwIARIICgIIAQoCCAFCBAoAEBE=';
 

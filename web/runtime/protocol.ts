@@ -28,6 +28,12 @@ export interface InitRequest {
    * jsep (the WebGPU-capable build; the benchmark compares them). WebGPU always runs on jsep.
    */
   wasmBuild?: OrtBuild;
+  /**
+   * step a model's first frames on the plain-TypeScript graph interpreter (graph.ts) while
+   * onnxruntime's runtime starts, then on its session (the default: true; the demo's
+   * ?graphfirst=0 turns it off, for the benchmark's comparison)
+   */
+  graphFirst?: boolean;
   /** test hook: honour FaultRequest (the demo page's ?faults=1); off otherwise */
   faults?: boolean;
   /**
@@ -90,6 +96,8 @@ export interface Stats {
   characters: number;
   /** onnxruntime sessions alive (one per model in use) */
   sessions: number;
+  /** character steps run on the graph interpreter (the first frames, while onnxruntime started) */
+  graphSteps: number;
 }
 
 /** What the reply to each request type carries. */
@@ -180,6 +188,7 @@ export function checkRequest(r: unknown): string | null {
   switch (m.type) {
     case 'init':
       if (m.wasmBuild !== undefined && m.wasmBuild !== 'plain' && m.wasmBuild !== 'jsep') return 'init: wasmBuild must be plain|jsep';
+      if (m.graphFirst !== undefined && typeof m.graphFirst !== 'boolean') return 'init: graphFirst must be a boolean';
       return typeof m.modelsUrl === 'string' && typeof m.ortUrl === 'string' ? null : 'init needs modelsUrl and ortUrl (may be "")';
     case 'addGroup':
       return typeof m.group === 'string' && typeof m.model === 'string' && Number.isInteger(m.count) && (m.count as number) > 0

@@ -30,7 +30,8 @@ import {
   checkRequest, frameLayout, HANDS, type Backend, type BackendChoice, type ContactEvent, type GroupFrame,
   type FrameMessage, type InitRequest, type Replies, type Request, type RequestOf, type RequestType, type Stats, type WorkerMessage,
 } from './protocol';
-import { loadOrt, warmUp, type OrtBuild } from './ort';
+import { GraphError, graphRunner, parseGraph } from './graph';
+import { loadOrt, prefetchWasm, warmUp, type OrtBuild } from './ort';
 import { SessionError, stepRunner } from './session';
 
 interface Group {
@@ -63,7 +64,14 @@ let catalog: Catalog | null = null;
 let init: InitRequest | null = null;
 let backend: Backend | null = null;
 let build: OrtBuild | null = null; // the build the last session was made on
-const sessions = new Map<string, Promise<{ session: Ort.InferenceSession; run: RunStep }>>();
+/** A model ready to step: its onnxruntime session (null while its first frames step on the graph
+ * interpreter) and its runner. */
+interface Loaded {
+  session: Ort.InferenceSession | null;
+  run: RunStep;
+  release(): Promise<void>;
+}
+const sessions = new Map<string, Promise<Loaded>>();
 /** the last session creation asked for: sessions are made in the order they were asked for
  * (one thread makes them one at a time), so the first character's comes first, not whichever
  * file happened to arrive first */
@@ -75,6 +83,22 @@ let creating: Promise<void> = Promise.resolve();
  * first pose waits for the wasm, not for the later characters' files.
  */
 let runtimeUp: Promise<void> = Promise.resolve();
+/** the runtime came up or failed to: until then a model's first frames may step on graph.ts */
+let runtimeSettled = false;
+let graphSteps = 0; // character steps run on the graph interpreter
+/**
+ * The runtime's start waits, when the first model steps on the graph interpreter, for the first
+ * frame to go out (at most GRAPH_GRACE_MS after the model is in). Its start holds this thread:
+ * onnxruntime's instantiation, init and first sessions are one synchronous stretch of 0.7-1.0 s
+ * on a busy 2-core machine (wasm compiled by the baseline tier; docs/runtime.md), and the page's
+ * first requests would wait behind it. Its wasm downloads meanwhile (prefetched at init).
+ */
+const GRAPH_GRACE_MS = 1500;
+/** the first model's way is known: resolved with true when it steps on the graph interpreter */
+let firstModelWay: (graph: boolean) => void = () => undefined;
+let firstFrameOut: () => void = () => undefined;
+const firstFrame = new Promise<void>((r) => (firstFrameOut = r));
+const sleep = (ms: number) => new Promise<void>((r) => setTimeout(r, ms));
 let files = 0; // model files asked for since init
 /**
  * Start-up marks (User Timing, in the worker's timeline: DevTools' performance panel shows them,
@@ -167,36 +191,110 @@ async function runtime(b: Backend) {
   return ort;
 }
 
+function ortLoaded(session: Ort.InferenceSession, run: RunStep): Loaded {
+  return { session, run, release: () => session.release() };
+}
+
+/**
+ * The graph interpreter's runner of a model (graph.ts), or null where it does not run it (a
+ * recurrent model, an operator it lacks, a file it cannot read: onnxruntime says why, if at all).
+ */
+function graphRunnerOf(bytes: Uint8Array, model: ModelEntry): RunStep | null {
+  if (model.state || init?.graphFirst === false) return null;
+  try {
+    const run = graphRunner(parseGraph(bytes, model.file), model);
+    return async (x) => {
+      const out = await run(x);
+      graphSteps += x.batch;
+      return out;
+    };
+  } catch {
+    return null;
+  }
+}
+
+/**
+ * A model that steps on the graph interpreter until its onnxruntime session is made, then on
+ * that session: the runtime's start-up (its wasm compiled, its threads started) is the first
+ * pose's long pole, and the interpreter needs only the model's file. The two compute the same
+ * step (tests/graph.test.ts: the PyTorch fixtures, 1 mm over 300 closed-loop frames), so the
+ * hand-over between two frames is not seen. A failure of the session fails the next step, with
+ * the error onnxruntime gave; a step the interpreter cannot take waits for the session.
+ */
+function handOver(early: RunStep, made: Promise<Loaded>): Loaded {
+  let ort: Loaded | null = null, failed: unknown = null, released = false;
+  const settled = made.then((l) => {
+    if (released) void l.release();
+    else {
+      ort = l;
+      out.session = l.session;
+    }
+  }, (e) => void (failed = e));
+  const out: Loaded = {
+    session: null,
+    run: async (x) => {
+      if (failed) throw failed;
+      if (ort) return ort.run(x);
+      try {
+        return await early(x);
+      } catch (e) {
+        if (!(e instanceof GraphError)) throw e;
+        await settled;
+        if (!ort) throw failed;
+        return (ort as Loaded).run(x);
+      }
+    },
+    release: async () => {
+      released = true;
+      if (ort) await ort.release();
+    },
+  };
+  return out;
+}
+
 function session(model: ModelEntry) {
   let s = sessions.get(model.id);
   if (!s) {
     const before = creating;
     let done!: () => void;
     creating = new Promise<void>((r) => (done = r));
+    const make = async (bytes: Uint8Array): Promise<Loaded> => {
+      await before; // the files download in parallel; the sessions are made in order,
+      await new Promise((r) => setTimeout(r, 0)); // each after a due frame of those already running
+      let ort = await runtime(backend!);
+      let sess: Ort.InferenceSession;
+      try {
+        sess = await ort.InferenceSession.create(bytes, { executionProviders: [backend!] });
+      } catch (e) {
+        if (backend !== 'webgpu') throw new SessionError(`${model.file}: session failed: ${(e as Error).message}`);
+        post({ type: 'notice', message: `WebGPU failed for ${model.file} (${(e as Error).message}): falling back to wasm` });
+        backend = 'wasm';
+        ort = await runtime('wasm');
+        sess = await ort.InferenceSession.create(bytes, { executionProviders: ['wasm'] });
+      }
+      mark(`session:${model.id}`);
+      return ortLoaded(sess, stepRunner(ort, sess, model));
+    };
     s = (async () => {
+      let made: Promise<Loaded>;
+      let early: RunStep | null = null;
       try {
         if (files++ > 0) await runtimeUp;
         const bytes = await fetchBytes(new URL(model.file, init!.modelsUrl).href, model.file);
         mark(`file:${model.id}`);
         await checkBytes(bytes, model);
-        await before; // the files download in parallel; the sessions are made in order,
-        await new Promise((r) => setTimeout(r, 0)); // each after a due frame of those already running
-        let ort = await runtime(backend!);
-        let sess: Ort.InferenceSession;
-        try {
-          sess = await ort.InferenceSession.create(bytes, { executionProviders: [backend!] });
-        } catch (e) {
-          if (backend !== 'webgpu') throw new SessionError(`${model.file}: session failed: ${(e as Error).message}`);
-          post({ type: 'notice', message: `WebGPU failed for ${model.file} (${(e as Error).message}): falling back to wasm` });
-          backend = 'wasm';
-          ort = await runtime('wasm');
-          sess = await ort.InferenceSession.create(bytes, { executionProviders: ['wasm'] });
-        }
-        mark(`session:${model.id}`);
-        return { session: sess, run: stepRunner(ort, sess, model) };
-      } finally {
+        if (!runtimeSettled) early = graphRunnerOf(bytes, model);
+        firstModelWay(early !== null);
+        made = early ? runtimeUp.then(() => make(bytes)) : make(bytes);
+      } catch (e) {
+        firstModelWay(false);
         done();
+        throw e;
       }
+      made.then(done, done);
+      if (!early) return made;
+      mark(`graph:${model.id}`);
+      return handOver(early, made);
     })();
     sessions.set(model.id, s);
     s.catch(() => sessions.delete(model.id));
@@ -215,7 +313,7 @@ function preload(ids: readonly string[]): void {
 async function releaseSessions(): Promise<void> {
   const all = [...sessions.values()];
   sessions.clear();
-  for (const s of all) await s.then((x) => x.session.release()).catch(() => undefined);
+  for (const s of all) await s.then((x) => x.release()).catch(() => undefined);
 }
 
 /** The catalogue with the adapted rigs of models/user/ added when that folder has a manifest
@@ -253,7 +351,17 @@ async function doInit(r: InitRequest): Promise<Replies['init']> {
   files = 0;
   const chosen = chooseBackend(r.backend);
   // set now, not once the backend is chosen: a model file asked for before that must wait too
-  runtimeUp = chosen.then(async (b) => warmUp(await runtime(b), b)).then(() => void mark('runtime-up'), () => undefined);
+  runtimeSettled = false;
+  const way = r.graphFirst === false ? Promise.resolve(false) : new Promise<boolean>((res) => (firstModelWay = res));
+  runtimeUp = chosen.then(async (b) => {
+    const ort = await runtime(b);
+    if (r.graphFirst !== false) {
+      const wasm = prefetchWasm(ort, buildOf(b), { wasmPaths: r.ortUrl, numThreads: r.threads });
+      if (await way) await Promise.race([firstFrame, sleep(GRAPH_GRACE_MS)]);
+      await wasm;
+    }
+    await warmUp(ort, b);
+  }).then(() => void mark('runtime-up'), () => undefined).then(() => void (runtimeSettled = true));
   const url = new URL('manifest.json', r.modelsUrl).href;
   const res = await fetch(url);
   if (!res.ok) throw new Error(`${url}: HTTP ${res.status}`);
@@ -326,7 +434,7 @@ const sortScratch = new Float64Array(stepMs.length);
 let sortedAt = -1; // stepCount when frameStats' percentiles were last computed
 /** the stats that go out with frames: one object, updated in place (postMessage copies it) */
 const frameStats: Stats = {
-  backend: null, build: null, msPerStep: { p50: 0, p95: 0 }, framesStepped: 0, contactAccuracy: null, groups: 0, characters: 0, sessions: 0,
+  backend: null, build: null, msPerStep: { p50: 0, p95: 0 }, framesStepped: 0, contactAccuracy: null, groups: 0, characters: 0, sessions: 0, graphSteps: 0,
 };
 
 /** p50 and p95 of the last stepMs.length step times, into out. */
@@ -350,6 +458,7 @@ function counters(out: Stats): Stats {
   out.groups = groups.size;
   out.characters = chars;
   out.sessions = sessions.size;
+  out.graphSteps = graphSteps;
   return out;
 }
 
@@ -447,6 +556,7 @@ function postFrame() {
   if (!firstFrameMarked) {
     mark('first-frame');
     firstFrameMarked = true;
+    firstFrameOut();
   }
   for (let k = 0; k < groupList.length; k++) {
     const g = groupList[k], r = g.rollout, lay = g.frame;
@@ -528,7 +638,7 @@ const handlers: { [T in RequestType]: (r: RequestOf<T>) => Promise<Replies[T]> |
     for (const [id, s] of sessions) {
       if (![...groups.values()].some((g) => g.model.id === id)) {
         sessions.delete(id);
-        await s.then((x) => x.session.release()).catch(() => undefined);
+        await s.then((x) => x.release()).catch(() => undefined);
       }
     }
     return { groups: groups.size, sessions: sessions.size };
