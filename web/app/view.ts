@@ -287,19 +287,27 @@ export class OneRigView {
     const later = Promise.race([this.firstPose, new Promise<void>((r) => (modelsIn = r))]);
     const skins = grid ? [] : slots.filter((s) => s.entry.mesh && fileSource(s.rig)).map((s) => this.loadSkin(s, gen, later));
     try {
-      await this.client.request({ type: 'preload', models: [...byModel.keys()] }); // fetched in parallel
-      for (const [mid, count] of byModel) {
+      // every request goes out now, not each after the reply before it: the worker handles them
+      // in order (the models fetched in parallel, each group added once its model is in), and a
+      // reply would wait for this thread, whose next render (the new characters' first draw)
+      // takes a software rasteriser a few hundred ms
+      const preloaded = this.client.request({ type: 'preload', models: [...byModel.keys()] });
+      const added = [...byModel].map(([mid, count]) => {
         const group = `${this.prefix}-${gen}-${mid}`;
-        try {
-          await this.client.request({ type: 'addGroup', group, model: mid, count });
-        } catch (e) { // this model's characters leave the stage; the others load on
-          const message = String((e as Error).message ?? e);
-          for (const s of this.slots.filter((x) => x.group === group)) {
-            this.remove(s);
-            this.emit('error', { message, id: s.id });
-          }
+        return this.client.request({ type: 'addGroup', group, model: mid, count }).then(() => null, (e) => ({ group, e }));
+      });
+      const failedPreload = await preloaded.then(() => null, (e) => e as Error);
+      for (const a of added) {
+        const failed = await a;
+        if (!failed) continue;
+        // this model's characters leave the stage; the others load on
+        const message = String((failed.e as Error).message ?? failed.e);
+        for (const s of this.slots.filter((x) => x.group === failed.group)) {
+          this.remove(s);
+          this.emit('error', { message, id: s.id });
         }
       }
+      if (failedPreload) throw failedPreload;
     } finally {
       modelsIn(); // a failed preload too: the meshes do not wait for a pose that may not come
     }
