@@ -11,7 +11,8 @@
 // of the commit before) alternate load by load, so a change in the machine's load hits all of
 // them. Per variant it prints the loads' first drawn pose (view.firstPoseAt) and the worker's
 // first frame (view.firstFrameAt), in ms after navigation, their medians, the medians of the
-// worker's start-up marks (runtime up, first model file, its session, first frame), and the frames drawn
+// worker's start-up marks (runtime up, first model file, its graph-interpreter runner, its session, first
+// frame; read once the page is ready), and the frames drawn
 // per second at 1280 x 720 with the default view playing (one load, after it is ready). The
 // last line is the ratio of the first variant's median first pose to each other's.
 //
@@ -61,7 +62,7 @@ async function workerSteps(page, origin) {
     const at = (prefix) => performance.getEntriesByType('mark').find((m) => m.name.startsWith(prefix))?.startTime;
     const shift = performance.timeOrigin - o;
     return Object.fromEntries([['runtime up', 'onerig:runtime-up'], ['first file', 'onerig:file:'],
-      ['first session', 'onerig:session:'], ['first frame', 'onerig:first-frame']].map(([k, m]) => [k, (at(m) ?? NaN) + shift]));
+      ['first graph', 'onerig:graph:'], ['first session', 'onerig:session:'], ['first frame', 'onerig:first-frame']].map(([k, m]) => [k, (at(m) ?? NaN) + shift]));
   }, [origin]);
 }
 
@@ -72,8 +73,8 @@ for (let i = 0; i < loads; i++) {
     const [pose, frame, origin] = await page.evaluate(() => [window.oneRig.view.firstPoseAt, window.oneRig.view.firstFrameAt, performance.timeOrigin]);
     got[k].pose.push(pose);
     got[k].frame.push(frame);
-    got[k].steps.push(await workerSteps(page, origin));
     await page.evaluate(() => window.oneRig.ready); // a load left half-done would slow the next
+    got[k].steps.push(await workerSteps(page, origin)); // after ready: the runtime may start after the first pose
     await ctx.close();
   }
   process.stdout.write(`\rload ${i + 1}/${loads}`);

@@ -94,6 +94,41 @@ describe('first frame and model loading', () => {
     expect(problems).toEqual([]);
     });
   });
+
+  // The first load of a just-started browser (the test above) also pays for the browser's own
+  // start (its GPU process, the first shader programs): three first visits in a running browser,
+  // each a new context with nothing cached, are what a user's visit is
+  it('prints the first drawn pose of three first visits; their first frames step on the graph interpreter, then onnxruntime', async () => {
+    const pose: number[] = [], frame: number[] = [];
+    for (let i = 0; i < 3; i++) {
+      const ctx = await site.browser.newContext({ viewport: { width: 640, height: 360 } });
+      try {
+        const page = await ctx.newPage();
+        const problems = watch(page);
+        await page.goto(`${site.url}?backend=wasm`);
+        await page.waitForFunction(() => (window as any).oneRig?.view?.firstPoseAt != null, null, { timeout: 60_000 });
+        const [p, f] = await page.evaluate(() => [(window as any).oneRig.view.firstPoseAt, (window as any).oneRig.view.firstFrameAt] as [number, number]);
+        pose.push(p);
+        frame.push(f);
+        await page.evaluate(() => (window as any).oneRig.ready);
+        const early = await page.evaluate(() => (window as any).oneRig.stats());
+        expect(early.graphSteps, 'the first frames stepped on the graph interpreter').toBeGreaterThan(0);
+        // once onnxruntime is up, every character steps on it: the interpreter's count stops
+        await expect.poll(async () => {
+          const a = (await page.evaluate(() => (window as any).oneRig.stats())).graphSteps;
+          await page.evaluate(() => (window as any).oneRig.step(10));
+          return (await page.evaluate(() => (window as any).oneRig.stats())).graphSteps - a;
+        }, { timeout: 30_000 }).toBe(0);
+        expect(problems).toEqual([]);
+      } finally {
+        await ctx.close();
+      }
+    }
+    const med = (xs: number[]) => [...xs].sort((a, b) => a - b)[1];
+    console.log(`first drawn pose of three first visits: ${pose.map((x) => x.toFixed(0)).join(', ')} ms after navigation, median ${med(pose).toFixed(0)} `
+      + `(the worker's first frame ${frame.map((x) => x.toFixed(0)).join(', ')} ms, median ${med(frame).toFixed(0)})`);
+    for (const p of pose) expect(p, 'first drawn pose (ms after navigation; 2 s is the aim on an unloaded machine)').toBeLessThan(20_000);
+  });
 });
 
 describe('the crowd view', () => {
