@@ -223,26 +223,31 @@ function graphRunnerOf(bytes: Uint8Array, model: ModelEntry): RunStep | null {
  */
 function handOver(early: RunStep, made: Promise<Loaded>): Loaded {
   let ort: Loaded | null = null, failed: unknown = null, released = false;
+  let graph: RunStep | null = early; // dropped once handed over: its folded weights (~6 MB) go with it
   const settled = made.then((l) => {
+    graph = null;
     if (released) void l.release();
     else {
       ort = l;
       out.session = l.session;
     }
-  }, (e) => void (failed = e));
+  }, (e) => {
+    graph = null;
+    failed = e;
+  });
   const out: Loaded = {
     session: null,
     run: async (x) => {
       if (failed) throw failed;
       if (ort) return ort.run(x);
       try {
-        return await early(x);
+        if (graph) return await graph(x);
       } catch (e) {
         if (!(e instanceof GraphError)) throw e;
-        await settled;
-        if (!ort) throw failed;
-        return (ort as Loaded).run(x);
       }
+      await settled; // a step the interpreter could not take (or one racing the hand-over)
+      if (!ort) throw failed;
+      return (ort as Loaded).run(x);
     },
     release: async () => {
       released = true;
