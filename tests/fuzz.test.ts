@@ -3,11 +3,12 @@
  * files: the five bundled rigs and the shipped manifest, as text (parseRigText,
  * parseManifestText: what a fetched or opened file goes through) and as decoded data (parseRig,
  * parseManifest: what callers that already hold objects hand over, NaN, Infinity and cyclic
- * objects included). The contract for every input:
+ * objects included), and the default view's first model file at the byte level (parseGraph and
+ * one step: the worker's graph interpreter, web/runtime/graph.ts). The contract for every input:
  *   - accepted: the result is usable as the runtime uses it, with finite numbers throughout
  *     (a rig's rest pose and bone lengths; for a manifest, every model's rollout buffers, drawn
  *     bones, hand targets and autoplay targets), or
- *   - rejected with the project's own error (RigError, ManifestError) whose message is one line
+ *   - rejected with the project's own error (RigError, ManifestError, GraphError) whose message is one line
  *     starting with the file's name,
  * and nothing else: no other exception, no NaN, no input slower than SLOW_MS.
  *
@@ -26,7 +27,8 @@ import { type Catalog, ManifestError, parseManifest, parseManifestText } from '.
 import { DrawnHands, PoseToBones } from '../web/core/pose';
 import { Rollout } from '../web/core/rollout';
 import { parseRig, parseRigText, type Rig, RigError } from '../web/rig';
-import { type Damaged, damagedText, mutated } from './fuzz/mutate';
+import { GraphError, graphRunner, parseGraph, runGraph } from '../web/runtime/graph';
+import { type Damaged, damagedBytes, damagedText, mutated } from './fuzz/mutate';
 
 const ROOT = fileURLToPath(new URL('..', import.meta.url));
 const RIG_DIR = join(ROOT, 'training', 'onerig', 'rigs');
@@ -42,6 +44,10 @@ const SLOW_MS = 2000;
 const read = (p: string) => readFileSync(p, 'utf8');
 const rigTexts = RIG_FILES.map((f) => read(join(RIG_DIR, f)));
 const manifestText = read(MANIFEST);
+/** the default view's first model: the file the graph interpreter runs first on the page */
+const stepCatalog = parseManifestText(manifestText, 'manifest.json');
+const stepModel = stepCatalog.models.get(stepCatalog.manifest.default_view[0])!;
+const stepBytes = new Uint8Array(readFileSync(join(ROOT, 'public', 'models', stepModel.file)));
 
 type Outcome = 'accepted' | 'rejected';
 
@@ -109,7 +115,7 @@ function classify(run: () => void, where: string): Outcome {
     run();
     outcome = 'accepted';
   } catch (e) {
-    if (!(e instanceof RigError || e instanceof ManifestError)) {
+    if (!(e instanceof RigError || e instanceof ManifestError || e instanceof GraphError)) {
       throw new Error(`not the project's error: ${e instanceof Error ? `${e.name}: ${e.message}` : String(e)}`.slice(0, 500));
     }
     if (/[\n\r\u2028\u2029]/.test(e.message)) throw new Error(`a message of several lines: ${e.message.slice(0, 300)}`);
@@ -128,7 +134,21 @@ interface Loader {
   run: (x: Damaged<unknown>) => Outcome;
 }
 
-const rigWhere = 'R.json', manifestWhere = 'manifest.json';
+/** A parsed step graph runs one step of the model's start frame (two characters), as the worker
+ * first runs it: its outputs as wide as the manifest says. A file damaged into another valid
+ * graph may compute anything (its weights are the file's; the worker checks the file's sha256
+ * first), so finite outputs are not asked for. */
+function checkGraph(bytes: Uint8Array, where: string): void {
+  const graph = parseGraph(bytes, where);
+  graphRunner(graph, stepModel); // its inputs are the model's
+  const r = new Rollout(stepModel, stepCatalog.layouts.get(stepModel.id)!, stepCatalog.rigs.get(stepModel.rig)!.entry, 2);
+  const t = (data: Float32Array) => ({ float: true, data, dims: [2, data.length / 2] });
+  const out = runGraph(graph, { phase: t(r.phase), pose: t(r.pose), control: t(r.control) });
+  const pose = out.next_pose;
+  if (!pose || pose.data.length !== r.pose.length) throw new Error(`accepted, but next_pose has ${pose?.data.length} values, not ${r.pose.length}`);
+}
+
+const rigWhere = 'R.json', manifestWhere = 'manifest.json', graphWhere = 'step.onnx';
 const LOADERS: Loader[] = [
   {
     name: 'rig file (parseRigText)',
@@ -150,6 +170,11 @@ const LOADERS: Loader[] = [
     input: mutated(JSON.parse(manifestText), true),
     run: ({ value }) => classify(() => checkCatalog(parseManifest(value, manifestWhere)), manifestWhere),
   },
+  {
+    name: 'step graph (parseGraph, one step)',
+    input: damagedBytes(stepBytes),
+    run: ({ value }) => classify(() => checkGraph(value as Uint8Array, graphWhere), graphWhere),
+  },
 ];
 
 const counts: Record<string, { tried: number; accepted: number; rejected: number; other: number; ms: number }> = {};
@@ -158,15 +183,20 @@ describe(`fuzzed loaders (${RUNS} inputs each, seed ${SEED})`, () => {
   it('the real files are accepted', () => {
     for (const t of rigTexts) expect(() => checkRig(parseRigText(t, rigWhere))).not.toThrow();
     expect(() => checkCatalog(parseManifestText(manifestText, manifestWhere))).not.toThrow();
+    expect(() => checkGraph(stepBytes, graphWhere)).not.toThrow();
   });
 
   for (const loader of LOADERS) {
-    it(`${loader.name}: a usable result or the project's error, nothing else`, () => {
+    it(`${loader.name}: a usable result or the project's error, nothing else`, async () => {
       const c = (counts[loader.name] = { tried: 0, accepted: 0, rejected: 0, other: 0, ms: 0 });
       const t0 = performance.now();
       let shrinking = false;
       try {
-        fc.assert(fc.property(loader.input, (x) => {
+        let n = 0;
+        await fc.assert(fc.asyncProperty(loader.input, async (x) => {
+          // a turn of the event loop now and then: a long profile's minute of inputs would
+          // otherwise hold up the test runner's own messages (it times out on them)
+          if (++n % 50 === 0) await new Promise((r) => setImmediate(r));
           try {
             const outcome = loader.run(x);
             if (!shrinking) {

@@ -235,3 +235,39 @@ export function damagedText(base: Json): fc.Arbitrary<Damaged<string>> {
     return damaged(s, done);
   });
 }
+
+/**
+ * A copy of a binary file (a model's protobuf) with 1 to 6 edits: bytes set to a random value or
+ * to 0x00/0x7f/0x80/0xff (varint and length edges), runs of bytes deleted or repeated, 8 bytes
+ * set to the int64 -1 (a field length or dimension gone wild), and a truncation anywhere.
+ */
+export function damagedBytes(base: Uint8Array, maxEdits = 6): fc.Arbitrary<Damaged<Uint8Array>> {
+  const at = fc.nat(base.length - 1);
+  const edit = fc.oneof(
+    fc.tuple(fc.constant('set'), at, fc.oneof(fc.integer({ min: 0, max: 255 }), fc.constantFrom(0, 0x7f, 0x80, 0xff))),
+    fc.tuple(fc.constant('delete'), at, fc.integer({ min: 1, max: 64 })),
+    fc.tuple(fc.constant('repeat'), at, fc.integer({ min: 1, max: 64 })),
+    fc.tuple(fc.constant('minus-one'), at, fc.constant(8)),
+    fc.tuple(fc.constant('cut'), at, fc.constant(0)),
+  );
+  const cat = (x: Uint8Array, y: Uint8Array) => {
+    const out = new Uint8Array(x.length + y.length);
+    out.set(x);
+    out.set(y, x.length);
+    return out;
+  };
+  return fc.array(edit, { minLength: 1, maxLength: maxEdits }).map((edits) => {
+    let b = base.slice();
+    for (const [kind, i, n] of edits) {
+      if (i >= b.length) continue;
+      if (kind === 'set') b[i] = n;
+      else if (kind === 'delete') b = cat(b.subarray(0, i), b.subarray(Math.min(b.length, i + n)));
+      else if (kind === 'repeat') b = cat(b.subarray(0, Math.min(b.length, i + n)), b.subarray(i));
+      else if (kind === 'minus-one') { // ff x 9, 01: a 10-byte varint of -1
+        b.fill(0xff, i, Math.min(b.length, i + 9));
+        b[Math.min(b.length - 1, i + 9)] = 0x01;
+      } else b = b.slice(0, i);
+    }
+    return damaged(b, edits.map(([kind, i, n]) => `${kind}@${i}${kind === 'set' || kind === 'delete' || kind === 'repeat' ? `:${n}` : ''}`));
+  });
+}
