@@ -10,7 +10,8 @@
 // map) and the dists (default this checkout's dist/; give two to compare builds, e.g. a clone
 // of the commit before) alternate load by load, so a change in the machine's load hits all of
 // them. Per variant it prints the loads' first drawn pose (view.firstPoseAt) and the worker's
-// first frame (view.firstFrameAt), in ms after navigation, their medians, the medians of the
+// first frame (view.firstFrameAt), in ms after navigation, the longest wait between two frames
+// arriving at the page in the 3 s after the first pose, their medians, the medians of the
 // worker's start-up marks (runtime up, first model file, its graph-interpreter runner, its session, first
 // frame; read once the page is ready), and the frames drawn
 // per second at 1280 x 720 with the default view playing (one load, after it is ready). The
@@ -66,13 +67,29 @@ async function workerSteps(page, origin) {
   }, [origin]);
 }
 
-const got = variants.map(() => ({ pose: [], frame: [], steps: [] }));
+/** The longest wait between two of the worker's frames arriving at the page in the 3 s after
+ * the first drawn pose (the page's own stalls count too: no new pose can be drawn then). */
+const longestWait = (page) => page.evaluate(async () => {
+  const v = window.oneRig.view, end = performance.now() + 3000;
+  let at = v.lastFrameAt, worst = 0;
+  while (performance.now() < end) {
+    await new Promise((r) => setTimeout(r, 5));
+    if (v.lastFrameAt !== at) {
+      worst = Math.max(worst, v.lastFrameAt - at);
+      at = v.lastFrameAt;
+    }
+  }
+  return Math.max(worst, performance.now() - at);
+});
+
+const got = variants.map(() => ({ pose: [], frame: [], steps: [], wait: [] }));
 for (let i = 0; i < loads; i++) {
   for (let k = 0; k < variants.length; k++) {
     const { ctx, page } = await open(variants[k].url, { width: w, height: h });
     const [pose, frame, origin] = await page.evaluate(() => [window.oneRig.view.firstPoseAt, window.oneRig.view.firstFrameAt, performance.timeOrigin]);
     got[k].pose.push(pose);
     got[k].frame.push(frame);
+    got[k].wait.push(await longestWait(page));
     await page.evaluate(() => window.oneRig.ready); // a load left half-done would slow the next
     got[k].steps.push(await workerSteps(page, origin)); // after ready: the runtime may start after the first pose
     await ctx.close();
@@ -95,7 +112,9 @@ for (const v of variants) {
 const ms = (xs) => xs.map((x) => x.toFixed(0)).join(' ');
 variants.forEach((v, k) => {
   console.log(`${v.name} (drawing ${fps[k].quality}): first drawn pose ${ms(got[k].pose)} ms, median ${median(got[k].pose).toFixed(0)}; `
-    + `worker's first frame ${ms(got[k].frame)} ms, median ${median(got[k].frame).toFixed(0)}; 1280 x 720 playing: ${fps[k].fps.toFixed(1)} frames drawn/s`);
+    + `worker's first frame ${ms(got[k].frame)} ms, median ${median(got[k].frame).toFixed(0)}; `
+    + `longest wait between frames in the 3 s after it ${ms(got[k].wait)} ms, median ${median(got[k].wait).toFixed(0)}; `
+    + `1280 x 720 playing: ${fps[k].fps.toFixed(1)} frames drawn/s`);
   const steps = got[k].steps.filter(Boolean);
   if (steps.length) {
     console.log(`  in the worker, medians (ms after navigation): ${Object.keys(steps[0]).map((s) => `${s} ${median(steps.map((x) => x[s])).toFixed(0)}`).join(', ')}`);
