@@ -50,6 +50,25 @@ describe('checkRequest', () => {
   });
 });
 
+describe('SimClient early notices', () => {
+  it('keeps a notice that came before any listener for the first one, after the code that added it has run', async () => {
+    const worker = { onmessage: null as ((e: { data: unknown }) => void) | null, onerror: null, postMessage() {} };
+    const client = new SimClient(worker as unknown as Worker);
+    worker.onmessage!({ data: { type: 'notice', message: 'WebGPU is not available' } });
+    // the first listener relays to listeners added just after it (a view, then the page's own)
+    const got: string[] = [];
+    let relay: ((m: string) => void) | null = null;
+    client.on('notice', (m) => relay?.(m.message));
+    relay = (m) => got.push(m);
+    expect(got).toEqual([]);
+    await Promise.resolve();
+    expect(got).toEqual(['WebGPU is not available']);
+    client.on('notice', (m) => got.push(`second ${m.message}`)); // kept for the first listener only
+    await Promise.resolve();
+    expect(got).toEqual(['WebGPU is not available']);
+  });
+});
+
 describe('SimClient.request', () => {
   it('is typed by the reply of its request (checked by tsc) and settles by id', async () => {
     const replies: Partial<Replies> = { stats: { backend: 'wasm', build: 'plain', msPerStep: { p50: 1, p95: 2 }, framesStepped: 3,

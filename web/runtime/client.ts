@@ -45,11 +45,14 @@ export class SimClient {
     if (!set) this.listeners.set(type, (set = new Set()));
     set.add(fn as (m: never) => void);
     // notices and errors that came before anyone listened (the worker starts before the page's
-    // views exist: boot.ts) go to the first listener of their type
+    // views exist: boot.ts) go to the first listener of their type, a microtask later: that
+    // listener is often a view, whose own listeners are added just after it is made
     const early = this.early.get(type);
     if (early) {
       this.early.delete(type);
-      for (const m of early) (fn as (x: Pushed) => void)(m);
+      queueMicrotask(() => {
+        for (const m of early) (fn as (x: Pushed) => void)(m);
+      });
     }
     return () => set!.delete(fn as (m: never) => void);
   }
