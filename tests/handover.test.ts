@@ -13,7 +13,7 @@ import { Rollout } from '../web/core/rollout';
 import type { SimClient as Client } from '../web/runtime/client';
 import { frameLayout, type FrameMessage, type Stats } from '../web/runtime/protocol';
 import { stepRunner } from '../web/runtime/session';
-import { page, serveModels } from './inprocess';
+import { inProcessClient, serveModels } from './inprocess';
 import { catalog, maxAbsDiff, MODELS } from './reference';
 
 let runtimeUp!: () => void; // releases the worker's warmUp: the runtime is up
@@ -29,9 +29,7 @@ let client: Client;
 
 beforeAll(async () => {
   serveModels(MODELS_URL, MODELS, vi.stubGlobal);
-  await import('../web/runtime/worker');
-  const { SimClient } = await import('../web/runtime/client');
-  client = new SimClient(page as unknown as Worker);
+  client = await inProcessClient();
 }, 60_000);
 
 afterAll(async () => {

@@ -40,3 +40,10 @@ export function serveModels(url: string, dir: string, stub: (name: string, value
     return new Response(readFileSync(join(dir, s.slice(url.length))));
   });
 }
+
+/** Import the simulation worker into this process (after the stubs) and a client of it. */
+export async function inProcessClient(): Promise<import('../web/runtime/client').SimClient> {
+  await import('../web/runtime/worker');
+  const { SimClient } = await import('../web/runtime/client');
+  return new SimClient(page as unknown as Worker);
+}

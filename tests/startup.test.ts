@@ -15,7 +15,7 @@ import { afterAll, beforeAll, describe, expect, it, vi } from 'vitest';
 import { parseManifest } from '../web/core/manifest';
 import type { SimClient as Client } from '../web/runtime/client';
 import type { FrameMessage } from '../web/runtime/protocol';
-import { page, workerSelf } from './inprocess';
+import { inProcessClient, workerSelf } from './inprocess';
 
 let runtimeUp!: () => void; // releases the worker's warmUp: the runtime is up
 const runtimeHeld = new Promise<void>((r) => (runtimeUp = r));
@@ -49,9 +49,7 @@ beforeAll(async () => {
     if (file === fileOf(later)) await new Promise<void>((release) => held.set(file, release));
     return new Response(readFileSync(join(MODELS, file)));
   });
-  await import('../web/runtime/worker');
-  const { SimClient } = await import('../web/runtime/client');
-  client = new SimClient(page as unknown as Worker);
+  client = await inProcessClient();
 }, 60_000);
 
 afterAll(async () => {

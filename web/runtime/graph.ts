@@ -501,7 +501,8 @@ function reshape(a: Tensor, shape: number[], allowZero: boolean, file: string): 
 
 const elu = (alpha: number) => (x: number) => (x >= 0 ? x : alpha * (Math.exp(x) - 1));
 
-/** The operators the interpreter runs: each from its inputs (undefined for an omitted one). */
+/** The operators the interpreter runs, those the shipped step graphs use: each from its inputs
+ * (undefined for an omitted one). Any other operator is a GraphError at parse. */
 const OPS: Record<string, (x: (Tensor | undefined)[], at: Node['attrs'], file: string) => Tensor[]> = {
   Constant: (_x, at, file) => {
     const a = at.get('value') ?? at.get('value_float') ?? at.get('value_floats') ?? at.get('value_int') ?? at.get('value_ints');
@@ -533,14 +534,10 @@ const OPS: Record<string, (x: (Tensor | undefined)[], at: Node['attrs'], file: s
   },
   Pow: ([a, b], _at, file) => [binary(a!, b!, a!.float, (p, q) => p ** q, file)],
   Max: (xs, _at, file) => [xs.slice(1).reduce((m, t) => binary(m!, t!, m!.float || t!.float, Math.max, file), xs[0])!],
-  Min: (xs, _at, file) => [xs.slice(1).reduce((m, t) => binary(m!, t!, m!.float || t!.float, Math.min, file), xs[0])!],
   Neg: ([a]) => [unary(a!, (v) => -v)],
   Exp: ([a]) => [unary(a!, Math.exp)],
   Sqrt: ([a]) => [unary(a!, Math.sqrt)],
   Reciprocal: ([a]) => [unary(a!, (v) => 1 / v)],
-  Relu: ([a]) => [unary(a!, (v) => (v > 0 ? v : 0))],
-  Tanh: ([a]) => [unary(a!, Math.tanh)],
-  Sigmoid: ([a]) => [unary(a!, (v) => 1 / (1 + Math.exp(-v)))],
   Elu: ([a], at) => [unary(a!, elu(at.get('alpha')?.f ?? 1))],
   Clip: ([a, lo, hi]) => {
     const l = lo ? lo.data[0] : -Infinity, h = hi ? hi.data[0] : Infinity;
@@ -617,17 +614,9 @@ const OPS: Record<string, (x: (Tensor | undefined)[], at: Node['attrs'], file: s
   },
   ReduceSum: ([a, ax], at, file) => [reduce(a!, ax && ints(ax), (at.get('keepdims')?.i ?? 1) === 1,
     (at.get('noop_with_empty_axes')?.i ?? 0) === 1, 0, (p, q) => p + q, (p) => p, file)],
-  ReduceMean: ([a], at, file) => {
-    const axes = at.get('axes')?.ints, r = a!.dims.length;
-    const n = axes ? axes.reduce((p, x) => p * a!.dims[axis(x, r, file)], 1) : size(a!.dims);
-    return [reduce(a!, axes, (at.get('keepdims')?.i ?? 1) === 1, false, 0, (p, q) => p + q, (p) => p / n, file)];
-  },
   ReduceL2: ([a], at, file) => [reduce(a!, at.get('axes')?.ints, (at.get('keepdims')?.i ?? 1) === 1, false, 0,
     (p, q) => p + q * q, Math.sqrt, file)],
 };
-
-/** The operators `parseGraph` accepts. */
-export const OPERATORS: readonly string[] = Object.keys(OPS);
 
 function runNode(node: Node, get: (name: string) => Tensor | undefined, file: string): Tensor[] {
   const xs = node.inputs.map((n) => {

@@ -50,9 +50,9 @@ export const WASM_FILE: Record<OrtBuild, string> = { plain: 'ort-wasm-simd-threa
  * worker's graph interpreter steps the first frames), so the download is not put off with it.
  * A failed download leaves the runtime to fetch the file itself.
  */
-export async function prefetchWasm(ort: OrtModule, build: OrtBuild, config: OrtConfig): Promise<void> {
+export async function prefetchWasm(ort: OrtModule, build: OrtBuild, wasmPaths: string): Promise<void> {
   try {
-    const res = await fetch(new URL(WASM_FILE[build], new URL(config.wasmPaths || './', globalThis.location?.href)).href);
+    const res = await fetch(new URL(WASM_FILE[build], new URL(wasmPaths || './', globalThis.location?.href)).href);
     if (res.ok) ort.env.wasm.wasmBinary = new Uint8Array(await res.arrayBuffer());
   } catch {
     // the runtime's own fetch will say what is wrong

@@ -361,7 +361,7 @@ async function doInit(r: InitRequest): Promise<Replies['init']> {
   runtimeUp = chosen.then(async (b) => {
     const ort = await runtime(b);
     if (r.graphFirst !== false) {
-      const wasm = prefetchWasm(ort, buildOf(b), { wasmPaths: r.ortUrl, numThreads: r.threads });
+      const wasm = prefetchWasm(ort, buildOf(b), r.ortUrl);
       if (await way) await Promise.race([firstFrame, sleep(GRAPH_GRACE_MS)]);
       await wasm;
     }
