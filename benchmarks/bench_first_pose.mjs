@@ -12,6 +12,8 @@
 // them. Per variant it prints the loads' first drawn pose (view.firstPoseAt) and the worker's
 // first frame (view.firstFrameAt), in ms after navigation, the longest wait between two frames
 // arriving at the page in the 3 s after the first pose, their medians, the medians of the
+// page's start-up marks (its script, three.js and the view imported, the stage made, the
+// worker's init answered, the first request), the medians of the
 // worker's start-up marks (runtime up, first model file, its graph-interpreter runner, its session, first
 // frame; read once the page is ready), and the frames drawn
 // per second at 1280 x 720 with the default view playing (one load, after it is ready). The
@@ -82,13 +84,21 @@ const longestWait = (page) => page.evaluate(async () => {
   return Math.max(worst, performance.now() - at);
 });
 
-const got = variants.map(() => ({ pose: [], frame: [], steps: [], wait: [] }));
+/** The page's start-up marks (app/sim.ts, `pageMark`) in ms after navigation: its script
+ * running, three.js and the view imported, the stage made, the worker's init answered, the
+ * first characters asked for. */
+const PAGE_MARKS = [['script', 'main'], ['view imported', 'view'], ['stage made', 'stage'], ['init answered', 'init'], ['first request', 'request']];
+const pageSteps = (page) => page.evaluate((marks) => Object.fromEntries(marks.map(([k, m]) =>
+  [k, performance.getEntriesByName(`onerig:page:${m}`, 'mark')[0]?.startTime ?? NaN])), PAGE_MARKS);
+
+const got = variants.map(() => ({ pose: [], frame: [], steps: [], wait: [], page: [] }));
 for (let i = 0; i < loads; i++) {
   for (let k = 0; k < variants.length; k++) {
     const { ctx, page } = await open(variants[k].url, { width: w, height: h });
     const [pose, frame, origin] = await page.evaluate(() => [window.oneRig.view.firstPoseAt, window.oneRig.view.firstFrameAt, performance.timeOrigin]);
     got[k].pose.push(pose);
     got[k].frame.push(frame);
+    got[k].page.push(await pageSteps(page));
     got[k].wait.push(await longestWait(page));
     await page.evaluate(() => window.oneRig.ready); // a load left half-done would slow the next
     got[k].steps.push(await workerSteps(page, origin)); // after ready: the runtime may start after the first pose
@@ -115,6 +125,8 @@ variants.forEach((v, k) => {
     + `worker's first frame ${ms(got[k].frame)} ms, median ${median(got[k].frame).toFixed(0)}; `
     + `longest wait between frames in the 3 s after it ${ms(got[k].wait)} ms, median ${median(got[k].wait).toFixed(0)}; `
     + `1280 x 720 playing: ${fps[k].fps.toFixed(1)} frames drawn/s`);
+  const pg = got[k].page;
+  console.log(`  in the page, medians (ms after navigation): ${PAGE_MARKS.map(([s]) => `${s} ${median(pg.map((x) => x[s])).toFixed(0)}`).join(', ')}`);
   const steps = got[k].steps.filter(Boolean);
   if (steps.length) {
     console.log(`  in the worker, medians (ms after navigation): ${Object.keys(steps[0]).map((s) => `${s} ${median(steps.map((x) => x[s])).toFixed(0)}`).join(', ')}`);

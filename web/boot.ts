@@ -5,7 +5,9 @@
  * view then finds this init under way and shares it (app/sim.ts).
  */
 import type { BackendChoice } from './runtime/protocol';
-import { initSim, type SimOptions, workerClient } from './app/sim';
+import { initSim, pageMark, type SimOptions, workerClient } from './app/sim';
+
+pageMark('main');
 
 const params = new URLSearchParams(location.search);
 const base = new URL('./', document.baseURI);

@@ -21,6 +21,7 @@
  * caption, marked failed; one whose model did not load leaves the stage.
  */
 import { simOptions } from './boot'; // first: it starts the worker (its graph has no three.js)
+import { pageMark } from './app/sim';
 import GUI from 'lil-gui';
 import uPlot from 'uplot';
 import 'uplot/dist/uPlot.min.css';
@@ -30,6 +31,7 @@ import type { BackendChoice, HandName } from './runtime/protocol';
 
 // the rendering code (three.js and the view, most of the page's script) after the worker is off
 const [{ BODIES, OneRigView }, { HAND_COLORS }] = await Promise.all([import('./app/view'), import('./render/targets')]);
+pageMark('view');
 
 const params = new URLSearchParams(location.search);
 const $ = <T extends HTMLElement>(sel: string) => document.querySelector(sel) as T;

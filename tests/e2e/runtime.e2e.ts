@@ -100,6 +100,9 @@ describe('first frame and model loading', () => {
   // each a new context with nothing cached, are what a user's visit is
   it('prints the first drawn pose of three first visits; their first frames step on the graph interpreter, then onnxruntime', async () => {
     const pose: number[] = [], frame: number[] = [];
+    // the page's start-up marks (app/sim.ts pageMark), in the order it reaches them
+    const MARKS = ['main', 'view', 'stage', 'init', 'request'];
+    const marks: number[][] = [];
     for (let i = 0; i < 3; i++) {
       const ctx = await site.browser.newContext({ viewport: { width: 640, height: 360 } });
       try {
@@ -110,6 +113,10 @@ describe('first frame and model loading', () => {
         const [p, f] = await page.evaluate(() => [(window as any).oneRig.view.firstPoseAt, (window as any).oneRig.view.firstFrameAt] as [number, number]);
         pose.push(p);
         frame.push(f);
+        const m = await page.evaluate((names) => names.map((n) => performance.getEntriesByName(`onerig:page:${n}`, 'mark')[0]?.startTime ?? NaN), MARKS);
+        expect(m.every((t, k) => t > 0 && (k === 0 || t >= m[k - 1])) && m[m.length - 1] <= p,
+          `the page's marks ${MARKS.join(' < ')} <= the first pose: ${m.map((t) => t.toFixed(0)).join(', ')}; ${p.toFixed(0)}`).toBe(true);
+        marks.push(m);
         await page.evaluate(() => (window as any).oneRig.ready);
         const early = await page.evaluate(() => (window as any).oneRig.stats());
         expect(early.graphSteps, 'the first frames stepped on the graph interpreter').toBeGreaterThan(0);
@@ -126,7 +133,8 @@ describe('first frame and model loading', () => {
     }
     const med = (xs: number[]) => [...xs].sort((a, b) => a - b)[1];
     console.log(`first drawn pose of three first visits: ${pose.map((x) => x.toFixed(0)).join(', ')} ms after navigation, median ${med(pose).toFixed(0)} `
-      + `(the worker's first frame ${frame.map((x) => x.toFixed(0)).join(', ')} ms, median ${med(frame).toFixed(0)})`);
+      + `(the worker's first frame ${frame.map((x) => x.toFixed(0)).join(', ')} ms, median ${med(frame).toFixed(0)}; in the page, medians: `
+      + `${MARKS.map((n, k) => `${n} ${med(marks.map((m) => m[k])).toFixed(0)}`).join(', ')} ms)`);
     for (const p of pose) expect(p, 'first drawn pose (ms after navigation; 2 s is the aim on an unloaded machine)').toBeLessThan(20_000);
   });
 });

@@ -28,7 +28,7 @@ import { nearestCharacter, pickTarget } from '../render/picking';
 import { createStage, gridPlacements, placements, type Quality, type Stage } from '../render/scene';
 import { TargetGizmos } from '../render/targets';
 import type { SimClient } from '../runtime/client';
-import { initSim, type SimOptions, workerClient } from './sim';
+import { initSim, pageMark, type SimOptions, workerClient } from './sim';
 import {
   frameLayout, HANDS, isFrames, isTarget, MAX_STEP, MAX_TARGET_M, type BackendChoice, type ErrorMessage, type FrameMessage,
   type HandName, type Replies, type Stats,
@@ -170,6 +170,7 @@ export class OneRigView {
     // context and first draw take the main thread for a while, the worker need not wait for it
     this.ready = this.init();
     this.stage = createStage(container, { preserveDrawingBuffer: options.preserveDrawingBuffer, renderOnDemand: true, quality: options.quality });
+    pageMark('stage');
     this.offs.push(this.client.on('frame', (m) => this.onFrame(m)));
     this.offs.push(this.client.on('notice', (m) => this.emit('notice', { message: m.message })));
     this.offs.push(this.client.on('error', (m) => this.onError(m)));
@@ -205,6 +206,7 @@ export class OneRigView {
   private async init(): Promise<void> {
     const { manifest } = await initSim(this.client, this.options);
     this.catalog = this.options.catalog ?? parseManifest(manifest);
+    pageMark('init');
   }
 
   // ---- events ---------------------------------------------------------------------------
@@ -292,6 +294,7 @@ export class OneRigView {
       // reply would wait for this thread, whose next render (the new characters' first draw)
       // takes a software rasteriser a few hundred ms
       const preloaded = this.client.request({ type: 'preload', models: [...byModel.keys()] });
+      pageMark('request');
       const added = [...byModel].map(([mid, count]) => {
         const group = `${this.prefix}-${gen}-${mid}`;
         return this.client.request({ type: 'addGroup', group, model: mid, count }).then(() => null, (e) => ({ group, e }));
