@@ -85,8 +85,8 @@ const longestWait = (page) => page.evaluate(async () => {
 });
 
 /** The page's start-up marks (app/sim.ts, `pageMark`) in ms after navigation: its script
- * running, three.js and the view imported, the stage made, the worker's init answered, the
- * first characters asked for. */
+ * running, three.js and the view imported, the stage made, the worker's init answered (its
+ * manifest parsed), the first characters asked for. */
 const PAGE_MARKS = [['script', 'main'], ['view imported', 'view'], ['stage made', 'stage'], ['init answered', 'init'], ['first request', 'request']];
 const pageSteps = (page) => page.evaluate((marks) => Object.fromEntries(marks.map(([k, m]) =>
   [k, performance.getEntriesByName(`onerig:page:${m}`, 'mark')[0]?.startTime ?? NaN])), PAGE_MARKS);

@@ -10,7 +10,7 @@ import type { BackendChoice, Replies } from '../runtime/protocol';
 /**
  * A start-up mark on the page's timeline (User Timing 'onerig:page:NAME', the first time only),
  * as the worker marks its own (worker.ts): 'main' (the demo's script runs), 'view' (three.js and
- * the view imported), 'stage' (the WebGL stage made), 'init' (the worker's init answered),
+ * the view imported), 'stage' (the WebGL stage made), 'init' (the worker's init answered and its manifest parsed),
  * 'request' (the first characters asked for). benchmarks/bench_first_pose.mjs and the e2e run
  * read them; one-off, not per frame.
  */
